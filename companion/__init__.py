@@ -1,0 +1,1 @@
+"""Companion-computer side: mission config, camera feed, Bayesian pipeline, gating, vehicle link, flight log."""

@@ -1,0 +1,94 @@
+"""Reading field-style TOML mission files with errors a person can act on.
+
+Both sides read the same mission file, each its own sections; this module is the one place that knows
+how to say "file, field, what is allowed". It imports nothing from either side's machinery.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Iterable
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be used; the message names the file, the field and what is allowed."""
+
+    def __init__(self, path: str | Path, field: str, problem: str):
+        self.path, self.field, self.problem = str(path), field, problem
+        super().__init__(f"{path}: [{field}] {problem}")
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise MissionError(path, "-", "file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise MissionError(path, "-", f"not valid TOML: {e}") from None
+
+
+class Section:
+    """Typed access to one table of a mission file; unknown keys are errors (typos must not pass silently)."""
+
+    def __init__(self, path: str | Path, name: str, table: Any, known: Iterable[str] | None = None):
+        if not isinstance(table, dict):
+            raise MissionError(path, name, f"must be a table, got {type(table).__name__}")
+        self.path, self.name, self.table = str(path), name, table
+        if known is not None:
+            extra = sorted(set(table) - set(known))
+            if extra:
+                raise MissionError(path, f"{name}.{extra[0]}", f"unknown field; allowed: {', '.join(sorted(known))}")
+
+    def _field(self, key: str) -> str:
+        return f"{self.name}.{key}" if self.name else key
+
+    def error(self, key: str, problem: str) -> MissionError:
+        return MissionError(self.path, self._field(key), problem)
+
+    def sub(self, key: str, known: Iterable[str] | None = None) -> "Section":
+        return Section(self.path, self._field(key), self.table.get(key, {}), known)
+
+    def number(self, key: str, default: float, lo: float = -math.inf, hi: float = math.inf) -> float:
+        v = self.table.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise self.error(key, f"must be a finite number in [{lo}, {hi}], got {v!r}")
+        if not lo <= v <= hi:
+            raise self.error(key, f"must be in [{lo}, {hi}], got {v!r}")
+        return float(v)
+
+    def integer(self, key: str, default: int, lo: int = -(2**63), hi: int = 2**63 - 1) -> int:
+        v = self.table.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise self.error(key, f"must be an integer in [{lo}, {hi}], got {v!r}")
+        return int(v)
+
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self.table.get(key, default)
+        if not isinstance(v, bool):
+            raise self.error(key, f"must be true or false, got {v!r}")
+        return v
+
+    def string(self, key: str, default: str) -> str:
+        v = self.table.get(key, default)
+        if not isinstance(v, str):
+            raise self.error(key, f"must be a string, got {v!r}")
+        return v
+
+    def choice(self, key: str, default: str, allowed: Iterable[str]) -> str:
+        allowed = list(allowed)
+        v = self.table.get(key, default)
+        if v not in allowed:
+            raise self.error(key, f"must be one of {', '.join(map(str, allowed))}; got {v!r}")
+        return v
+
+    def numbers(self, key: str, default: list[float], length: int | None = None) -> list[float]:
+        v = self.table.get(key, default)
+        ok = isinstance(v, list) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        if not ok or (length is not None and len(v) != length):
+            n = f"{length} " if length is not None else ""
+            raise self.error(key, f"must be a list of {n}finite numbers, got {v!r}")
+        return [float(x) for x in v]

@@ -1,0 +1,1 @@
+"""SITL host side: JSBSim F450, PX4-style autopilot, MAVLink endpoint, world, camera, referee, clock."""
