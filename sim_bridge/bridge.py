@@ -1,0 +1,185 @@
+"""The bridge loop: one vehicle, its autopilot, the MAVLink endpoint, camera, referee and the clock.
+
+Real time: sim time follows wall time; a slow subscriber never stalls the loop (Zenoh drops, we do not wait).
+Lockstep: after publishing frame k the loop waits for the companion's ack of frame k and, when the ack names a
+setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged and counted), then steps.
+MAVLink is served while waiting, so heartbeats and commands stay on wall time.
+"""
+from __future__ import annotations
+
+import json
+import math
+import select
+import time
+from typing import Callable
+
+import numpy as np
+
+from companion import wire
+from sim_bridge.autopilot import Autopilot
+from sim_bridge.camera import Renderer
+from sim_bridge.mavlink_endpoint import MavlinkEndpoint
+from sim_bridge.mission import BridgeMission
+from sim_bridge.params import Params
+from sim_bridge.referee import Referee, RefereeEvent
+from sim_bridge.vehicle import F450
+
+Log = Callable[[str], None]
+
+
+def open_zenoh(listen: tuple[str, ...], connect: tuple[str, ...]):
+    """A peer session with multicast scouting off: endpoints are always explicit."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return zenoh.open(conf)
+
+
+class Bridge:
+    def __init__(self, mission: BridgeMission, log: Log = print):
+        self.mission, self.log = mission, log
+        track = mission.track
+        self.vehicle = F450(mission.home, mission.clock.physics_hz, track.start_ned, track.start_yaw_rad)
+        self.autopilot = Autopilot(self.vehicle, Params(mission.params), on_event=self._vehicle_event)
+        self.endpoint = MavlinkEndpoint(self.autopilot, mission.mavlink.target, mission.mavlink.bind, log=log)
+        self.renderer = Renderer(track, mission.camera, seed=mission.seed)
+        self.referee = Referee(track, max_gates=mission.referee.max_gates)
+        self.lockstep = mission.clock.mode == "lockstep"
+        self.frame_period = 1.0 / mission.camera.rate_hz
+        self.next_frame_t = 0.0
+        self.seq = 0
+        self.lockstep_timeouts = 0
+        self._acked_once = False
+        self._crash_reported = False
+        self._summary_sent = False
+        self.zenoh = None
+        if mission.zenoh.enabled:
+            v = mission.vehicle
+            self.zenoh = open_zenoh(mission.zenoh.listen, mission.zenoh.connect)
+            self._pub_camera = self.zenoh.declare_publisher(wire.camera_key(v))
+            self._pub_pose = self.zenoh.declare_publisher(wire.pose_key(v))
+            self._pub_referee = self.zenoh.declare_publisher(wire.referee_key(v))
+            self._acks = self.zenoh.declare_subscriber(wire.ack_key(v)) if self.lockstep else None
+
+    # --- one physics tick ----------------------------------------------------------------------
+    def tick(self) -> int | None:
+        """Advance one physics step; returns the frame seq if a camera frame was published."""
+        ap = self.autopilot
+        ap.step()
+        state = ap.state()
+        for ev in self.referee.update(state.time_s, state.pos_ned):
+            self._referee_event(ev)
+        if ap.crashed and not self._crash_reported:
+            self._crash_reported = True
+            for ev in self.referee.report_crash(state.time_s, ap.crash_reason):
+                self._referee_event(ev)
+        if self.referee.done and not self._summary_sent:
+            self._summary_sent = True
+            self._referee_event(self.referee.summary(state.time_s))
+        self.endpoint.poll()
+        self.endpoint.update(time.monotonic())
+        if state.time_s + 1e-9 >= self.next_frame_t:
+            self.next_frame_t += self.frame_period
+            return self._publish_frame(state)
+        return None
+
+    def _publish_frame(self, state) -> int:
+        seq = self.seq
+        self.seq += 1
+        if self.zenoh is None:
+            return seq
+        stamp_ns = int(round(state.time_s * 1e9))
+        image = self.renderer.render(state.pos_ned, state.quat_wxyz)
+        payload, attachment = wire.encode_frame(seq, stamp_ns, image)
+        self._pub_camera.put(payload, attachment=attachment)
+        self._pub_pose.put(wire.encode_json({
+            "stamp_ns": stamp_ns, "pos_ned": [float(x) for x in state.pos_ned],
+            "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
+        return seq
+
+    def _referee_event(self, ev: RefereeEvent) -> None:
+        d = ev.to_dict()
+        self.log(f"referee: {json.dumps(d)}")
+        if self.zenoh is not None:
+            d["stamp_ns"] = int(round(ev.stamp_s * 1e9))
+            self._pub_referee.put(wire.encode_json(d))
+
+    def _vehicle_event(self, t: float, text: str) -> None:
+        self.log(f"[{t:8.3f}] {text}")
+
+    # --- clocks ----------------------------------------------------------------------------------
+    def _serve_mavlink(self, timeout_s: float) -> None:
+        select.select([self.endpoint.fileno()], [], [], max(0.0, timeout_s))
+        self.endpoint.poll()
+        self.endpoint.update(time.monotonic())
+
+    def _wait_for_ack(self, seq: int, should_stop: Callable[[], bool]) -> None:
+        timeout = self.mission.clock.lockstep_timeout_s
+        deadline = time.monotonic() + timeout
+        want_setpoint = None
+        acked = False
+        while not should_stop():
+            while (sample := self._acks.try_recv()) is not None:
+                try:
+                    ack = wire.decode_json(sample.payload.to_bytes())
+                    ack_seq = int(ack["seq"])
+                except (wire.WireError, KeyError, TypeError, ValueError) as e:
+                    self.log(f"lockstep: bad ack ignored: {e}")
+                    continue
+                if ack_seq == seq:
+                    acked = True
+                    want_setpoint = ack.get("setpoint")
+            if acked and (want_setpoint is None or self._setpoint_arrived(want_setpoint)):
+                self._acked_once = True
+                return
+            # Until the companion's first ack the vehicle waits on the ground: the flight starts at sim time 0.
+            if self._acked_once and time.monotonic() > deadline:
+                self.lockstep_timeouts += 1
+                self.log(f"lockstep: no ack for frame {seq} within {timeout:.2f} s "
+                         f"({self.lockstep_timeouts} timeouts)")
+                return
+            self._serve_mavlink(0.0005)
+
+    def _setpoint_arrived(self, want: list) -> bool:
+        got = self.autopilot.last_setpoint_body()
+        if got is None or len(want) != 4:
+            return False
+        return all(math.isclose(float(np.float32(w)), float(np.float32(g)), rel_tol=0, abs_tol=1e-6)
+                   for w, g in zip(want, got))
+
+    def run(self, should_stop: Callable[[], bool]) -> None:
+        if self.lockstep:
+            self._run_lockstep(should_stop)
+        else:
+            self._run_realtime(should_stop)
+
+    def _run_realtime(self, should_stop: Callable[[], bool]) -> None:
+        dt = self.vehicle.dt
+        t0 = time.monotonic() - self.vehicle.state().time_s
+        behind_logged = False
+        while not should_stop():
+            now = time.monotonic() - t0
+            steps = 0
+            while self.vehicle.state().time_s + dt <= now and steps < 50:
+                self.tick()
+                steps += 1
+            if steps == 50 and not behind_logged:
+                behind_logged = True
+                self.log("realtime: physics falls behind wall time")
+            self._serve_mavlink(t0 + self.vehicle.state().time_s + dt - time.monotonic())
+
+    def _run_lockstep(self, should_stop: Callable[[], bool]) -> None:
+        while not should_stop():
+            seq = self.tick()
+            if seq is not None and self._acks is not None:
+                self._wait_for_ack(seq, should_stop)
+
+    def close(self) -> None:
+        self.endpoint.close()
+        if self.zenoh is not None:
+            self.zenoh.close()
+            self.zenoh = None

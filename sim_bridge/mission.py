@@ -1,0 +1,126 @@
+"""The bridge's sections of a mission file, validated into small dataclasses.
+
+A mission file is shared by both processes: the bridge reads the tables below and ignores the
+companion's (``[link]``, ``[model]``, ...), which the companion validates itself.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from companion.missionfile import MissionError, Section, load_toml
+
+DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
+
+BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee")
+TOP_LEVEL = ("name", "vehicle", "seed")
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    mode: str = "realtime"          # "realtime": sim time follows wall time; "lockstep": frames wait for acks
+    physics_hz: float = 250.0
+    lockstep_timeout_s: float = 0.5  # wall time to wait for an ack before stepping anyway (counted)
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    target: tuple[str, int] = ("127.0.0.1", 14540)
+    bind: tuple[str, int] = ("127.0.0.1", 0)
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    enabled: bool = True
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class RefereeConfig:
+    max_gates: int = 32
+
+
+@dataclass(frozen=True)
+class BridgeMission:
+    path: str
+    name: str = "default"
+    vehicle: str = "f450"
+    seed: int = 0
+    home: Any = None                 # sim_bridge.vehicle.Home
+    clock: ClockConfig = ClockConfig()
+    mavlink: MavlinkConfig = MavlinkConfig()
+    params: dict[str, float] = field(default_factory=dict)
+    zenoh: ZenohConfig = ZenohConfig()
+    track: Any = None                # sim_bridge.world.Track
+    camera: Any = None               # sim_bridge.camera.CameraConfig
+    referee: RefereeConfig = RefereeConfig()
+
+
+def _host_port(sec: Section, key: str, default: tuple[str, int]) -> tuple[str, int]:
+    text = sec.string(key, f"{default[0]}:{default[1]}")
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise sec.error(key, f"must be 'host:port' with port 0-65535, got {text!r}")
+    return host, int(port)
+
+
+def _endpoints(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+    v = sec.table.get(key, list(default))
+    if not isinstance(v, list) or not all(isinstance(e, str) and "/" in e for e in v):
+        raise sec.error(key, f"must be a list of Zenoh endpoints like 'tcp/127.0.0.1:7447', got {v!r}")
+    return tuple(v)
+
+
+def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission:
+    from sim_bridge.camera import camera_from_mission
+    from sim_bridge.params import Params
+    from sim_bridge.vehicle import Home
+    from sim_bridge.world import track_from_mission
+
+    top = Section(path, "", doc)
+    for key, value in doc.items():
+        if not isinstance(value, dict) and key not in TOP_LEVEL:
+            raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
+    h = top.sub("home", ["lat_deg", "lon_deg", "alt_m"])
+    d = Home()
+    home = Home(h.number("lat_deg", d.lat_deg, -90, 90), h.number("lon_deg", d.lon_deg, -180, 180),
+                h.number("alt_m", d.alt_m, -500, 9000))
+    c = top.sub("clock", ["mode", "physics_hz", "lockstep_timeout_s"])
+    clock = ClockConfig(c.choice("mode", "realtime", ["realtime", "lockstep"]),
+                        c.number("physics_hz", 250.0, 250.0, 2000.0),
+                        c.number("lockstep_timeout_s", 0.5, 0.01, 60.0))
+    m = top.sub("mavlink", ["target", "bind"])
+    mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target), _host_port(m, "bind", MavlinkConfig.bind))
+    p = top.sub("params")
+    params = {}
+    for k, v in p.table.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise p.error(k, f"must be a number, got {v!r}")
+        params[k] = float(v)
+    try:
+        Params(params)
+    except (KeyError, ValueError) as e:
+        raise MissionError(path, "params", str(e).strip("'\"")) from None
+    z = top.sub("zenoh", ["enabled", "listen", "connect"])
+    zen = ZenohConfig(z.boolean("enabled", True), _endpoints(z, "listen", ZenohConfig.listen),
+                      _endpoints(z, "connect", ()))
+    r = top.sub("referee", ["max_gates"])
+    referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000))
+    try:
+        track = track_from_mission(top.sub("track"))
+        camera = camera_from_mission(top.sub("camera"))
+    except MissionError:
+        raise
+    except ValueError as e:
+        raise MissionError(path, "track", str(e)) from None
+    return BridgeMission(
+        path=str(path), name=top.string("name", Path(path).stem), vehicle=top.string("vehicle", "f450"),
+        seed=top.integer("seed", 0, 0), home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
+        track=track, camera=camera, referee=referee)
+
+
+def load_bridge_mission(path: str | Path | None = None) -> BridgeMission:
+    path = Path(path) if path else DEFAULT_MISSION
+    return parse_bridge_mission(path, load_toml(path))

@@ -1,0 +1,129 @@
+"""Shared fixtures: free ports, mission files, and the real sim-bridge process."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def write_mission(path: Path, doc: dict) -> Path:
+    """A tiny TOML writer for test missions: scalars, lists, tables and arrays of tables."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+
+    def table(name: str, t: dict):
+        lines.append(f"[{name}]")
+        subs = []
+        for k, v in t.items():
+            if isinstance(v, dict):
+                subs.append((f"{name}.{k}", v))
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                subs.extend((f"[{name}.{k}]", x) for x in v)
+            else:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for sub_name, sub in subs:
+            if sub_name.startswith("["):
+                lines.append(f"[{sub_name}]")
+                lines.extend(f"{k} = {_toml_value(v)}" for k, v in sub.items())
+            else:
+                table(sub_name, sub)
+
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            table(k, v)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@dataclass
+class BridgeProcess:
+    proc: subprocess.Popen
+    mission_path: Path
+    log_path: Path
+    mavlink_port: int          # the UDP port the companion (MAVSDK) listens on
+    zenoh_endpoint: str        # where the bridge listens for Zenoh peers
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.mavlink_port}"
+
+    def output(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def start_bridge_process(tmp_path: Path, doc: dict | None = None, ready_timeout: float = 20.0) -> BridgeProcess:
+    """Start `python -m sim_bridge run` on free ports with the given mission tables (merged over defaults)."""
+    mav_port = free_port(socket.SOCK_DGRAM)
+    zport = free_port(socket.SOCK_STREAM)
+    zenoh_endpoint = f"tcp/127.0.0.1:{zport}"
+    base = {"name": "test", "clock": {"mode": "realtime"},
+            "mavlink": {"target": f"127.0.0.1:{mav_port}"},
+            "zenoh": {"listen": [zenoh_endpoint]}}
+    for k, v in (doc or {}).items():
+        base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
+    n = len(list(tmp_path.glob("mission*.toml")))
+    mission = write_mission(tmp_path / f"mission{n}.toml", base)
+    log_path = tmp_path / f"bridge{n}.log"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge", "run", "--mission", str(mission)],
+                            cwd=ROOT, env=env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
+    bp = BridgeProcess(proc, mission, log_path, mav_port, zenoh_endpoint)
+    deadline = time.monotonic() + ready_timeout
+    while "sim-bridge: mission" not in bp.output():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            bp.stop()
+            raise RuntimeError(f"sim-bridge did not start:\n{bp.output()}")
+        time.sleep(0.05)
+    return bp
+
+
+@pytest.fixture
+def start_bridge(tmp_path):
+    """Factory fixture: start_bridge({"params": {...}, "clock": {...}}) -> BridgeProcess; stopped at teardown."""
+    started: list[BridgeProcess] = []
+
+    def _start(doc: dict | None = None, **kw) -> BridgeProcess:
+        bp = start_bridge_process(tmp_path, doc, **kw)
+        started.append(bp)
+        return bp
+
+    yield _start
+    for bp in started:
+        bp.stop()
