@@ -6,7 +6,9 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
   ``{"seq", "stamp_ns", "width", "height", "encoding"}`` (stamp_ns is sim time).
 - ``sim/<vehicle>/pose``: JSON ground truth ``{"stamp_ns", "pos_ned", "quat_wxyz", "vel_ned"}``; logs and scoring only.
 - ``sim/<vehicle>/referee``: JSON events ``{"stamp_ns", "kind", ...}``; the last one has kind ``"summary"``.
-- ``companion/<vehicle>/ack``: JSON ``{"seq", "stamp_ns"}``, sent in lockstep after the setpoint for frame seq.
+- ``companion/<vehicle>/ack``: JSON ``{"seq", "stamp_ns", "setpoint"}``, sent in lockstep after the setpoint
+  for frame seq went out over MAVLink; ``setpoint`` is that body-velocity command [vx, vy, vz, yaw_rate] or null,
+  so the bridge can wait until it has arrived.
 """
 from __future__ import annotations
 
@@ -92,3 +94,23 @@ def decode_json(payload: bytes) -> dict:
     if not isinstance(d, dict):
         raise WireError("message must be a JSON object")
     return d
+
+
+def encode_ack(seq: int, stamp_ns: int, setpoint: list[float] | None = None) -> bytes:
+    return encode_json({"seq": int(seq), "stamp_ns": int(stamp_ns),
+                        "setpoint": None if setpoint is None else [float(x) for x in setpoint]})
+
+
+def decode_ack(payload: bytes) -> tuple[int, list[float] | None]:
+    """(seq, setpoint or None) of a lockstep ack."""
+    d = decode_json(payload)
+    try:
+        seq = int(d["seq"])
+        sp = d.get("setpoint")
+        if sp is not None:
+            sp = [float(x) for x in sp]
+            if len(sp) != 4:
+                raise ValueError("setpoint must have 4 values")
+    except (KeyError, TypeError, ValueError) as e:
+        raise WireError(f"bad ack: {e}") from None
+    return seq, sp

@@ -96,6 +96,7 @@ class Bridge:
         image = self.renderer.render(state.pos_ned, state.quat_wxyz)
         payload, attachment = wire.encode_frame(seq, stamp_ns, image)
         self._pub_camera.put(payload, attachment=attachment)
+        self._last_frame = (payload, attachment)
         self._pub_pose.put(wire.encode_json({
             "stamp_ns": stamp_ns, "pos_ned": [float(x) for x in state.pos_ned],
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
@@ -122,21 +123,24 @@ class Bridge:
         deadline = time.monotonic() + timeout
         want_setpoint = None
         acked = False
+        republish_at = time.monotonic() + 0.5
         while not should_stop():
             while (sample := self._acks.try_recv()) is not None:
                 try:
-                    ack = wire.decode_json(sample.payload.to_bytes())
-                    ack_seq = int(ack["seq"])
-                except (wire.WireError, KeyError, TypeError, ValueError) as e:
-                    self.log(f"lockstep: bad ack ignored: {e}")
+                    ack_seq, setpoint = wire.decode_ack(sample.payload.to_bytes())
+                except wire.WireError as e:
+                    self.log(f"lockstep: ignored: {e}")
                     continue
                 if ack_seq == seq:
-                    acked = True
-                    want_setpoint = ack.get("setpoint")
+                    acked, want_setpoint = True, setpoint
             if acked and (want_setpoint is None or self._setpoint_arrived(want_setpoint)):
                 self._acked_once = True
                 return
-            # Until the companion's first ack the vehicle waits on the ground: the flight starts at sim time 0.
+            # Until the companion's first ack the vehicle waits on the ground, so the flight starts at sim time 0;
+            # the waiting frame is re-sent for a companion that subscribes late (same seq: a duplicate to skip).
+            if not self._acked_once and time.monotonic() > republish_at:
+                republish_at += 0.5
+                self._pub_camera.put(self._last_frame[0], attachment=self._last_frame[1])
             if self._acked_once and time.monotonic() > deadline:
                 self.lockstep_timeouts += 1
                 self.log(f"lockstep: no ack for frame {seq} within {timeout:.2f} s "
@@ -146,7 +150,7 @@ class Bridge:
 
     def _setpoint_arrived(self, want: list) -> bool:
         got = self.autopilot.last_setpoint_body()
-        if got is None or len(want) != 4:
+        if got is None:
             return False
         return all(math.isclose(float(np.float32(w)), float(np.float32(g)), rel_tol=0, abs_tol=1e-6)
                    for w, g in zip(want, got))

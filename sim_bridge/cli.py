@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import signal
 import sys
 
@@ -13,6 +14,8 @@ def _run(args: argparse.Namespace) -> int:
     from sim_bridge.mission import load_bridge_mission
 
     mission = load_bridge_mission(args.mission)
+    if args.realtime:
+        mission = dataclasses.replace(mission, clock=dataclasses.replace(mission.clock, mode="realtime"))
     stop = {"flag": False}
 
     def on_signal(signum, _frame):
@@ -44,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("run", help="run the SITL vehicle until SIGINT/SIGTERM")
     p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    p.add_argument("--realtime", action="store_true", help="real time whatever the mission's clock says")
     p.set_defaults(func=_run)
     p = sub.add_parser("fly", help="start the bridge and the companion and fly the mission")
     p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
