@@ -65,6 +65,12 @@ def _vec3(name: str, v) -> tuple[float, float, float] | None:
     return a
 
 
+def _rotate_yaw(yaw: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Body (yaw-only) to NED, as PX4 reads BODY_NED offboard setpoints."""
+    c, sn = math.cos(yaw), math.sin(yaw)
+    return c * x - sn * y, sn * x + c * y, z
+
+
 class Autopilot:
     """Commander + position/attitude control for one F450; ``step()`` advances physics by one tick."""
 
@@ -106,6 +112,7 @@ class Autopilot:
         self._takeoff_alt = self.params.get("MIS_TAKEOFF_ALT")
         # offboard setpoint, already in NED: position, velocity, acceleration, yaw, yaw rate (NaN = unused)
         self._sp = ((NAN,) * 3, (NAN,) * 3, (NAN,) * 3, NAN, NAN)
+        self._sp_body = False
         self._sp_t = -math.inf
         self._sp_raw: tuple[float, float, float, float] | None = None
 
@@ -315,16 +322,12 @@ class Autopilot:
         pos = fields.get("position", (NAN,) * 3)
         vel = fields.get("velocity", (NAN,) * 3)
         acc = fields.get("acceleration", (NAN,) * 3)
-        if frame == FRAME_BODY_NED:
-            c, sn = math.cos(s[8]), math.sin(s[8])
-            rot = lambda x, y, z: (c * x - sn * y, sn * x + c * y, z)   # noqa: E731
-            if use_pos:
-                dn, de, dd = rot(*pos)
-                pos = (s[0] + dn, s[1] + de, s[2] + dd)
-            if use_vel:
-                vel = rot(*vel)
-            if use_acc:
-                acc = rot(*acc)
+        # BODY_NED velocity and acceleration stay in the body frame and are rotated by the current yaw every
+        # control step, so a command means the same whenever it arrives (lockstep flights repeat exactly).
+        self._sp_body = frame == FRAME_BODY_NED
+        if self._sp_body and use_pos:
+            dn, de, dd = _rotate_yaw(s[8], *pos)
+            pos = (s[0] + dn, s[1] + de, s[2] + dd)
         if use_pos and (max(abs(pos[0]), abs(pos[1])) > 50_000.0 or not -10_000.0 <= pos[2] <= 0.5):
             return False, f"setpoint refused: position {pos!r} is outside 50 km / 10 km of home or below ground"
         if use_vel:
@@ -520,6 +523,8 @@ class Autopilot:
         mode = self.mode
         if mode == Mode.OFFBOARD:
             pos, vel, acc, yaw, rate = self._sp
+            if self._sp_body:
+                vel, acc = _rotate_yaw(s[8], *vel), _rotate_yaw(s[8], *acc)
             if yaw != yaw and rate != rate:
                 yaw = self._target_yaw
             elif yaw == yaw:

@@ -49,7 +49,6 @@ def _command(m, cmd: int, *params: float) -> int:
 
 def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> list[dict]:
     """A scripted lockstep companion: arm, take off, then fly straight at gate 0; returns the referee events."""
-    track = make_track("circle")
     m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
                                    source_component=190)
     try:
@@ -60,8 +59,7 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> lis
             acks = session.declare_publisher(wire.ack_key("f450"))
             time.sleep(0.3)  # let the subscriptions reach the bridge before the first ack
             assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED
-            gate_alt = -track.gates[0].center_ned[2]
-            assert _command(m, 22, *[math.nan] * 6, gate_alt) == mav.MAV_RESULT_ACCEPTED
+            assert _command(m, 22) == mav.MAV_RESULT_ACCEPTED    # to MIS_TAKEOFF_ALT, the gate's height
             events, offboard = [], False
             last_seq = None
             while True:
@@ -72,6 +70,8 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> lis
                 assert last_seq is None or header.seq == last_seq + 1
                 last_seq = header.seq
                 t = header.stamp_ns / 1e9
+                while m.recv_msg() is not None:  # keep reading telemetry, as a companion does
+                    pass
                 setpoint = None
                 if t >= 7.0:
                     setpoint = [speed, 0.0, 0.0, 0.0]
@@ -93,7 +93,9 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> lis
 def test_lockstep_flight_through_gate_0_is_deterministic(start_bridge):
     runs = []
     for _ in range(2):
-        bridge = start_bridge({"clock": {"mode": "lockstep", "lockstep_timeout_s": 2.0}})
+        gate_alt = -make_track("circle").gates[0].center_ned[2]
+        bridge = start_bridge({"clock": {"mode": "lockstep", "lockstep_timeout_s": 2.0},
+                               "params": {"MIS_TAKEOFF_ALT": gate_alt}})
         runs.append(fly_through_gate_0(bridge))
         assert bridge.stop() == 0
         assert "lockstep: no ack" not in bridge.output()

@@ -1,0 +1,123 @@
+"""The camera over Zenoh: only the newest valid frame matters.
+
+A queue behind a slow pipeline would make the vehicle fly on seconds-old images, so the subscriber keeps
+one frame and overwrites it. Frames are validated on arrival; rejects are counted by reason so that a
+misconfigured bridge shows up in the log instead of as a silent hover.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from typing import Iterable
+
+import numpy as np
+import zenoh
+
+from companion import wire
+
+log = logging.getLogger(__name__)
+
+
+def open_session(endpoints_connect: Iterable[str] = (), endpoints_listen: Iterable[str] = ()) -> zenoh.Session:
+    """A peer session on explicit endpoints only (no multicast scouting: nothing joins by accident)."""
+    connect, listen = list(endpoints_connect), list(endpoints_listen)
+    if not connect and not listen:
+        raise ValueError("open_session needs at least one endpoint to connect to or listen on")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", _json_list(connect))
+    conf.insert_json5("listen/endpoints", _json_list(listen))
+    return zenoh.open(conf)
+
+
+def _json_list(items: list[str]) -> str:
+    for e in items:
+        if not isinstance(e, str) or '"' in e or "/" not in e:
+            raise ValueError(f"bad Zenoh endpoint {e!r}; expected e.g. 'tcp/127.0.0.1:7447'")
+    return "[" + ", ".join(f'"{e}"' for e in items) + "]"
+
+
+class CameraFeed:
+    """Latest-frame subscriber. `latest()` hands out each accepted frame once.
+
+    Rejected reasons: "wire" (bad header, size or encoding), "size" (not the expected width x height),
+    "seq" (sequence not going forward: duplicate or old frame), "stamp" (sim time not going forward).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None):
+        self.key = key
+        self.expect_size = expect_size        # (width, height) or None for any
+        self.rejects: Counter[str] = Counter()
+        self.frames_received = 0              # accepted frames
+        self.frames_dropped = 0               # sequence gaps: frames the bridge sent that never arrived
+        self.frames_skipped = 0               # accepted frames overwritten before latest() took them
+        self._cond = threading.Condition()
+        self._frame: tuple[wire.FrameHeader, np.ndarray] | None = None
+        self._last: wire.FrameHeader | None = None
+        self._last_arrival = 0.0
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _reject(self, reason: str, detail: str) -> None:
+        if self.rejects[reason] == 0:
+            log.warning("camera frame rejected (%s): %s", reason, detail)   # once per reason, then counted
+        self.rejects[reason] += 1
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            att = sample.attachment
+            header, image = wire.decode_frame(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+        except wire.WireError as e:
+            self._reject("wire", str(e))
+            return
+        if self.expect_size is not None and (header.width, header.height) != tuple(self.expect_size):
+            self._reject("size", f"{header.width}x{header.height}, expected {self.expect_size[0]}x{self.expect_size[1]}")
+            return
+        with self._cond:
+            last = self._last
+            if last is not None and header.seq <= last.seq:
+                self._reject("seq", f"seq {header.seq} after {last.seq}")
+                return
+            if last is not None and header.stamp_ns <= last.stamp_ns:
+                self._reject("stamp", f"stamp_ns {header.stamp_ns} not after {last.stamp_ns}")
+                return
+            if last is not None:
+                self.frames_dropped += header.seq - last.seq - 1
+            if self._frame is not None:
+                self.frames_skipped += 1
+            self._last = header
+            self._frame = (header, image)
+            self._last_arrival = time.monotonic()
+            self.frames_received += 1
+            self._cond.notify_all()
+
+    def latest(self, timeout_s: float = 0.0) -> tuple[wire.FrameHeader, np.ndarray] | None:
+        """The newest frame not handed out yet, waiting up to timeout_s for one; None if none came."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cond:
+            while self._frame is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            frame, self._frame = self._frame, None
+            return frame
+
+    def seconds_since_frame(self) -> float:
+        """Wall time since the last accepted frame (inf before the first): the daemon's staleness test."""
+        with self._cond:
+            return time.monotonic() - self._last_arrival if self._last is not None else float("inf")
+
+    @property
+    def last_header(self) -> wire.FrameHeader | None:
+        return self._last
+
+    def reset(self) -> None:
+        """Forget the sequence history, e.g. after the bridge restarted and counts from 0 again."""
+        with self._cond:
+            self._last, self._frame = None, None
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,0 +1,254 @@
+"""The companion's sections of a mission file, validated into frozen dataclasses.
+
+Both processes read the same mission file. The companion owns the tables in COMPANION_TABLES, and reads
+the shared top-level fields `name`, `vehicle` and `seed` (the bridge validates those). From the bridge's
+[clock] it reads only `mode`, as the default of lockstep.enabled. Every other table is the bridge's
+([home], [clock], [mavlink], [params], [zenoh], [track], [camera], [referee]) and is ignored here.
+"""
+from __future__ import annotations
+
+import string
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion import wire
+from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
+from companion.missionfile import MissionError, Section, load_toml
+
+COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep")
+MODELS = ("M0", "M1", "M2", "M3", "M4")
+FAILSAFE_ACTIONS = ("hold", "land", "return")
+PATH_FIELDS = ("mission", "time", "vehicle", "model")
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "models" / "weights"
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    url: str = "udpin://0.0.0.0:14540"
+    connect_timeout_s: float = 30.0
+    health_timeout_s: float = 30.0
+    takeoff_altitude_m: float = 2.5
+
+
+@dataclass(frozen=True)
+class CameraFeedConfig:
+    key: str = wire.camera_key("f450")
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    stale_after_s: float = 0.5      # no new frame for this long: the frame is stale, commands hover
+    hold_after_s: float = 2.0       # stale for this long: the camera-loss failsafe fires
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "M0"
+    weights: Path = DEFAULT_WEIGHTS
+    seed: int = 0
+    setpoint: str = "mean"          # "mean" (the paper) | "mode"
+
+
+@dataclass(frozen=True)
+class MissionLimits:
+    max_gates: int = 32
+    max_duration_s: float = 120.0
+    command: Limits = field(default_factory=Limits)
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    camera_lost: str = "hold"       # camera stale for camera_feed.hold_after_s
+    uncertain: str = "land"         # gating says hold for uncertain_for_s in a row
+    uncertain_for_s: float = 3.0
+    mission_end: str = "land"       # max gates or max duration reached
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    rrd: str = "runs/{mission}-{time}.rrd"     # "" turns the file log off
+    live_url: str = ""                          # e.g. "rerun+http://127.0.0.1:9876/proxy"; "" is off
+    app_id: str = "gatepilot-companion"
+    jpeg_quality: int = 80
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    enabled: bool = False
+    ack_key: str = wire.ack_key("f450")
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    path: Path
+    mission: str = "default"
+    vehicle: str = "f450"
+    link: LinkConfig = field(default_factory=LinkConfig)
+    camera_feed: CameraFeedConfig = field(default_factory=CameraFeedConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    gating: Thresholds = field(default_factory=Thresholds)
+    limits: MissionLimits = field(default_factory=MissionLimits)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    lockstep: LockstepConfig = field(default_factory=LockstepConfig)
+
+    def rrd_path(self, now: float | None = None) -> Path | None:
+        """The .rrd file for a flight starting now (relative paths are relative to the working directory)."""
+        if not self.logging.rrd:
+            return None
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(time.time() if now is None else now))
+        return Path(self.logging.rrd.format(mission=self.mission, time=stamp, vehicle=self.vehicle,
+                                            model=self.model.name))
+
+    def describe(self) -> str:
+        """The resolved configuration, one `section.field = value` per line, for `companion check`."""
+        lines = [f"# companion configuration from {self.path}", f"name = {self.mission!r}",
+                 f"vehicle = {self.vehicle!r}"]
+        sections = [("link", self.link), ("camera_feed", self.camera_feed), ("model", self.model),
+                    ("gating", self.gating), ("failsafe", self.failsafe), ("logging", self.logging),
+                    ("lockstep", self.lockstep)]
+        for name, obj in sections:
+            for k, v in vars(obj).items():
+                lines.append(f"{name}.{k} = {_show(v)}")
+        lim = self.limits
+        lines += [f"limits.max_gates = {lim.max_gates}", f"limits.max_duration_s = {lim.max_duration_s}"]
+        for i, c in enumerate(("vx", "vy", "vz", "yaw_rate")):
+            lines.append(f"limits.{c} = [{lim.command.low[i]}, {lim.command.high[i]}]")
+        lines.append(f"limits.altitude_m = [{lim.command.altitude[0]}, {lim.command.altitude[1]}]")
+        return "\n".join(lines)
+
+
+def _show(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, Path):
+        return repr(str(v))
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_show(x) for x in v) + "]"
+    return repr(v)
+
+
+def _strings(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+    v = sec.table.get(key, list(default))
+    if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
+        raise sec.error(key, f"must be a list of non-empty strings, got {v!r}")
+    return tuple(v)
+
+
+def _endpoints(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+    eps = _strings(sec, key, default)
+    for e in eps:
+        proto, sep, addr = e.partition("/")
+        if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream", "ws") or not addr:
+            raise sec.error(key, f"bad Zenoh endpoint {e!r}; expected e.g. 'tcp/127.0.0.1:7447'")
+    return eps
+
+
+def _band(sec: Section, key: str, default: tuple[float, float], lo: float, hi: float) -> tuple[float, float]:
+    a, b = sec.numbers(key, list(default), length=2)
+    if not (lo <= a < b <= hi):
+        raise sec.error(key, f"must be [low, high] with {lo} <= low < high <= {hi}, got {[a, b]!r}")
+    return a, b
+
+
+def _rrd_pattern(sec: Section, key: str, default: str) -> str:
+    v = sec.string(key, default)
+    try:
+        names = {f for _, f, _, _ in string.Formatter().parse(v) if f is not None}
+    except ValueError as e:
+        raise sec.error(key, f"bad path pattern {v!r}: {e}") from None
+    extra = sorted(names - set(PATH_FIELDS))
+    if extra:
+        raise sec.error(key, f"unknown placeholder {{{extra[0]}}}; allowed: "
+                             + ", ".join("{" + f + "}" for f in PATH_FIELDS))
+    if v and not v.endswith(".rrd"):
+        raise sec.error(key, f"must end in .rrd (or be \"\" for no file log), got {v!r}")
+    return v
+
+
+def load_config(path: str | Path) -> CompanionConfig:
+    """Read and validate the companion's tables; raises MissionError naming file, field and what is allowed."""
+    path = Path(path)
+    doc = load_toml(path)
+    root = Section(path, "", doc)
+
+    vehicle = root.string("vehicle", "f450")        # shared with the bridge: names the Zenoh keys
+    if not vehicle or not all(c.isalnum() or c in "_-" for c in vehicle):
+        raise root.error("vehicle", f"must be a non-empty name of letters, digits, '_' or '-', got {vehicle!r}")
+    mission = root.string("name", path.stem)
+    seed = root.integer("seed", 0, 0, 2**32 - 1)
+
+    s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m"])
+    url = s.string("url", LinkConfig.url)
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial") or not rest:
+        raise s.error("url", f"must be a MAVSDK connection URL like 'udpin://0.0.0.0:14540', got {url!r}")
+    link = LinkConfig(url, s.number("connect_timeout_s", 30.0, 0.1, 3600.0),
+                      s.number("health_timeout_s", 30.0, 0.1, 3600.0),
+                      s.number("takeoff_altitude_m", 2.5, 0.5, 50.0))
+
+    s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s"])
+    key = s.string("key", wire.camera_key(vehicle))
+    if not key or any(c in key for c in "*$#?") or key.startswith("/") or key.endswith("/"):
+        raise s.error("key", f"must be a plain Zenoh key expression without wildcards, got {key!r}")
+    connect = _endpoints(s, "connect", CameraFeedConfig.connect)
+    listen = _endpoints(s, "listen", ())
+    if not connect and not listen:
+        raise s.error("connect", "needs at least one endpoint in camera_feed.connect or camera_feed.listen")
+    stale = s.number("stale_after_s", 0.5, 0.01, 60.0)
+    hold_after = s.number("hold_after_s", 2.0, 0.01, 600.0)
+    if hold_after < stale:
+        raise s.error("hold_after_s", f"must be >= stale_after_s ({stale}), got {hold_after}")
+    camera = CameraFeedConfig(key, connect, listen, stale, hold_after)
+
+    s = root.sub("model", ["name", "weights", "seed", "setpoint"])
+    weights = s.string("weights", "")
+    wpath = DEFAULT_WEIGHTS if not weights else Path(weights)
+    if not wpath.is_absolute():
+        wpath = (path.parent / wpath).resolve()
+    if weights and not wpath.is_dir():
+        raise s.error("weights", f"directory {str(wpath)!r} does not exist; give a directory of weights "
+                                 "or leave it out for the shipped ones")
+    model = ModelConfig(s.choice("name", "M0", MODELS), wpath, s.integer("seed", seed, 0, 2**32 - 1),
+                        s.choice("setpoint", "mean", SETPOINTS))
+
+    s = root.sub("gating", ["std", "latent_dispersion", "action", "slow_factor", "hold_factor", "source"])
+    std = s.numbers("std", list(Thresholds.std), length=4)
+    if any(x <= 0 for x in std):
+        raise s.error("std", f"must be 4 numbers > 0 (vx, vy, vz, yaw_rate), got {std!r}")
+    gating = Thresholds(tuple(std), s.number("latent_dispersion", 1.0, 1e-6, 1e6), s.choice("action", "slow", ACTIONS),
+                        s.number("slow_factor", 0.5, 0.01, 1.0), s.number("hold_factor", 2.0, 1.0, 100.0),
+                        s.choice("source", "total", SOURCES))
+
+    s = root.sub("limits", ["max_gates", "max_duration_s", "vx", "vy", "vz", "yaw_rate", "altitude_m"])
+    d = Limits()
+    bands = [_band(s, c, (d.low[i], d.high[i]), -20.0, 20.0) for i, c in enumerate(("vx", "vy", "vz"))]
+    bands.append(_band(s, "yaw_rate", (d.low[3], d.high[3]), -6.3, 6.3))
+    for c, (a, b) in zip(("vx", "vy", "vz", "yaw_rate"), bands):
+        if a > 0 or b < 0:
+            raise s.error(c, f"must contain 0 so that the vehicle can hover, got {[a, b]!r}")
+    limits = MissionLimits(s.integer("max_gates", 32, 1, 10000), s.number("max_duration_s", 120.0, 1.0, 86400.0),
+                           Limits(tuple(b[0] for b in bands), tuple(b[1] for b in bands),
+                                  _band(s, "altitude_m", d.altitude, 0.0, 500.0)))
+
+    s = root.sub("failsafe", ["camera_lost", "uncertain", "uncertain_for_s", "mission_end"])
+    failsafe = FailsafeConfig(s.choice("camera_lost", "hold", FAILSAFE_ACTIONS),
+                              s.choice("uncertain", "land", FAILSAFE_ACTIONS),
+                              s.number("uncertain_for_s", 3.0, 0.0, 600.0),
+                              s.choice("mission_end", "land", FAILSAFE_ACTIONS))
+
+    s = root.sub("logging", ["rrd", "live_url", "app_id", "jpeg_quality"])
+    live = s.string("live_url", "")
+    if live and "://" not in live:
+        raise s.error("live_url", f"must be a viewer URL like 'rerun+http://127.0.0.1:9876/proxy' or \"\", got {live!r}")
+    app_id = s.string("app_id", LoggingConfig.app_id)
+    if not app_id:
+        raise s.error("app_id", "must not be empty")
+    logging_ = LoggingConfig(_rrd_pattern(s, "rrd", LoggingConfig.rrd), live, app_id,
+                             s.integer("jpeg_quality", 80, 1, 100))
+
+    s = root.sub("lockstep", ["enabled", "ack_key"])
+    clock = doc.get("clock", {})
+    bridge_lockstep = isinstance(clock, dict) and clock.get("mode") == "lockstep"
+    lockstep = LockstepConfig(s.boolean("enabled", bridge_lockstep), s.string("ack_key", wire.ack_key(vehicle)))
+
+    return CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep)

@@ -1,0 +1,71 @@
+"""sd_notify without libsystemd: READY, WATCHDOG, STOPPING and STATUS over $NOTIFY_SOCKET.
+
+Under systemd (Type=notify, WatchdogSec=) the daemon says when it is ready and pets the watchdog from its
+control loop, so a hung pipeline gets the service restarted. Outside systemd every call is a no-op.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import socket
+
+log = logging.getLogger(__name__)
+
+
+def _address() -> str | bytes | None:
+    addr = os.environ.get("NOTIFY_SOCKET", "")
+    if not addr:
+        return None
+    if addr.startswith("@"):
+        return b"\0" + addr[1:].encode()          # abstract namespace
+    return addr
+
+
+def notify(message: str) -> bool:
+    """Send one sd_notify datagram; True if sent. Failure is logged, never raised: it must not stop a flight."""
+    addr = _address()
+    if addr is None:
+        return False
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.connect(addr)
+            s.sendall(message.encode())
+        return True
+    except OSError as e:
+        log.warning("sd_notify to %r failed: %s", os.environ.get("NOTIFY_SOCKET"), e)
+        return False
+
+
+def ready(status: str | None = None) -> bool:
+    return notify("READY=1" + (f"\nSTATUS={status}" if status else ""))
+
+
+def watchdog() -> bool:
+    return notify("WATCHDOG=1")
+
+
+def stopping(status: str | None = None) -> bool:
+    return notify("STOPPING=1" + (f"\nSTATUS={status}" if status else ""))
+
+
+def status(text: str) -> bool:
+    return notify(f"STATUS={text.replace(chr(10), ' ')}")
+
+
+def watchdog_interval_s() -> float | None:
+    """How often to pet the watchdog (half of WatchdogSec, as sd_watchdog_enabled advises); None if off.
+
+    $WATCHDOG_PID, when set, must be this process: a child must not pet its parent's watchdog.
+    """
+    usec = os.environ.get("WATCHDOG_USEC", "")
+    pid = os.environ.get("WATCHDOG_PID", "")
+    if not usec:
+        return None
+    if pid and pid != str(os.getpid()):
+        return None
+    try:
+        v = int(usec)
+    except ValueError:
+        log.warning("ignoring WATCHDOG_USEC=%r: not an integer", usec)
+        return None
+    return v / 2e6 if v > 0 else None

@@ -1,0 +1,275 @@
+"""The link to the autopilot through MAVSDK 4.x (native binding, synchronous plugins).
+
+One job: turn "arm, take off, fly these body velocities, stop, land" into MAVSDK calls that survive the
+known pitfalls (REFERENCE section 3): discovery keeps retrying, offboard start is retried with the setpoint
+set again on NO_SETPOINT_SET, and a restarted daemon can ask whether the vehicle is already flying before
+it arms or takes off. Telemetry arrives by subscription into one snapshot, so reading it never blocks.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import atexit
+import threading
+import time
+import weakref
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
+from mavsdk.plugins.action import Action, ActionError
+from mavsdk.plugins.offboard import Offboard, OffboardError, OffboardResult, VelocityBodyYawspeed
+from mavsdk.plugins.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
+NAN3 = (math.nan, math.nan, math.nan)
+_live_links: "weakref.WeakSet[VehicleLink]" = weakref.WeakSet()
+
+
+@atexit.register                      # registered after mavsdk's own, so it runs before it
+def _close_live_links() -> None:
+    for link in list(_live_links):
+        link.close()
+
+
+class LinkError(RuntimeError):
+    """The vehicle could not be reached or refused a step; the message says which step and why."""
+
+
+@dataclass(frozen=True)
+class TelemetrySnapshot:
+    position_ned: np.ndarray = field(default_factory=lambda: np.array(NAN3))   # m, from home
+    velocity_ned: np.ndarray = field(default_factory=lambda: np.array(NAN3))   # m/s
+    attitude_deg: np.ndarray = field(default_factory=lambda: np.array(NAN3))   # roll, pitch, yaw
+    flight_mode: str = "UNKNOWN"
+    armed: bool = False
+    in_air: bool = False
+    connected: bool = False
+    updated_s: float = 0.0          # time.monotonic() of the latest update
+
+    @property
+    def altitude_m(self) -> float:
+        return -float(self.position_ned[2])
+
+
+class VehicleLink:
+    """Call connect() first; every other call needs the autopilot found."""
+
+    def __init__(self, url: str = "udpin://0.0.0.0:14540", on_event: Callable[[str], None] | None = None):
+        self.url = url
+        self._on_event = on_event or (lambda text: log.info("%s", text))
+        self._lock = threading.Lock()
+        self._snap = TelemetrySnapshot()
+        self._seen: set[str] = set()
+        self._mavsdk: Mavsdk | None = None
+        self._config: Configuration | None = None
+        self._system = None
+        self.action: Action | None = None
+        self.offboard: Offboard | None = None
+        self.telemetry_plugin: Telemetry | None = None
+        self.link_losses = 0
+
+    # -- connection -------------------------------------------------------------------------------------
+    def connect(self, timeout_s: float = 30.0) -> None:
+        """Listen on the URL and wait for an autopilot, retrying until timeout_s; LinkError after that."""
+        if self._system is not None:
+            return
+        self._config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(self._config)
+        _live_links.add(self)
+        result = self._mavsdk.add_any_connection(self.url)
+        if result != ConnectionResult.SUCCESS:
+            self.close()
+            raise LinkError(f"cannot open MAVLink connection {self.url!r}: {result.name}")
+        deadline = time.monotonic() + timeout_s
+        tries = 0
+        while True:
+            left = deadline - time.monotonic()
+            system = self._mavsdk.first_autopilot(max(0.0, min(1.0, left)))
+            if system is not None:
+                break
+            tries += 1
+            if left <= 1.0:
+                self.close()
+                raise LinkError(f"no autopilot on {self.url} after {timeout_s:.1f} s "
+                                "(is the bridge running and sending to this port?)")
+            if tries % 5 == 1:
+                self._on_event(f"waiting for an autopilot on {self.url}")
+        self._system = system
+        self.action = Action(system)
+        self.offboard = Offboard(system)
+        self.telemetry_plugin = Telemetry(system)
+        self._subscribe()
+        with self._lock:
+            self._snap = _replace(self._snap, connected=True)
+        self._on_event(f"autopilot found on {self.url} (system {system.get_system_id()})")
+
+    def _subscribe(self) -> None:
+        t = self.telemetry_plugin
+        self._system.subscribe_is_connected(lambda ok, _ud: self._on_connected(ok))
+        t.subscribe_position_velocity_ned(lambda pv, _ud: self._update(
+            "position", position_ned=np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m]),
+            velocity_ned=np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])))
+        t.subscribe_attitude_euler(lambda e, _ud: self._update(
+            "attitude", attitude_deg=np.array([e.roll_deg, e.pitch_deg, e.yaw_deg])))
+        t.subscribe_flight_mode(lambda m, _ud: self._update("flight_mode", flight_mode=m.name))
+        t.subscribe_armed(lambda a, _ud: self._update("armed", armed=bool(a)))
+        t.subscribe_in_air(lambda a, _ud: self._update("in_air", in_air=bool(a)))
+
+    def _update(self, what: str, **values) -> None:
+        with self._lock:
+            old = self._snap
+            self._snap = _replace(old, updated_s=time.monotonic(), **values)
+            self._seen.add(what)
+        if what == "flight_mode" and values["flight_mode"] != old.flight_mode:
+            self._on_event(f"flight mode {values['flight_mode']}")
+
+    def _on_connected(self, ok: bool) -> None:
+        with self._lock:
+            was = self._snap.connected
+            self._snap = _replace(self._snap, connected=bool(ok))
+        if was and not ok:
+            self.link_losses += 1
+            self._on_event("link lost: no heartbeat from the autopilot")
+        elif ok and not was:
+            self._on_event("link back")
+
+    def close(self) -> None:
+        """Release MAVSDK. The autopilot's own offboard-loss failsafe takes over if it was flying.
+
+        Plugins and the system go before the Mavsdk instance: MAVSDK aborts the process otherwise.
+        """
+        _live_links.discard(self)
+        parts = [self.telemetry_plugin, self.offboard, self.action, self._system]
+        self._system = self.action = self.offboard = self.telemetry_plugin = None
+        for part in parts:
+            if part is not None:
+                part.destroy()
+        mav, self._mavsdk = self._mavsdk, None
+        if mav is not None:
+            mav.destroy()
+        if self._config is not None:
+            self._config.destroy()
+            self._config = None
+
+    def __enter__(self) -> "VehicleLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- state ------------------------------------------------------------------------------------------
+    def telemetry(self) -> TelemetrySnapshot:
+        with self._lock:
+            return self._snap
+
+    def wait_for(self, what: str, timeout_s: float) -> bool:
+        """Wait until a telemetry field (position, attitude, flight_mode, armed, in_air) has been received."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if what in self._seen:
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def wait_healthy(self, timeout_s: float = 30.0) -> None:
+        """Wait for health_all_ok (sensors, GPS, home, armable); LinkError naming what is missing."""
+        t = self._need().telemetry_plugin
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if t.health_all_ok():
+                return
+            time.sleep(0.1)
+        h = t.health()
+        missing = [k for k, v in vars(h).items() if k.startswith("is_") and not v]
+        raise LinkError(f"vehicle not healthy after {timeout_s:.1f} s: not ok: {', '.join(missing) or 'unknown'}")
+
+    def vehicle_in_air(self, timeout_s: float = 3.0) -> bool:
+        """Whether the vehicle is already flying: a restarted daemon must then neither arm nor take off."""
+        self._need()
+        if not self.wait_for("in_air", timeout_s):
+            raise LinkError(f"no landed state from the autopilot within {timeout_s:.1f} s")
+        return self.telemetry().in_air
+
+    def wait_altitude(self, altitude_m: float, timeout_s: float = 20.0, tolerance_m: float = 0.3) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.telemetry().altitude_m >= altitude_m - tolerance_m:
+                return
+            time.sleep(0.05)
+        raise LinkError(f"did not reach {altitude_m:.1f} m within {timeout_s:.1f} s "
+                        f"(at {self.telemetry().altitude_m:.2f} m)")
+
+    # -- commands ---------------------------------------------------------------------------------------
+    def arm(self) -> None:
+        self._action("arm", lambda a: a.arm())
+
+    def takeoff(self, altitude_m: float | None = None) -> None:
+        if altitude_m is not None:
+            self._action("set takeoff altitude", lambda a: a.set_takeoff_altitude(float(altitude_m)))
+        self._action("takeoff", lambda a: a.takeoff())
+
+    def hold(self) -> None:
+        self._action("hold", lambda a: a.hold())
+
+    def land(self) -> None:
+        self._action("land", lambda a: a.land())
+
+    def return_to_launch(self) -> None:
+        self._action("return to launch", lambda a: a.return_to_launch())
+
+    def send_setpoint(self, setpoint) -> None:
+        """Body velocity [vx fwd, vy right, vz down (m/s), yaw_rate (rad/s)]; MAVSDK resends it until stop."""
+        sp = np.asarray(setpoint, dtype=float).reshape(-1)
+        if sp.shape != (4,) or not np.all(np.isfinite(sp)):
+            raise ValueError(f"setpoint must be 4 finite numbers [vx, vy, vz, yaw_rate], got {setpoint!r}")
+        msg = VelocityBodyYawspeed(float(sp[0]), float(sp[1]), float(sp[2]), math.degrees(float(sp[3])))
+        try:
+            self._need().offboard.set_velocity_body(msg)
+        except OffboardError as e:
+            raise LinkError(f"setpoint refused: {e.result.name}") from None
+
+    def start_offboard(self, setpoint=(0.0, 0.0, 0.0, 0.0), attempts: int = 5) -> None:
+        """Set a setpoint, then start; on NO_SETPOINT_SET set it again and retry (a heartbeat can reset it)."""
+        last = None
+        for i in range(attempts):
+            self.send_setpoint(setpoint)
+            try:
+                self._need().offboard.start()
+                self._on_event("offboard started" + (f" after {i + 1} attempts" if i else ""))
+                return
+            except OffboardError as e:
+                last = e.result
+                if e.result not in (OffboardResult.NO_SETPOINT_SET, OffboardResult.TIMEOUT, OffboardResult.BUSY):
+                    break
+                self._on_event(f"offboard start: {e.result.name}, retrying")
+                time.sleep(0.1)
+        raise LinkError(f"offboard start failed: {last.name if last is not None else 'unknown'}")
+
+    def stop_offboard(self) -> None:
+        """Leave offboard into Hold."""
+        try:
+            self._need().offboard.stop()
+        except OffboardError as e:
+            raise LinkError(f"offboard stop failed: {e.result.name}") from None
+
+    def offboard_active(self) -> bool:
+        return bool(self._need().offboard.is_active())
+
+    def _action(self, what: str, call) -> None:
+        try:
+            call(self._need().action)
+        except ActionError as e:
+            raise LinkError(f"{what} failed: {e.result.name}") from None
+        self._on_event(what)
+
+    def _need(self) -> "VehicleLink":
+        if self._system is None:
+            raise LinkError("not connected: call connect() first")
+        return self
+
+
+def _replace(s: TelemetrySnapshot, **kw) -> TelemetrySnapshot:
+    return TelemetrySnapshot(**{**vars(s), **kw})

@@ -1,0 +1,90 @@
+"""VehicleLink (MAVSDK 4.x) against the real sim-bridge process over UDP on loopback."""
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from companion.vehicle_link import LinkError, VehicleLink
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(cond, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return cond()
+
+
+@pytest.fixture
+def bridge(start_bridge):
+    return start_bridge({"clock": {"mode": "realtime"}, "zenoh": {"enabled": False}})
+
+
+def test_flight_restart_and_link_loss(bridge):
+    events = []
+    link = VehicleLink(bridge.mavsdk_url, on_event=events.append)
+    link.connect(timeout_s=20)
+    link.wait_healthy(timeout_s=20)
+    assert link.vehicle_in_air() is False
+    t = link.telemetry()
+    assert t.connected and not t.armed and np.all(np.isfinite(t.position_ned))
+
+    link.arm()
+    link.takeoff(altitude_m=2.0)
+    link.wait_altitude(2.0, timeout_s=20)
+    link.start_offboard()
+    assert wait_until(lambda: link.telemetry().flight_mode == "OFFBOARD", 5)
+    yaw = math.radians(link.telemetry().attitude_deg[2])
+    for _ in range(30):                                   # 1.5 s forward at 1 m/s, body frame
+        link.send_setpoint([1.0, 0.0, 0.0, 0.0])
+        time.sleep(0.05)
+    t = link.telemetry()
+    forward = t.velocity_ned[0] * math.cos(yaw) + t.velocity_ned[1] * math.sin(yaw)
+    assert forward > 0.5, f"body-forward speed {forward:.2f} m/s, telemetry {t}"
+    assert t.armed and t.in_air and link.vehicle_in_air()
+
+    # The daemon dies mid-flight; a restarted one must see a flying vehicle (and so not arm or take off).
+    link.close()
+    again = VehicleLink(bridge.mavsdk_url, on_event=events.append)
+    again.connect(timeout_s=20)
+    assert again.vehicle_in_air() is True
+    assert again.wait_for("armed", 3) and again.telemetry().armed
+    again.start_offboard()                                # resume from the air, no take-off
+    assert wait_until(lambda: again.telemetry().flight_mode == "OFFBOARD", 5)
+    again.stop_offboard()
+    assert wait_until(lambda: again.telemetry().flight_mode == "HOLD", 5)
+    again.land()
+    assert wait_until(lambda: again.telemetry().flight_mode == "LAND", 5)
+
+    assert bridge.stop() == 0                             # the autopilot goes away
+    assert wait_until(lambda: not again.telemetry().connected, 8), "link loss not noticed"
+    assert again.link_losses == 1 and "link lost: no heartbeat from the autopilot" in events
+    again.close()
+
+
+def test_no_autopilot_times_out_with_the_url():
+    url = f"udpin://127.0.0.1:{free_udp_port()}"
+    link = VehicleLink(url)
+    t0 = time.monotonic()
+    with pytest.raises(LinkError, match="no autopilot on udpin://127.0.0.1"):
+        link.connect(timeout_s=1.5)
+    assert time.monotonic() - t0 < 5
+
+
+def test_bad_calls_say_what_is_wrong():
+    link = VehicleLink("udpin://127.0.0.1:1")
+    with pytest.raises(LinkError, match="not connected"):
+        link.arm()
+    with pytest.raises(LinkError, match="not connected"):
+        link.vehicle_in_air()
+    with pytest.raises(ValueError, match="4 finite numbers"):
+        link.send_setpoint([1.0, math.nan, 0.0, 0.0])
+    with pytest.raises(LinkError, match="cannot open MAVLink connection 'bogus://x'"):
+        VehicleLink("bogus://x").connect(timeout_s=1)
