@@ -101,3 +101,20 @@ def test_lockstep_flight_through_gate_0_is_deterministic(start_bridge):
         assert "lockstep: no ack" not in bridge.output()
     assert any(e["kind"] == "gate_passed" and e["gate"] == 0 for e in runs[0]), runs[0]
     assert runs[0] == runs[1]
+
+
+def test_lockstep_waiting_for_companion_keeps_telemetry_flowing(start_bridge):
+    """Before the companion's first ack the sim stands still, yet MAVSDK needs position and health to connect."""
+    bridge = start_bridge({"clock": {"mode": "lockstep"}})
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        t0, n = time.monotonic(), 0
+        while time.monotonic() - t0 < 1.0:
+            if m.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.2) is not None:
+                n += 1
+        assert n >= 30, f"{n} GLOBAL_POSITION_INT in 1 s of waiting"
+    finally:
+        m.close()
+    assert "stopped at sim time 0.00 s" in (bridge.stop(), bridge.output())[1]

@@ -1,0 +1,605 @@
+"""The vehicle's MAVLink endpoint: PX4 SITL's offboard link, as far as MAVSDK and ground stations rely on it.
+
+One plain UDP socket. Everything we send goes to ``target`` (PX4 SITL's companion port 14540 by default);
+peers answer to our socket. MAVLink 2 through pymavlink's encoder. Inbound datagrams are parsed one at a time,
+so a truncated packet never swallows the next one. Bad input is dropped with one rate-limited log line per kind;
+``poll()`` never raises.
+
+Timing: HEARTBEAT at 1 Hz of wall time (links stay alive while the clock is paused in lockstep), plus one
+immediately on every change of mode, armed state or system status, so a mode switch is seen at once. The other
+streams run on sim time, so in lockstep they keep their rate per simulated second.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+from typing import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_bridge.autopilot import Autopilot
+
+Log = Callable[[str], None]
+
+# Streams and their default intervals in seconds of sim time (PX4 SITL's onboard link sends 50 Hz attitude
+# and position). Changed by MAV_CMD_SET_MESSAGE_INTERVAL; None means off.
+DEFAULT_INTERVALS: dict[int, float] = {
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 0.2,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.02,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0.02,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.02,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.02,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.2,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 0.2,
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: 0.1,
+}
+HEARTBEAT_PERIOD_S = 1.0
+MIN_INTERVAL_S = 0.001          # faster requests are clamped; we send at most once per update() anyway
+LOG_EVERY_S = 5.0               # one line per kind of bad input in this period
+MAX_DATAGRAMS_PER_POLL = 512    # a flood cannot starve the physics loop
+
+SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
+PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255     # reported as PX4 1.15.0 release
+FORCE_MAGIC = 21196                                           # MAV_CMD_COMPONENT_ARM_DISARM param2: force
+PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+PARAM_TYPE_INT32 = mavlink.MAV_PARAM_TYPE_INT32
+# Bytewise integer encodings (PX4): the integer's bytes sit in the float's bytes, little endian.
+_INT_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+                mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+                mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
+_TYPE_MASK_FIELDS = (("x", 0x1), ("y", 0x2), ("z", 0x4), ("vx", 0x8), ("vy", 0x10), ("vz", 0x20),
+                     ("afx", 0x40), ("afy", 0x80), ("afz", 0x100), ("yaw", 0x400), ("yaw_rate", 0x800))
+_WGS84_A = 6378137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+def int_to_param_float(value: int) -> float:
+    """PX4's bytewise encoding of an INT32 parameter in PARAM_VALUE.param_value."""
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def param_float_to_int(value: float, param_type: int = PARAM_TYPE_INT32) -> int:
+    """Inverse of the bytewise encoding, for any MAVLink integer parameter type."""
+    fmt = _INT_FORMATS[param_type]
+    raw = struct.pack("<f", value)
+    return struct.unpack(fmt, raw[:struct.calcsize(fmt)])[0]
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def _clip_int(x: float, lo: int, hi: int) -> int:
+    return int(min(max(round(x), lo), hi))
+
+
+class _UdpWriter:
+    """The ``file`` pymavlink's encoder writes to: one datagram per message, to the target."""
+
+    def __init__(self, endpoint: "MavlinkEndpoint"):
+        self.endpoint = endpoint
+
+    def write(self, buf: bytes) -> None:
+        ep = self.endpoint
+        try:
+            ep._sock.sendto(buf, ep.target)
+        except OSError as e:        # nobody listening, buffer full: telemetry is best effort
+            ep._warn("send", f"mavlink: send to {ep.target[0]}:{ep.target[1]} failed: {e}")
+
+
+class MavlinkEndpoint:
+    """Maps MAVLink from the companion or a ground station onto Autopilot calls, and state onto telemetry."""
+
+    def __init__(self, autopilot: Autopilot, target: tuple[str, int] = ("127.0.0.1", 14540),
+                 bind: tuple[str, int] = ("127.0.0.1", 0), sysid: int = 1, compid: int = 1,
+                 log: Callable[[str], None] | None = None):
+        if not (1 <= sysid <= 254 and 1 <= compid <= 255):
+            raise ValueError(f"sysid must be 1-254 and compid 1-255, got {sysid}/{compid}")
+        self.autopilot = autopilot
+        self.target = (str(target[0]), int(target[1]))
+        self.sysid, self.compid = sysid, compid
+        self.log: Log = log or (lambda s: None)
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        self._sock.bind((str(bind[0]), int(bind[1])))
+        self.local_port: int = self._sock.getsockname()[1]
+        self._mav = mavlink.MAVLink(_UdpWriter(self), srcSystem=sysid, srcComponent=compid)
+        self._parser = self._new_parser()
+        self.setpoints_received = 0
+        self._intervals: dict[int, float | None] = dict(DEFAULT_INTERVALS)
+        self._next_due: dict[int, float] = {mid: 0.0 for mid in self._intervals}
+        self._earliest_due = 0.0
+        self._last_sim_t = -math.inf
+        self._last_raw_sim_t = -math.inf
+        self._last_wall = 0.0
+        self._paused_s = 0.0                       # wall seconds the sim stood still, added to the stream clock
+        self._next_heartbeat = -math.inf
+        self._announced: tuple[int, bool, int] | None = None
+        self._events_sent = len(getattr(autopilot, "events", ()))
+        self._last_log: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._peers: set[tuple[int, int]] = set()
+        self._after_ack: list[Callable] = []
+        self._text_id = 0
+        self._param_names = autopilot.params.names()
+        self._param_index = {n: i for i, n in enumerate(self._param_names)}
+        self._commands = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: lambda p, f: self.autopilot.land(),
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p, f: self.autopilot.return_to_launch(),
+            mavlink.MAV_CMD_NAV_LOITER_UNLIM: lambda p, f: self.autopilot.hold(),
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_home,
+        }
+        self._producers: dict[int, Callable] = {
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw,
+            mavlink.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+        }
+        self._handlers = {
+            "HEARTBEAT": self._on_heartbeat,
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
+            "SET_ATTITUDE_TARGET": self._on_attitude_target,
+            "PARAM_REQUEST_LIST": self._on_param_list,
+            "PARAM_REQUEST_READ": self._on_param_read,
+            "PARAM_SET": self._on_param_set,
+            "PING": self._on_ping,
+            "TIMESYNC": self._on_timesync,
+        }
+
+    # --- public ----------------------------------------------------------------------------------
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def poll(self) -> int:
+        """Handle every pending datagram without blocking; returns how many messages were handled."""
+        handled = 0
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:
+                self._warn("recv", f"mavlink: receive failed: {e}")
+                break
+            try:
+                handled += self._datagram(data)
+            except Exception as e:      # a bug on one message must not take the vehicle down
+                self._warn("internal", f"mavlink: error handling datagram from {addr[0]}:{addr[1]}: "
+                                       f"{type(e).__name__}: {e}")
+        try:
+            self._announce_changes()
+        except Exception as e:
+            self._warn("internal", f"mavlink: error sending heartbeat: {type(e).__name__}: {e}")
+        return handled
+
+    def update(self, wall_time_s: float) -> None:
+        """Send what is due. Called every physics tick, so the nothing-due path is a few comparisons."""
+        ap = self.autopilot
+        if wall_time_s >= self._next_heartbeat:
+            nxt = self._next_heartbeat + HEARTBEAT_PERIOD_S
+            self._next_heartbeat = nxt if wall_time_s < nxt else wall_time_s + HEARTBEAT_PERIOD_S
+            self._send_heartbeat()
+        else:
+            self._announce_changes()
+        events = getattr(ap, "events", None)
+        if events is not None and len(events) != self._events_sent:
+            self._forward_events(events)
+        # Streams run on sim time; while the sim stands still (lockstep waiting for the companion) they run on
+        # wall time instead, so MAVSDK keeps its health and position while the clock waits for it.
+        sim_t = ap.vehicle.time_s                   # cheap; the full state only when something is due
+        if sim_t == self._last_raw_sim_t:
+            self._paused_s += min(max(wall_time_s - self._last_wall, 0.0), 1.0)
+        self._last_raw_sim_t, self._last_wall = sim_t, wall_time_s
+        t = sim_t + self._paused_s
+        if t < self._last_sim_t:                    # the sim was reset: restart every schedule
+            for mid, due in self._next_due.items():
+                if due != math.inf:
+                    self._next_due[mid] = t
+            self._earliest_due = t
+        self._last_sim_t = t
+        if t < self._earliest_due:
+            return
+        state = ap.state()
+        for mid, due in self._next_due.items():
+            if t >= due:
+                interval = self._intervals[mid]
+                self._next_due[mid] = due + interval if t < due + interval else t + interval
+                self._mav.send(self._producers[mid](state))
+        self._earliest_due = min(self._next_due.values())
+
+    def close(self) -> None:
+        self._sock.close()
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _new_parser(self) -> mavlink.MAVLink:
+        p = mavlink.MAVLink(None)
+        p.robust_parsing = True
+        return p
+
+    def _warn(self, kind: str, text: str) -> None:
+        """One log line per kind of problem per LOG_EVERY_S, with a count of what was held back."""
+        now = time.monotonic()
+        last = self._last_log.get(kind)
+        if last is not None and now - last < LOG_EVERY_S:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        self._last_log[kind] = now
+        n = self._suppressed.pop(kind, 0)
+        self.log(text + (f" (and {n} more like it)" if n else ""))
+
+    def _sim_time(self) -> float:
+        return self.autopilot.vehicle.time_s + self._paused_s
+
+    def _announce_changes(self) -> None:
+        ap = self.autopilot
+        key = (int(ap.mode), bool(ap.armed), self._system_status())
+        if key != self._announced:
+            self._send_heartbeat()
+
+    def _system_status(self) -> int:
+        ap = self.autopilot
+        if ap.crashed:
+            return mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+
+    def _send_heartbeat(self) -> None:
+        self._mav.send(self._heartbeat(None))
+
+    def _forward_events(self, events: list) -> None:
+        start = self._events_sent if self._events_sent <= len(events) else 0
+        for _, text in events[start:]:
+            self._statustext(mavlink.MAV_SEVERITY_INFO, str(text))
+        self._events_sent = len(events)
+
+    def _statustext(self, severity: int, text: str) -> None:
+        """MAVLink 2 STATUSTEXT; longer texts go in 50-byte chunks sharing an id (a short chunk ends them)."""
+        data = text.encode("ascii", "replace")[:50 * 20]
+        if len(data) <= 50:
+            self._mav.send(self._mav.statustext_encode(severity, data))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self._mav.send(self._mav.statustext_encode(severity, chunk, self._text_id, seq))
+
+    # --- messages out ----------------------------------------------------------------------------
+    def _heartbeat(self, _state) -> mavlink.MAVLink_message:
+        ap = self.autopilot
+        mode, armed, status = int(ap.mode), bool(ap.armed), self._system_status()
+        self._announced = (mode, armed, status)
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        return self._mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, mode,
+                                          status, 3)
+
+    def _sys_status(self, _state) -> mavlink.MAVLink_message:
+        health = SENSORS | (0 if self.autopilot.prearm_failures else PREARM)
+        return self._mav.sys_status_encode(SENSORS | PREARM, SENSORS | PREARM, health, 0, 65535, -1, -1,
+                                           0, 0, 0, 0, 0, 0)
+
+    @staticmethod
+    def _boot_ms(state) -> int:
+        return int(state.time_s * 1000.0) & 0xFFFFFFFF
+
+    def _attitude(self, s) -> mavlink.MAVLink_message:
+        r, p, y = s.euler_rpy
+        wx, wy, wz = s.rates_frd
+        return self._mav.attitude_encode(self._boot_ms(s), r, p, y, wx, wy, wz)
+
+    def _attitude_quaternion(self, s) -> mavlink.MAVLink_message:
+        w, x, y, z = s.quat_wxyz
+        wx, wy, wz = s.rates_frd
+        return self._mav.attitude_quaternion_encode(self._boot_ms(s), w, x, y, z, wx, wy, wz)
+
+    def _local_position(self, s) -> mavlink.MAVLink_message:
+        n, e, d = s.pos_ned
+        vn, ve, vd = s.vel_ned
+        return self._mav.local_position_ned_encode(self._boot_ms(s), n, e, d, vn, ve, vd)
+
+    def _global_position(self, s) -> mavlink.MAVLink_message:
+        vn, ve, vd = s.vel_ned
+        hdg = _clip_int(math.degrees(s.euler_rpy[2]) % 360.0 * 100.0, 0, 35999)
+        rel = s.alt_msl_m - self.autopilot.vehicle.home.alt_m
+        return self._mav.global_position_int_encode(
+            self._boot_ms(s), _clip_int(s.lat_deg * 1e7, -900000000, 900000000),
+            _clip_int(s.lon_deg * 1e7, -1800000000, 1800000000), _clip_int(s.alt_msl_m * 1000, -2**31, 2**31 - 1),
+            _clip_int(rel * 1000, -2**31, 2**31 - 1), _clip_int(vn * 100, -32768, 32767),
+            _clip_int(ve * 100, -32768, 32767), _clip_int(vd * 100, -32768, 32767), hdg)
+
+    def _home_geo(self) -> tuple[float, float, float, np.ndarray]:
+        """Home as lat, lon, alt AMSL and NED: NED from the autopilot, geodetic by offset from the origin."""
+        origin = self.autopilot.vehicle.home
+        ned = np.asarray(self.autopilot.home_ned, dtype=float).reshape(3)
+        lat0 = math.radians(origin.lat_deg)
+        k = 1.0 - _WGS84_E2 * math.sin(lat0) ** 2
+        r_meridian = _WGS84_A * (1.0 - _WGS84_E2) / k ** 1.5
+        r_normal = _WGS84_A / math.sqrt(k)
+        lat = origin.lat_deg + math.degrees(ned[0] / r_meridian)
+        lon = origin.lon_deg + math.degrees(ned[1] / (r_normal * math.cos(lat0)))
+        return lat, lon, origin.alt_m - ned[2], ned
+
+    def _home_position(self, s) -> mavlink.MAVLink_message:
+        lat, lon, alt, ned = self._home_geo()
+        return self._mav.home_position_encode(_clip_int(lat * 1e7, -900000000, 900000000),
+                                              _clip_int(lon * 1e7, -1800000000, 1800000000),
+                                              _clip_int(alt * 1000, -2**31, 2**31 - 1),
+                                              ned[0], ned[1], ned[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                              int(s.time_s * 1e6))
+
+    def _extended_sys_state(self, _s) -> mavlink.MAVLink_message:
+        return self._mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                   int(self.autopilot.landed_state))
+
+    def _gps_raw(self, s) -> mavlink.MAVLink_message:
+        vn, ve, _ = s.vel_ned
+        speed = math.hypot(vn, ve)
+        cog = _clip_int(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0, 0, 35999) if speed > 0.1 else 65535
+        return self._mav.gps_raw_int_encode(int(s.time_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX,
+                                            _clip_int(s.lat_deg * 1e7, -900000000, 900000000),
+                                            _clip_int(s.lon_deg * 1e7, -1800000000, 1800000000),
+                                            _clip_int(s.alt_msl_m * 1000, -2**31, 2**31 - 1), 70, 100,
+                                            _clip_int(speed * 100, 0, 65534), cog, 12)
+
+    def _altitude(self, s) -> mavlink.MAVLink_message:
+        home_alt = self.autopilot.vehicle.home.alt_m
+        agl = -float(s.pos_ned[2])
+        return self._mav.altitude_encode(int(s.time_s * 1e6), s.alt_msl_m, s.alt_msl_m, agl,
+                                         s.alt_msl_m - home_alt, home_alt, agl)
+
+    def _autopilot_version(self, _s) -> mavlink.MAVLink_message:
+        return self._mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
+                                                  [0] * 8, 0, 0, 0x5349544C00000000 | self.sysid)
+
+    def _param_value(self, index: int) -> mavlink.MAVLink_message:
+        params = self.autopilot.params
+        name = self._param_names[index]
+        value = params.get(name)
+        if params.spec(name).is_int:
+            encoded, ptype = int_to_param_float(int(round(value))), PARAM_TYPE_INT32
+        else:
+            encoded, ptype = float(value), PARAM_TYPE_REAL32
+        return self._mav.param_value_encode(name.encode("ascii"), encoded, ptype, len(self._param_names), index)
+
+    # --- messages in -----------------------------------------------------------------------------
+    def _datagram(self, data: bytes) -> int:
+        msgs = self._parser.parse_buffer(data) or []
+        if self._parser.buf_len() > 0:          # a packet cut short: drop its remains with the datagram
+            self._warn("truncated", f"mavlink: dropped a truncated packet ({self._parser.buf_len()} bytes)")
+            self._parser = self._new_parser()
+        handled = 0
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self._warn("bad_data", f"mavlink: dropped bad data: {msg.reason}")
+                continue
+            if kind.startswith("UNKNOWN"):
+                msg_id = kind.removeprefix("UNKNOWN_")
+                self._warn(kind, f"mavlink: ignored message with unknown id {msg_id}")
+                continue
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
+            if src == (self.sysid, self.compid):
+                continue                         # our own message looped back
+            handler = self._handlers.get(kind)
+            if handler is not None:
+                handler(msg, src)
+            handled += 1
+        return handled
+
+    def _for_us(self, msg, kind: str) -> bool:
+        ts, tc = msg.target_system, msg.target_component
+        if ts not in (0, self.sysid) or tc not in (0, self.compid):
+            self._warn(f"other_{kind}", f"mavlink: ignored {kind} for system {ts} component {tc}")
+            return False
+        return True
+
+    def _on_heartbeat(self, msg, src) -> None:
+        if src not in self._peers:
+            self._peers.add(src)
+            self.log(f"mavlink: peer system {src[0]} component {src[1]} (type {msg.type}) connected")
+
+    def _on_ping(self, msg, src) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:
+            self._mav.send(self._mav.ping_encode(msg.time_usec, msg.seq, src[0], src[1]))
+
+    def _on_timesync(self, msg, src) -> None:
+        if msg.tc1 == 0:
+            now_ns = int(self._sim_time() * 1e9)
+            self._mav.send(self._mav.timesync_encode(now_ns, msg.ts1))
+
+    # commands
+    def _on_command_long(self, msg, src) -> None:
+        if not self._for_us(msg, "COMMAND_LONG"):
+            return
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        self._command(msg.command, p, None, src)
+
+    def _on_command_int(self, msg, src) -> None:
+        if not self._for_us(msg, "COMMAND_INT"):
+            return
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        self._command(msg.command, p, msg.frame, src)
+
+    def _command(self, command: int, p: list[float], frame: int | None, src: tuple[int, int]) -> None:
+        handler = self._commands.get(command)
+        self._after_ack = []
+        if handler is None:
+            result, reason = mavlink.MAV_RESULT_UNSUPPORTED, "not supported"
+        else:
+            result, reason = handler(p, frame)
+            if isinstance(result, bool):        # the autopilot's (ok, reason)
+                result = mavlink.MAV_RESULT_ACCEPTED if result else mavlink.MAV_RESULT_DENIED
+        self._mav.send(self._mav.command_ack_encode(command, result, 0, 0, src[0], src[1]))
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            for producer in self._after_ack:    # requested messages follow their ACK, as in PX4
+                self._mav.send(producer(self.autopilot.state()))
+        else:
+            cmds = mavlink.enums["MAV_CMD"]
+            name = cmds[command].name if command in cmds else f"command {command}"
+            verdict = mavlink.enums["MAV_RESULT"][result].name
+            self._warn(f"cmd_{command}_{result}", f"mavlink: {name} from {src[0]}/{src[1]}: {verdict}: {reason}")
+            if result == mavlink.MAV_RESULT_DENIED:
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, f"{name.removeprefix('MAV_CMD_')}: {reason}")
+        self._after_ack = []
+        self._announce_changes()
+
+    def _cmd_arm(self, p, _frame):
+        force = p[1] == FORCE_MAGIC
+        if p[0] == 1.0:
+            return self.autopilot.arm(force=True) if force else self.autopilot.arm()
+        if p[0] == 0.0:
+            return self.autopilot.disarm(force=force)
+        return mavlink.MAV_RESULT_DENIED, f"param1 must be 1 (arm) or 0 (disarm), got {p[0]}"
+
+    def _cmd_takeoff(self, p, frame):
+        """PX4: param7 is the altitude AMSL (relative for COMMAND_INT in a relative-altitude frame); NaN means
+        MIS_TAKEOFF_ALT above home."""
+        alt = p[6]
+        if math.isnan(alt):
+            return self.autopilot.takeoff(None)
+        if not math.isfinite(alt):
+            return mavlink.MAV_RESULT_DENIED, f"takeoff altitude (param7) must be finite or NaN, got {alt}"
+        if frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            return self.autopilot.takeoff(float(alt))
+        home_alt = float(self._home_geo()[2])
+        if alt <= home_alt:
+            return (mavlink.MAV_RESULT_DENIED,
+                    f"takeoff altitude {alt:.1f} m AMSL (param7) is not above home at {home_alt:.1f} m AMSL")
+        return self.autopilot.takeoff(float(alt) - home_alt)
+
+    def _cmd_set_mode(self, p, _frame):
+        base, main, sub = p[0], p[1], p[2] if math.isfinite(p[2]) else 0.0
+        if not _finite(base, main) or not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return (mavlink.MAV_RESULT_DENIED,
+                    f"param1 must have MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and param2 a main mode, got {p[0]}, {p[1]}")
+        if not (0 <= main <= 255 and 0 <= sub <= 255):
+            return mavlink.MAV_RESULT_DENIED, f"main mode {main} / sub mode {sub} out of range"
+        return self.autopilot.set_mode((int(main) << 16) | (int(sub) << 24))
+
+    def _cmd_message_interval(self, p, _frame):
+        msg_id, interval_us = p[0], p[1]
+        if not _finite(msg_id, interval_us) or int(msg_id) not in self._intervals:
+            return mavlink.MAV_RESULT_DENIED, f"message id {msg_id} is not a stream we send"
+        mid = int(msg_id)
+        if interval_us == 0:
+            self._intervals[mid] = DEFAULT_INTERVALS[mid]
+        elif interval_us < 0:
+            self._intervals[mid] = None
+        else:
+            self._intervals[mid] = max(interval_us * 1e-6, MIN_INTERVAL_S)
+        self._next_due[mid] = self._sim_time() if self._intervals[mid] is not None else math.inf
+        self._earliest_due = min(self._next_due.values())
+        return True, "ok"
+
+    def _cmd_request_message(self, p, _frame):
+        mid = int(p[0]) if math.isfinite(p[0]) else -1
+        producer = self._producers.get(mid)
+        if producer is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED, f"message id {p[0]} is not available"
+        self._after_ack.append(producer)
+        return True, "ok"
+
+    def _cmd_capabilities(self, p, _frame):
+        self._after_ack.append(self._autopilot_version)
+        return True, "ok"
+
+    def _cmd_home(self, p, _frame):
+        self._after_ack.append(self._home_position)
+        return True, "ok"
+
+    # offboard
+    def _on_setpoint(self, msg, src) -> None:
+        if not self._for_us(msg, "SET_POSITION_TARGET_LOCAL_NED"):
+            return
+        mask = msg.type_mask
+        for name, bit in _TYPE_MASK_FIELDS:
+            if not mask & bit and not math.isfinite(getattr(msg, name)):
+                self._warn(f"setpoint_nonfinite_{name}", f"mavlink: dropped SET_POSITION_TARGET_LOCAL_NED from "
+                                                         f"{src[0]}/{src[1]}: {name} is {getattr(msg, name)}")
+                return
+
+        def used(name: str, bit: int) -> float:
+            return 0.0 if mask & bit else float(getattr(msg, name))
+
+        pos = np.array([used("x", 0x1), used("y", 0x2), used("z", 0x4)])
+        vel = np.array([used("vx", 0x8), used("vy", 0x10), used("vz", 0x20)])
+        acc = np.array([used("afx", 0x40), used("afy", 0x80), used("afz", 0x100)])
+        ok, reason = self.autopilot.set_offboard_setpoint(msg.coordinate_frame, mask, pos, vel, acc,
+                                                          used("yaw", 0x400), used("yaw_rate", 0x800))
+        if ok:
+            self.setpoints_received += 1
+        else:
+            self._warn("setpoint_refused", f"mavlink: setpoint refused: {reason}")
+
+    def _on_attitude_target(self, msg, src) -> None:
+        self._warn("attitude_target", f"mavlink: SET_ATTITUDE_TARGET from {src[0]}/{src[1]} ignored: "
+                                      "only SET_POSITION_TARGET_LOCAL_NED is supported")
+
+    # parameters
+    def _on_param_list(self, msg, src) -> None:
+        if not self._for_us(msg, "PARAM_REQUEST_LIST"):
+            return
+        for i in range(len(self._param_names)):
+            self._mav.send(self._param_value(i))
+
+    def _on_param_read(self, msg, src) -> None:
+        if not self._for_us(msg, "PARAM_REQUEST_READ"):
+            return
+        if msg.param_index >= 0:
+            if msg.param_index >= len(self._param_names):
+                self._warn("param_read", f"mavlink: PARAM_REQUEST_READ index {msg.param_index} out of range "
+                                         f"(have {len(self._param_names)})")
+                return
+            self._mav.send(self._param_value(msg.param_index))
+            return
+        index = self._param_index.get(msg.param_id)
+        if index is None:
+            self._warn("param_read", f"mavlink: PARAM_REQUEST_READ of unknown parameter {msg.param_id!r}")
+            return
+        self._mav.send(self._param_value(index))
+
+    def _on_param_set(self, msg, src) -> None:
+        if not self._for_us(msg, "PARAM_SET"):
+            return
+        name = msg.param_id
+        index = self._param_index.get(name)
+        if index is None:
+            self._warn("param_set", f"mavlink: PARAM_SET of unknown parameter {name!r} ignored")
+            return
+        params = self.autopilot.params
+        try:
+            if msg.param_type in _INT_FORMATS:
+                value = float(param_float_to_int(msg.param_value, msg.param_type))
+            elif msg.param_type == PARAM_TYPE_REAL32:
+                value = float(msg.param_value)
+            else:
+                raise ValueError(f"param_type {msg.param_type} is not supported")
+            params.set(name, value)
+        except (ValueError, KeyError) as e:
+            self._warn(f"param_set_{name}", f"mavlink: PARAM_SET {name} refused, keeping {params.get(name):g}: {e}")
+        self._mav.send(self._param_value(index))       # the echo carries the value now in force
