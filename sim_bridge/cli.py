@@ -54,6 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default=None, help="navigation model M0-M4 (default from the mission)")
     p.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
     p.set_defaults(func=_fly)
+    from sim_bridge import campaign
+
+    p = sub.add_parser("campaign", help="fly every (model, level, seed, trial) of a campaign and tabulate")
+    campaign.add_arguments(p)
+    p.set_defaults(func=campaign.run)
     args = parser.parse_args(argv)
     try:
         return args.func(args)
