@@ -78,6 +78,9 @@ class Referee:
         self.miss_distance_m, self.gate_timeout_s = float(miss_distance_m), float(gate_timeout_s)
         self.approach_m, self.vehicle_radius_m = float(approach_m), float(vehicle_radius_m)
         self._ta = track_arrays(track)
+        self._plane_offsets = np.einsum("ij,ij->i", self._ta.centers, self._ta.normals)
+        self._s_last: np.ndarray | None = None
+        self._centers_t = [tuple(float(x) for x in c) for c in self._ta.centers]
         self.next_gate = 0
         self.gates_passed = 0
         self.done = False
@@ -107,7 +110,7 @@ class Referee:
             self._t_start = self._t_gate = t
 
     def update(self, t: float, pos_ned) -> list[RefereeEvent]:
-        """Score the path since the last call; call every physics tick."""
+        """Score the path since the last call; call every physics tick (so the no-event path is cheap)."""
         t = _time(t)
         p = _pos(pos_ned)
         if self.done:
@@ -116,25 +119,28 @@ class Referee:
             raise ValueError(f"time went backwards: {t} after {self._t_last}")
         if self._first is None:
             self._first = p
-        if self._t_start is None and float(np.linalg.norm(p - self._first)) > START_MOVE_M:
+            self._first_t = tuple(float(x) for x in p)
+        pt = (float(p[0]), float(p[1]), float(p[2]))        # math.dist is fast on tuples, slow on arrays
+        if self._t_start is None and math.dist(pt, self._first_t) > START_MOVE_M:
             self.start(t)
         self._t_last = t
         events: list[RefereeEvent] = []
+        s1 = self._ta.normals @ p - self._plane_offsets      # signed distance to every gate plane
         if self._last is not None:
             if self._t_start is not None:
-                self._path_m += float(np.linalg.norm(p - self._last))
-            self._crossings(t, self._last, p, events)
-        self._last = p
-        if not self.done:
+                self._path_m += math.dist(pt, self._last_t)
+            if ((self._s_last < 0) != (s1 < 0)).any():
+                self._crossings(t, self._last, p, self._s_last, s1, events)
+        self._last, self._last_t, self._s_last = p, pt, s1
+        if not self.done and (np.abs(s1) < self.vehicle_radius_m).any():
             self._proximity(t, p, events)
         if not self.done and self._t_start is not None:
-            self._progress(t, p, events)
+            self._progress(t, pt, events)
         return events
 
-    def _crossings(self, t: float, p0: np.ndarray, p1: np.ndarray, events: list) -> None:
+    def _crossings(self, t: float, p0: np.ndarray, p1: np.ndarray, s0: np.ndarray, s1: np.ndarray,
+                   events: list) -> None:
         ta = self._ta
-        s0 = np.einsum("ij,ij->i", p0 - ta.centers, ta.normals)
-        s1 = np.einsum("ij,ij->i", p1 - ta.centers, ta.normals)
         crossed = np.flatnonzero((s0 < 0) != (s1 < 0))
         if len(crossed) == 0:
             return
@@ -175,9 +181,9 @@ class Referee:
             i = int(near[hit[0]])
             self._end(t, events, "crash", i, f"touched the frame of gate {i} ({dist[hit[0]]:.2f} m from it)")
 
-    def _progress(self, t: float, p: np.ndarray, events: list) -> None:
+    def _progress(self, t: float, p: tuple[float, float, float], events: list) -> None:
         g = self.next_gate
-        dist = float(np.linalg.norm(p - self._ta.centers[g]))
+        dist = math.dist(p, self._centers_t[g])
         if dist < self.approach_m:
             self._approached = True
         if self._approached and dist > self.miss_distance_m:
