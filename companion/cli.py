@@ -1,21 +1,80 @@
-"""`companion`: the companion-computer daemon (camera -> Bayesian pipeline -> MAVSDK offboard)."""
+"""`companion`: the companion-computer daemon (camera -> Bayesian pipeline -> MAVSDK offboard).
+
+Exit codes: 0 the flight ended (normally or by SIGTERM / SIGINT), 1 it could not start or go on,
+2 the mission file (or an argument) is wrong; the message names the file, the field and what is allowed.
+"""
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from companion.missionfile import MissionError
+
+DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
+MODELS = ("M0", "M1", "M2", "M3", "M4")
+
+
+def _config(args: argparse.Namespace):
+    from companion.config import load_config
+    from companion.daemon import with_model
+
+    config = load_config(args.mission or DEFAULT_MISSION)
+    return with_model(config, getattr(args, "model", None))
+
+
+def _check(args: argparse.Namespace) -> int:
+    print(_config(args).describe())
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from companion import daemon
+
+    return daemon.run(_config(args))
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from companion import demo
+
+    return demo.run(_config(args), speed=args.speed, side_s=args.side_s, sides=args.sides)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command")
+    run = sub.add_parser("run", help="fly the mission (see missions/)")
+    run.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    run.add_argument("--model", choices=MODELS, help="navigation model (default: the mission's [model] name)")
+    run.set_defaults(func=_run)
+    check = sub.add_parser("check", help="validate a mission file and print the resolved config")
+    check.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    check.add_argument("--model", choices=MODELS, help="as for run")
+    check.set_defaults(func=_check)
+    demo = sub.add_parser("demo", help="a scripted offboard square (no model needed)")
+    demo.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    demo.add_argument("--speed", type=float, default=2.0, help="forward speed along each side, m/s")
+    demo.add_argument("--side-s", type=float, default=3.0, help="seconds along each side")
+    demo.add_argument("--sides", type=int, default=4, help="number of sides (a 90 degree turn after each)")
+    demo.set_defaults(func=_demo)
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="companion", description=__doc__)
-    sub = parser.add_subparsers(dest="command")
-    sub.add_parser("run", help="fly the mission (see missions/)").add_argument("--mission")
-    sub.add_parser("check", help="validate a mission file and print the resolved config").add_argument("--mission")
-    args = parser.parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
     if args.command is None:
-        parser.print_help()
+        p.print_help()
         return 0
-    print(f"companion {args.command}: not available yet", file=sys.stderr)
-    return 2
+    try:
+        return args.func(args)
+    except MissionError as e:
+        print(f"companion: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:                   # a bad argument value (e.g. demo --speed)
+        print(f"companion {args.command}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

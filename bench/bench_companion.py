@@ -1,0 +1,217 @@
+"""Frame-to-setpoint latency and dropped frames of the companion daemon in a real-time flight, M0 and M4.
+
+The bridge runs in its own process (as `sim-bridge run`, real time) with two probes: the wall time each
+camera frame is published, and the wall time each offboard setpoint arrives over MAVLink. The companion
+(`companion run`, a real process) acks every frame it processed with the setpoint it sent (the real-time
+bridge ignores acks; the probe reads them), so each setpoint is matched to its frame exactly (float32 values
+within 1e-6, the bridge's lockstep test; first arrival after the frame). Frames whose setpoint equals the previous one are left out (the arrival
+could be MAVSDK's 50 ms resend of it). Both processes use CLOCK_MONOTONIC, so their times compare.
+
+Baseline measured in the same run: the model's own predict() time on this machine, so the ratio
+latency / predict says what the pipeline (Zenoh, gating, MAVSDK, UDP) adds. Target: p99 below one frame
+period (66.7 ms at 15 Hz) with M0. Uses the shipped weights when present, random weights otherwise (the
+latency does not depend on the weights' values).
+
+    python bench/bench_companion.py [--seconds 8] [--models M0 M4]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+RATE_HZ = 15.0
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- the probed bridge (runs in its own process: `bench_companion.py --bridge MISSION OUT.json`) ------------
+
+def run_probed_bridge(mission_path: str, out_path: str) -> int:
+    from companion import wire
+    from sim_bridge.bridge import Bridge
+    from sim_bridge.mission import load_bridge_mission
+
+    bridge = Bridge(load_bridge_mission(mission_path), log=lambda s: print(s, flush=True))
+    frames, arrivals, acks = [], [], []
+    publish, setpoint = bridge._publish_frame, bridge.autopilot.set_offboard_setpoint
+
+    def probed_publish(state):
+        seq = publish(state)
+        frames.append((seq, time.monotonic()))
+        return seq
+
+    def probed_setpoint(*a, **kw):
+        r = setpoint(*a, **kw)
+        sp = bridge.autopilot.last_setpoint_body()
+        if sp is not None:
+            arrivals.append((time.monotonic(), [float(np.float32(x)) for x in sp]))
+        return r
+
+    bridge._publish_frame = probed_publish
+    bridge.autopilot.set_offboard_setpoint = probed_setpoint
+    sub = bridge.zenoh.declare_subscriber(
+        wire.ack_key(bridge.mission.vehicle),
+        lambda s: acks.append((time.monotonic(), *wire.decode_ack(s.payload.to_bytes()))))
+    stop = {"flag": False}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.update(flag=True))
+    print("sim-bridge: mission (probed)", flush=True)
+    try:
+        bridge.run(lambda: stop["flag"])
+    finally:
+        sub.undeclare()
+        bridge.close()
+        Path(out_path).write_text(json.dumps({"frames": frames, "arrivals": arrivals, "acks": acks}))
+    return 0
+
+
+# -- one flight ----------------------------------------------------------------------------------------------
+
+def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
+    sys.path.insert(0, str(ROOT / "tests"))
+    from companion.daemon import OFFBOARD_AFTER_S
+    from conftest import write_mission
+
+    mav, zen = free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    doc = {"name": f"bench-{model}", "clock": {"mode": "realtime"}, "camera": {"rate_hz": RATE_HZ},
+           "mavlink": {"target": f"127.0.0.1:{mav}"}, "zenoh": {"listen": [zen]},
+           "params": {"MIS_TAKEOFF_ALT": 2.0},
+           "link": {"url": f"udpin://127.0.0.1:{mav}", "takeoff_altitude_m": 2.0},
+           "camera_feed": {"connect": [zen]}, "model": {"name": model, "weights": str(weights)},
+           "gating": {"std": [100.0, 100.0, 100.0, 100.0], "latent_dispersion": 1e6},
+           "limits": {"max_duration_s": OFFBOARD_AFTER_S + seconds, "vx": [-0.5, 0.5], "vy": [-0.5, 0.5], "vz": [-0.2, 0.2],
+                      "yaw_rate": [-0.2, 0.2]},
+           "lockstep": {"enabled": True},          # acks only feed the probe: the real-time bridge ignores them
+           "logging": {"rrd": str(tmp / "{mission}.rrd")}}
+    return write_mission(tmp / f"{model}.toml", doc)
+
+
+def fly(tmp: Path, model: str, weights: Path, seconds: float) -> dict:
+    path = mission(tmp, model, weights, seconds)
+    probe = tmp / f"{model}-probe.json"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    blog, clog = open(tmp / f"{model}-bridge.log", "w"), open(tmp / f"{model}-companion.log", "w")
+    bridge = subprocess.Popen([sys.executable, __file__, "--bridge", str(path), str(probe)], cwd=ROOT, env=env,
+                              stdout=blog, stderr=subprocess.STDOUT)
+    comp = None
+    try:
+        deadline = time.monotonic() + 30
+        while "sim-bridge: mission" not in (tmp / f"{model}-bridge.log").read_text():
+            if bridge.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("probed bridge did not start:\n" + (tmp / f"{model}-bridge.log").read_text())
+            time.sleep(0.05)
+        comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--mission", str(path)], cwd=ROOT,
+                                env=env, stdout=clog, stderr=subprocess.STDOUT)
+        comp.wait(seconds + 90)
+    finally:
+        for p in (comp, bridge):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    if comp.returncode != 0:
+        raise RuntimeError(f"companion exited {comp.returncode}:\n" + (tmp / f"{model}-companion.log").read_text()[-3000:])
+    return json.loads(probe.read_text())
+
+
+def _same(got: list[float], want: list[float]) -> bool:
+    """The bridge's own arrival test (yaw rate goes through degrees in MAVSDK: 1 float32 ulp of slack)."""
+    return all(abs(g - w) <= 1e-6 for g, w in zip(got, want))
+
+
+def latencies(probe: dict) -> tuple[np.ndarray, float, int]:
+    """(latency per matched frame in s, fraction of frames dropped, frames left out as ambiguous)."""
+    published = {seq: t for seq, t in probe["frames"]}
+    arrivals = probe["arrivals"]
+    acks = sorted((a for a in probe["acks"] if a[2] is not None), key=lambda a: a[1])
+    out, ambiguous, prev = [], 0, None
+    for _, seq, sp in acks:
+        t_pub = published.get(seq)
+        if t_pub is None:
+            continue
+        if sp == prev:
+            ambiguous += 1
+            continue
+        prev = sp
+        t_arr = next((t for t, got in arrivals if t >= t_pub and _same(got, sp)), None)
+        if t_arr is not None:
+            out.append(t_arr - t_pub)
+    seqs = [a[1] for a in probe["acks"]]           # every processed frame is acked, take-off included
+    dropped = 1.0 - len(set(seqs)) / (max(seqs) - min(seqs) + 1) if seqs else float("nan")
+    return np.array(out), dropped, ambiguous
+
+
+def predict_baseline(model: str, weights: Path, n: int = 30) -> float:
+    from models.navigation import load_model
+
+    m = load_model(model, weights, seed=0)
+    img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    m.predict(img)
+    t = time.perf_counter()
+    for _ in range(n):
+        m.predict(img)
+    return (time.perf_counter() - t) / n
+
+
+def weights_for(model: str, tmp: Path) -> tuple[Path, str]:
+    from companion.config import DEFAULT_WEIGHTS
+    from companion.daemon import missing_weights
+
+    if not missing_weights(model, DEFAULT_WEIGHTS):
+        return DEFAULT_WEIGHTS, "shipped"
+    d = tmp / "random-weights"
+    if not (d / "cmvae.pt").exists():
+        sys.path.insert(0, str(ROOT / "tests"))
+        from test_daemon import save_random_weights
+
+        save_random_weights(d)
+    return d, "random"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=8.0, help="offboard seconds per flight")
+    p.add_argument("--models", nargs="+", default=["M0", "M4"])
+    args = p.parse_args(argv)
+    period = 1.0 / RATE_HZ
+    print(f"frame period {period * 1e3:.1f} ms ({RATE_HZ:g} Hz); {os.cpu_count()} CPUs")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        for model in args.models:
+            weights, kind = weights_for(model, tmp)
+            base = predict_baseline(model, weights)
+            lat, dropped, ambiguous = latencies(fly(tmp, model, weights, args.seconds))
+            if len(lat) == 0:
+                print(f"{model}: no setpoint matched a frame")
+                continue
+            p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
+            print(f"{model} ({kind} weights): frame->setpoint p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms "
+                  f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
+                  f"predict() alone {base * 1e3:.1f} ms: p50/predict {p50 / base:.2f}x, "
+                  f"p99/frame period {p99 / period:.2f} ({'meets' if p99 < period else 'misses'} the target)")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "--bridge":
+        sys.exit(run_probed_bridge(sys.argv[2], sys.argv[3]))
+    sys.exit(main())

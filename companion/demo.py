@@ -1,0 +1,113 @@
+"""`companion demo`: a scripted MAVSDK flight for when no model weights exist yet.
+
+Take off, fly an offboard square in body velocities (forward for side_s, then a 90 degree yaw, `sides` times),
+land. The script runs on camera-frame stamps (sim time) and acks every frame in lockstep, like the daemon, so
+a lockstep bridge steps with it; without frames in real time it falls back to wall time.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+from companion.config import CompanionConfig
+
+TURN_RATE = math.radians(45.0)        # rad/s: a 90 degree turn takes 2 s
+SETTLE_S = 6.0                        # sim time from the take-off command to the offboard switch
+LAND_TIMEOUT_S = 30.0
+
+
+class FrameClock:
+    """Sim time from camera frames, acking each with the setpoint of that frame; wall time without frames."""
+
+    def __init__(self, bus, lockstep: bool):
+        self.bus, self.lockstep = bus, lockstep
+        self.t: float | None = None
+        self._wall0 = time.monotonic()
+        self._last_frame = time.monotonic()
+
+    def step(self, setpoint: list[float] | None) -> float:
+        """Wait for the next frame (up to 0.1 s), ack it with setpoint; returns the current time in s."""
+        frame = self.bus.feed.latest(0.1)
+        if frame is not None:
+            header, _ = frame
+            self.t = header.stamp_ns / 1e9
+            self._last_frame = time.monotonic()
+            self.bus.ack(header, setpoint)
+            return self.t
+        if not self.lockstep and time.monotonic() - self._last_frame > 1.0:
+            self.t = (self.t or 0.0) + 0.1                  # no camera: wall time
+        if self.lockstep and time.monotonic() - self._last_frame > 30.0:
+            raise RuntimeError("no camera frame for 30 s in lockstep: is the bridge running?")
+        return self.t if self.t is not None else 0.0
+
+
+def square_setpoint(t: float, speed: float, side_s: float, sides: int) -> list[float] | None:
+    """The square's body-velocity setpoint at time t from the offboard switch; None when it is done."""
+    turn_s = (math.pi / 2) / TURN_RATE
+    leg = side_s + turn_s
+    if t >= sides * leg:
+        return None
+    within = t % leg
+    return [speed, 0.0, 0.0, 0.0] if within < side_s else [0.0, 0.0, 0.0, TURN_RATE]
+
+
+def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides: int = 4, out=None) -> int:
+    """Fly the square; 0 when it landed, 1 when the vehicle could not be flown."""
+    from companion.daemon import Bus, quantise
+    from companion.vehicle_link import LinkError, VehicleLink
+
+    for name, v, lo, hi in (("speed", speed, 0.0, 10.0), ("side_s", side_s, 0.1, 60.0), ("sides", sides, 1, 16)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
+    say = out or (lambda s: print(f"companion demo: {s}", flush=True))
+    bus = Bus(config)
+    clock = FrameClock(bus, config.lockstep.enabled)
+    try:
+        with VehicleLink(config.link.url, on_event=say) as link:
+            link.connect(config.link.connect_timeout_s)
+            link.wait_healthy(config.link.health_timeout_s)
+            if link.vehicle_in_air():
+                say("vehicle already in the air: not arming, not taking off")
+            else:
+                link.arm()
+                link.takeoff(config.link.takeoff_altitude_m)
+                say(f"taking off to {config.link.takeoff_altitude_m:.1f} m")
+            t0 = clock.step(None)
+            while clock.step(None) < t0 + SETTLE_S:
+                pass
+            sp = quantise(square_setpoint(0.0, speed, side_s, sides))
+            link.start_offboard(sp)
+            t_start = clock.t or 0.0
+            say(f"offboard square: {sides} x ({speed:g} m/s for {side_s:g} s, then yaw 90 deg)")
+            last = None
+            while sp is not None:
+                t = clock.step(sp) - t_start
+                nxt = square_setpoint(t, speed, side_s, sides)
+                if nxt is None:
+                    break
+                sp = quantise(nxt)
+                if sp != last:
+                    say(f"t={t:5.2f} s: {'forward' if sp[0] else 'turn'} {sp}")
+                    last = sp
+                link.send_setpoint(sp)
+            link.send_setpoint([0.0, 0.0, 0.0, 0.0])
+            link.stop_offboard()
+            link.land()
+            say("landing")
+            t_land = clock.step(None)
+            while link.telemetry().in_air and clock.step(None) < t_land + LAND_TIMEOUT_S:
+                pass
+            say("landed" if not link.telemetry().in_air else "still in the air after the landing timeout")
+            return 0
+    except (LinkError, RuntimeError) as e:
+        say(f"error: {e}")
+        return 1
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    from companion.cli import main
+
+    sys.exit(main(["demo", *sys.argv[1:]]))
