@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from typing import Callable
 
 from companion.config import CompanionConfig
 
@@ -26,17 +27,19 @@ class FrameClock:
         self._wall0 = time.monotonic()
         self._last_frame = time.monotonic()
 
-    def step(self, setpoint: list[float] | None) -> float:
-        """Wait for the next frame (up to 0.1 s), ack it with setpoint; returns the current time in s."""
+    def step(self, decide: Callable[[float], list[float] | None] = lambda t: None) -> float:
+        """Wait for the next frame (up to 0.1 s), let decide(t) send this frame's setpoint, then ack the frame
+        with it (the lockstep bridge steps only once that setpoint has arrived); returns the time in s."""
         frame = self.bus.feed.latest(0.1)
         if frame is not None:
             header, _ = frame
             self.t = header.stamp_ns / 1e9
             self._last_frame = time.monotonic()
-            self.bus.ack(header, setpoint)
+            self.bus.ack(header, decide(self.t))
             return self.t
         if not self.lockstep and time.monotonic() - self._last_frame > 1.0:
             self.t = (self.t or 0.0) + 0.1                  # no camera: wall time
+            decide(self.t)
         if self.lockstep and time.monotonic() - self._last_frame > 30.0:
             raise RuntimeError("no camera frame for 30 s in lockstep: is the bridge running?")
         return self.t if self.t is not None else 0.0
@@ -73,30 +76,35 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
                 link.arm()
                 link.takeoff(config.link.takeoff_altitude_m)
                 say(f"taking off to {config.link.takeoff_altitude_m:.1f} m")
-            t0 = clock.step(None)
-            while clock.step(None) < t0 + SETTLE_S:
+            t0 = clock.step()
+            while clock.step() < t0 + SETTLE_S:
                 pass
             sp = quantise(square_setpoint(0.0, speed, side_s, sides))
             link.start_offboard(sp)
             t_start = clock.t or 0.0
             say(f"offboard square: {sides} x ({speed:g} m/s for {side_s:g} s, then yaw 90 deg)")
-            last = None
-            while sp is not None:
-                t = clock.step(sp) - t_start
-                nxt = square_setpoint(t, speed, side_s, sides)
+            state = {"last": None, "done": False}
+
+            def fly_square(t: float) -> list[float] | None:
+                nxt = square_setpoint(t - t_start, speed, side_s, sides)
                 if nxt is None:
-                    break
+                    state["done"] = True
+                    return None
                 sp = quantise(nxt)
-                if sp != last:
-                    say(f"t={t:5.2f} s: {'forward' if sp[0] else 'turn'} {sp}")
-                    last = sp
+                if sp != state["last"]:
+                    say(f"t={t - t_start:5.2f} s: {'forward' if sp[0] else 'turn'} {sp}")
+                    state["last"] = sp
                 link.send_setpoint(sp)
+                return sp
+
+            while not state["done"]:
+                clock.step(fly_square)
             link.send_setpoint([0.0, 0.0, 0.0, 0.0])
             link.stop_offboard()
             link.land()
             say("landing")
-            t_land = clock.step(None)
-            while link.telemetry().in_air and clock.step(None) < t_land + LAND_TIMEOUT_S:
+            t_land = clock.step()
+            while link.telemetry().in_air and clock.step() < t_land + LAND_TIMEOUT_S:
                 pass
             say("landed" if not link.telemetry().in_air else "still in the air after the landing timeout")
             return 0

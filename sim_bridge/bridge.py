@@ -8,12 +8,10 @@ MAVLink is served while waiting, so heartbeats and commands stay on wall time.
 from __future__ import annotations
 
 import json
-import math
 import select
 import time
 from typing import Callable
 
-import numpy as np
 
 from companion import wire
 from sim_bridge.autopilot import Autopilot
@@ -25,6 +23,7 @@ from sim_bridge.referee import Referee, RefereeEvent
 from sim_bridge.vehicle import F450
 
 Log = Callable[[str], None]
+SETPOINT_MATCH_TOL = 1e-4   # m/s and rad/s: far below any command change that matters, above float32 round trips
 
 
 def open_zenoh(listen: tuple[str, ...], connect: tuple[str, ...]):
@@ -143,7 +142,9 @@ class Bridge:
                 self._pub_camera.put(self._last_frame[0], attachment=self._last_frame[1])
             if self._acked_once and time.monotonic() > deadline:
                 self.lockstep_timeouts += 1
-                self.log(f"lockstep: no ack for frame {seq} within {timeout:.2f} s "
+                what = ("no ack" if not acked else
+                        f"setpoint {want_setpoint} not arrived (last {self.autopilot.last_setpoint_body()})")
+                self.log(f"lockstep: timeout on frame {seq} after {timeout:.2f} s: {what} "
                          f"({self.lockstep_timeouts} timeouts)")
                 return
             self._serve_mavlink(0.0005)
@@ -152,8 +153,8 @@ class Bridge:
         got = self.autopilot.last_setpoint_body()
         if got is None:
             return False
-        return all(math.isclose(float(np.float32(w)), float(np.float32(g)), rel_tol=0, abs_tol=1e-6)
-                   for w, g in zip(want, got))
+        # MAVLink carries float32, and MAVSDK takes yaw rate in deg/s and converts it back: compare loosely.
+        return all(abs(w - g) <= SETPOINT_MATCH_TOL for w, g in zip(want, got))
 
     def run(self, should_stop: Callable[[], bool]) -> None:
         if self.lockstep:

@@ -98,7 +98,7 @@ def test_lockstep_flight_through_gate_0_is_deterministic(start_bridge):
                                "params": {"MIS_TAKEOFF_ALT": gate_alt}})
         runs.append(fly_through_gate_0(bridge))
         assert bridge.stop() == 0
-        assert "lockstep: no ack" not in bridge.output()
+        assert "lockstep: timeout" not in bridge.output()
     assert any(e["kind"] == "gate_passed" and e["gate"] == 0 for e in runs[0]), runs[0]
     assert runs[0] == runs[1]
 

@@ -204,7 +204,7 @@ def test_lockstep_flight_ends_on_the_referee_summary_with_a_complete_log(tmp_pat
     for step in ("arm", "takeoff", "take-off done: offboard", "referee summary", "mission end (referee summary)",
                  "offboard stopped (Hold)", "landed"):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
-    assert "lockstep: no ack" not in bridge.output(), bridge.output()[-3000:]
+    assert "lockstep: timeout" not in bridge.output(), bridge.output()[-3000:]
     seen = frames_by_entity(rrd_path(out))
     flown = flown_frames(seen)
     assert len(flown) > 100, f"{len(flown)} frames flown"

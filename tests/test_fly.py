@@ -58,6 +58,7 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
     assert "[bridge] [" in out and "mode OFFBOARD" in out and "mode AUTO_LAND" in out, out[-4000:]
     assert "fly: companion exit 0, sim-bridge exit 0" in out
+    assert "lockstep: timeout" not in out, "the demo acks every frame after its setpoint went out"
 
 
 @pytest.mark.timeout(300)
@@ -72,7 +73,7 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     assert r.returncode == 0, out[-4000:]
     assert "fly: companion flies M4" in out
     assert summary(out)["kind"] == "summary"
-    assert "lockstep: no ack" not in out.split("companion: landed")[0], "every frame acked until landed"
+    assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
     m = re.search(r"^fly: companion: flight log: (\S+\.rrd)$", out, re.M)
     assert m and Path(m.group(1)).name == "default-M4.rrd", out[-3000:]
 
@@ -88,7 +89,7 @@ def test_shipped_m0_flies_8_gates_of_the_noise_free_track_in_lockstep(tmp_path):
     assert r.returncode == 0, out[-4000:]
     s = summary(out)
     assert s["gates_passed"] >= 8, s
-    assert "lockstep: no ack" not in out.split("companion: landed")[0], "every frame acked until landed"
+    assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
     seen = frames_by_entity(rrd_path(out))
     flown = flown_frames(seen)
     for key in PER_FRAME:
