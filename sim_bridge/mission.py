@@ -73,36 +73,48 @@ def _endpoints(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, .
     return tuple(v)
 
 
+def home_from_mission(sec: Section):
+    """The [home] table: where the vehicle starts, on the ground."""
+    from sim_bridge.vehicle import Home
+
+    h = Section(sec.path, sec.name, sec.table, ["lat_deg", "lon_deg", "alt_m"])
+    d = Home()
+    return Home(h.number("lat_deg", d.lat_deg, -90, 90), h.number("lon_deg", d.lon_deg, -180, 180),
+                h.number("alt_m", d.alt_m, -500, 9000))
+
+
+def params_from_mission(sec: Section) -> dict[str, float]:
+    """The [params] table: PX4 parameter overrides, checked against the parameter table."""
+    from sim_bridge.params import Params
+
+    params = {}
+    for k, v in sec.table.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise sec.error(k, f"must be a number, got {v!r}")
+        params[k] = float(v)
+    try:
+        Params(params)
+    except (KeyError, ValueError) as e:
+        raise MissionError(sec.path, sec.name, str(e).strip("'\"")) from None
+    return params
+
+
 def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission:
     from sim_bridge.camera import camera_from_mission
-    from sim_bridge.params import Params
-    from sim_bridge.vehicle import Home
     from sim_bridge.world import track_from_mission
 
     top = Section(path, "", doc)
     for key, value in doc.items():
         if not isinstance(value, dict) and key not in TOP_LEVEL:
             raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
-    h = top.sub("home", ["lat_deg", "lon_deg", "alt_m"])
-    d = Home()
-    home = Home(h.number("lat_deg", d.lat_deg, -90, 90), h.number("lon_deg", d.lon_deg, -180, 180),
-                h.number("alt_m", d.alt_m, -500, 9000))
+    home = home_from_mission(top.sub("home"))
     c = top.sub("clock", ["mode", "physics_hz", "lockstep_timeout_s"])
     clock = ClockConfig(c.choice("mode", "realtime", ["realtime", "lockstep"]),
                         c.number("physics_hz", 250.0, 250.0, 2000.0),
                         c.number("lockstep_timeout_s", 0.5, 0.01, 60.0))
     m = top.sub("mavlink", ["target", "bind"])
     mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target), _host_port(m, "bind", MavlinkConfig.bind))
-    p = top.sub("params")
-    params = {}
-    for k, v in p.table.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise p.error(k, f"must be a number, got {v!r}")
-        params[k] = float(v)
-    try:
-        Params(params)
-    except (KeyError, ValueError) as e:
-        raise MissionError(path, "params", str(e).strip("'\"")) from None
+    params = params_from_mission(top.sub("params"))
     z = top.sub("zenoh", ["enabled", "listen", "connect"])
     zen = ZenohConfig(z.boolean("enabled", True), _endpoints(z, "listen", ZenohConfig.listen),
                       _endpoints(z, "connect", ()))
