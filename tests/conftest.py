@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -62,22 +61,30 @@ def write_mission(path: Path, doc: dict) -> Path:
     return path
 
 
-@dataclass
-class BridgeProcess:
-    proc: subprocess.Popen
-    mission_path: Path
-    log_path: Path
-    mavlink_port: int          # the UDP port the companion (MAVSDK) listens on
-    zenoh_endpoint: str        # where the bridge listens for Zenoh peers
+class LoggedProcess:
+    """A child process whose stdout and stderr go to a log file; stop() always leaves it ended."""
 
-    @property
-    def mavsdk_url(self) -> str:
-        return f"udpin://127.0.0.1:{self.mavlink_port}"
+    def __init__(self, args: list[str], log_path: Path):
+        self.log_path = log_path
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        with open(log_path, "w") as log:
+            self.proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=log,
+                                         stderr=subprocess.STDOUT)
 
     def output(self) -> str:
         return self.log_path.read_text(errors="replace")
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+    def wait_for(self, text: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.output():
+                return True
+            if self.proc.poll() is not None:
+                return text in self.output()
+            time.sleep(0.05)
+        return False
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
             try:
@@ -86,6 +93,20 @@ class BridgeProcess:
                 self.proc.kill()
                 self.proc.wait()
         return self.proc.returncode
+
+
+class BridgeProcess(LoggedProcess):
+    """`python -m sim_bridge run` on free ports."""
+
+    def __init__(self, mission_path: Path, log_path: Path, mavlink_port: int, zenoh_endpoint: str):
+        super().__init__(["-m", "sim_bridge", "run", "--mission", str(mission_path)], log_path)
+        self.mission_path = mission_path
+        self.mavlink_port = mavlink_port       # the UDP port the companion (MAVSDK) listens on
+        self.zenoh_endpoint = zenoh_endpoint   # where the bridge listens for Zenoh peers
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.mavlink_port}"
 
 
 def start_bridge_process(tmp_path: Path, doc: dict | None = None, ready_timeout: float = 20.0) -> BridgeProcess:
@@ -100,17 +121,10 @@ def start_bridge_process(tmp_path: Path, doc: dict | None = None, ready_timeout:
         base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
     n = len(list(tmp_path.glob("mission*.toml")))
     mission = write_mission(tmp_path / f"mission{n}.toml", base)
-    log_path = tmp_path / f"bridge{n}.log"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge", "run", "--mission", str(mission)],
-                            cwd=ROOT, env=env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
-    bp = BridgeProcess(proc, mission, log_path, mav_port, zenoh_endpoint)
-    deadline = time.monotonic() + ready_timeout
-    while "sim-bridge: mission" not in bp.output():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            bp.stop()
-            raise RuntimeError(f"sim-bridge did not start:\n{bp.output()}")
-        time.sleep(0.05)
+    bp = BridgeProcess(mission, tmp_path / f"bridge{n}.log", mav_port, zenoh_endpoint)
+    if not bp.wait_for("sim-bridge: mission", ready_timeout):
+        bp.stop()
+        raise RuntimeError(f"sim-bridge did not start:\n{bp.output()}")
     return bp
 
 

@@ -11,7 +11,7 @@ import zenoh
 
 from companion import wire
 from sim_bridge.bridge import open_zenoh
-from tests.conftest import ROOT, write_mission
+from conftest import ROOT, write_mission
 
 
 def run_bridge(mission) -> subprocess.CompletedProcess:

@@ -25,7 +25,7 @@ import torch
 from companion import wire
 from companion.camera_feed import open_session
 from companion.flight_log import ENTITIES
-from conftest import ROOT, free_port, write_mission
+from conftest import ROOT, LoggedProcess, free_port, write_mission
 
 PER_FRAME = ["image", "latent", "mean", "std", "aleatoric", "epistemic", "gate", "setpoint", "verdict",
              "position", "attitude", "vehicle", "trajectory"]
@@ -65,37 +65,11 @@ def companion_tables(tmp_path: Path, zenoh_connect: str, model: str = "M4", **ov
     return doc
 
 
-class Companion:
+class Companion(LoggedProcess):
     """`python -m companion run` with its output collected; always stopped by the test's finalizer."""
 
     def __init__(self, mission: Path, log_path: Path, *extra: str):
-        self.log_path = log_path
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--mission", str(mission), *extra],
-                                     cwd=ROOT, env=env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
-
-    def output(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def wait_for(self, text: str, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if text in self.output():
-                return True
-            if self.proc.poll() is not None:
-                return text in self.output()
-            time.sleep(0.1)
-        return False
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        super().__init__(["-m", "companion", "run", "--mission", str(mission), *extra], log_path)
 
 
 @pytest.fixture
