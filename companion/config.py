@@ -14,7 +14,7 @@ from pathlib import Path
 
 from companion import wire
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
-from companion.missionfile import MissionError, Section, load_toml
+from companion.missionfile import Section, load_toml
 
 COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep")
 MODELS = ("M0", "M1", "M2", "M3", "M4")

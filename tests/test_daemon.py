@@ -6,7 +6,6 @@ random pilot drifts slowly and the flight stays predictable.
 """
 from __future__ import annotations
 
-import os
 import re
 import signal
 import socket
