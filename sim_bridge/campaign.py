@@ -11,9 +11,12 @@ that change results; resuming into a folder written with other settings is refus
 gets ``results.md`` (the paper's table: ECE from a ``models evaluate`` CSV, gates passed per level as mean and
 std over trials, mean speed, lap time) and ``gates.png``.
 
-Modes: "inprocess" (``sim_bridge.inprocess``) is complete. "sitl" flies the real processes in lockstep; the
-mission of each trial is ``trial_mission`` (same track, start pose, image noise, parameters), and
-``fly_trial_sitl`` is the hook that needs the companion daemon (not available yet).
+Modes (``[campaign] mode`` or ``--mode``): "inprocess" (``sim_bridge.inprocess``: world, autopilot and
+pipeline in one process, no Zenoh or MAVLink) and "sitl" (``fly_trial_sitl``: ``sim-bridge run`` and
+``companion run`` as processes in lockstep on free ports, the mission of each trial is ``trial_mission``: same
+track, start pose, image noise, parameters). Both fly the same trial alike (tests/test_campaign_sitl.py):
+``inprocess_flight`` times the in-process flight as the companion times it. SITL cannot fly the "expert"
+(no companion reads ground truth) and keeps each trial's mission, logs and .rrd under out/sitl/.
 """
 from __future__ import annotations
 
@@ -78,6 +81,7 @@ class CampaignConfig:
                 "flight": {"physics_hz": f.physics_hz, "camera": asdict(f.camera),
                            "takeoff_altitude_m": f.takeoff_altitude_m, "offboard_after_s": f.offboard_after_s,
                            "max_gates": f.max_gates, "time_limit_s": f.time_limit_s, "params": dict(f.params),
+                           "clocks_from_first_frame": True,        # see inprocess_flight
                            "home": asdict(f.home)},
                 "perturbation": {"start_position_m": self.start_position_m, "start_yaw_deg": self.start_yaw_deg,
                                  "image_noise_std": self.image_noise_std},
@@ -229,23 +233,53 @@ def trial_track(level: int, seed: int):
     return make_track(LEVELS[level], seed)
 
 
+def inprocess_flight(flight: "FlightConfig") -> "FlightConfig":
+    """The in-process flight timed as the companion times it, so both modes switch at the same frame.
+
+    The SITL bridge takes one physics step before its first frame and the companion takes off at that
+    frame's stamp (1 / physics_hz), counting offboard_after_s and the time limit from there; in-process the
+    clocks start at 0. Shifting both by one step makes the OFFBOARD switch and the end fall on the same
+    frames (without it SITL switches one frame, 67 ms, later)."""
+    from dataclasses import replace
+
+    step = 1.0 / flight.physics_hz
+    return replace(flight, offboard_after_s=flight.offboard_after_s + step, time_limit_s=flight.time_limit_s + step)
+
+
+def trial_pilot(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
+    """The in-process pilot of a trial: the expert, or the model behind the companion's gating."""
+    from sim_bridge.inprocess import ExpertReference, ModelPilot, perturbation
+
+    if model == "expert":
+        return ExpertReference(trial_track(level, seed))
+    pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
+    return ModelPilot(navigation_model(model, cfg.weights, pert.seed), cfg.thresholds, cfg.limits,
+                      cfg.setpoint, cfg.uncertain_for_s)
+
+
+def fly_trial_inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
+    """(TrialResult, pilot) of one trial flown in this process."""
+    from sim_bridge.inprocess import fly_trial, perturbation
+
+    pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
+    pilot = trial_pilot(cfg, model, level, seed, trial)
+    return fly_trial(trial_track(level, seed), pilot, inprocess_flight(cfg.flight), pert), pilot
+
+
+def sitl_workdir(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> Path:
+    """Where a SITL trial keeps its mission, process logs and .rrd (under the results folder)."""
+    return Path(cfg.out) / "sitl" / f"{model}-L{level}-s{seed}-t{trial}"
+
+
 def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> dict:
     """Fly one trial (in the configured mode) and return its trials.csv row."""
-    from sim_bridge.inprocess import ExpertReference, ModelPilot, fly_trial, perturbation
-
-    track = trial_track(level, seed)
-    pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
-    if model == "expert":
-        pilot = ExpertReference(track)
-    else:
-        pilot = ModelPilot(navigation_model(model, cfg.weights, pert.seed), cfg.thresholds, cfg.limits,
-                           cfg.setpoint, cfg.uncertain_for_s)
     t0 = time.perf_counter()
     if cfg.mode == "sitl":
-        r = fly_trial_sitl(cfg, model, level, seed, trial)
+        r = fly_trial_sitl(cfg, model, level, seed, trial, sitl_workdir(cfg, model, level, seed, trial))
+        verdicts: dict = {}                       # the companion's verdicts are in its .rrd, not counted here
     else:
-        r = fly_trial(track, pilot, cfg.flight, pert)
-    verdicts = getattr(pilot, "verdicts", {})
+        r, pilot = fly_trial_inprocess(cfg, model, level, seed, trial)
+        verdicts = getattr(pilot, "verdicts", {})
     return {"model": model, "level": level, "seed": seed, "trial": trial, "gates_passed": r.gates_passed,
             "laps": r.laps, "time_s": f"{r.time_s:.3f}", "mean_speed_mps": f"{r.mean_speed_mps:.3f}",
             "lap_time_s": "" if math.isnan(r.lap_time_s) else f"{r.lap_time_s:.3f}", "reason": r.reason,
@@ -254,12 +288,20 @@ def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int
             "wall_s": f"{time.perf_counter() - t0:.2f}", "mode": cfg.mode, "weights": cfg.weights or "shipped"}
 
 
-# -- SITL hook --------------------------------------------------------------------------------------
+# -- SITL mode --------------------------------------------------------------------------------------
+
+SITL_VEHICLE = "f450"
+SITL_LOCKSTEP_TIMEOUT_S = 10.0    # wall s per ack: generous, since a timeout steps without the setpoint
+SITL_START_TIMEOUT_S = 60.0       # wall s for the bridge to listen and the companion to take off
+
 
 def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int,
                   mavlink_target: str = "127.0.0.1:14540", zenoh_listen: str = "tcp/127.0.0.1:7447") -> dict:
     """The mission-file tables that make the SITL processes fly this trial as ``fly_trial`` does: the same
-    track, perturbed start pose, image-noise seed and std, parameters, camera, takeoff altitude and limits."""
+    track, perturbed start pose, image-noise seed and std, parameters, camera, takeoff altitude and limits.
+
+    The companion's ``max_duration_s`` counts from its take-off command (= arming), as the in-process
+    ``time_limit_s`` does, so it is the time limit itself."""
     from sim_bridge.inprocess import perturbation, start_pose
 
     track = trial_track(level, seed)
@@ -276,9 +318,9 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
     lim = cfg.limits
     alt = f.takeoff_altitude_m if f.takeoff_altitude_m is not None else track.gates[0].height_m
     doc = {
-        "name": f"campaign-{model}-L{level}-s{seed}-t{trial}", "vehicle": "f450", "seed": pert.seed,
+        "name": f"campaign-{model}-L{level}-s{seed}-t{trial}", "vehicle": SITL_VEHICLE, "seed": pert.seed,
         "home": asdict(f.home),
-        "clock": {"mode": "lockstep", "physics_hz": f.physics_hz},
+        "clock": {"mode": "lockstep", "physics_hz": f.physics_hz, "lockstep_timeout_s": SITL_LOCKSTEP_TIMEOUT_S},
         "mavlink": {"target": mavlink_target},
         "params": dict(f.params),
         "zenoh": {"listen": [zenoh_listen]},
@@ -291,7 +333,7 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
         "model": {"name": model if model != "expert" else "M0", "seed": pert.seed, "setpoint": cfg.setpoint},
         "gating": {"std": list(t.std), "latent_dispersion": t.latent_dispersion, "action": t.action,
                    "slow_factor": t.slow_factor, "hold_factor": t.hold_factor, "source": t.source},
-        "limits": {"max_gates": f.max_gates, "max_duration_s": f.time_limit_s - f.offboard_after_s,
+        "limits": {"max_gates": f.max_gates, "max_duration_s": f.time_limit_s,
                    "vx": [lim.low[0], lim.high[0]], "vy": [lim.low[1], lim.high[1]],
                    "vz": [lim.low[2], lim.high[2]], "yaw_rate": [lim.low[3], lim.high[3]],
                    "altitude_m": list(lim.altitude)},
@@ -304,15 +346,279 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
     return doc
 
 
-def fly_trial_sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
-    """SITL mode: write ``trial_mission`` to a file, run ``sim-bridge run`` and ``companion run`` on it in
-    lockstep (as ``sim-bridge fly`` does), and turn the referee's summary into a TrialResult.
+def check_sitl(cfg: CampaignConfig) -> None:
+    """Refuse, before flying, what the SITL companion cannot fly as the in-process loop does."""
+    from companion.daemon import OFFBOARD_AFTER_S
 
-    Agreement with in-process (the test to write with it): the same gates passed within 1, and
-    ``inprocess.trajectory_difference`` of the two trajectories within 0.5 m over the frames both flew.
-    Needs the companion daemon, which does not fly yet; the campaign refuses "sitl" before starting."""
-    raise NotImplementedError("campaign mode 'sitl' needs the companion daemon (`companion run`), "
-                              "which is not available yet; use mode 'inprocess'")
+    if "expert" in cfg.models:
+        raise ValueError("campaign mode 'sitl': the 'expert' pilot reads the true state and has no companion "
+                         "daemon to fly it; fly it with mode 'inprocess'")
+    if not math.isclose(cfg.flight.offboard_after_s, OFFBOARD_AFTER_S):
+        raise ValueError(f"campaign mode 'sitl': [flight] offboard_after_s must be the companion's "
+                         f"{OFFBOARD_AFTER_S:g} s, got {cfg.flight.offboard_after_s:g}")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def write_toml(path: Path, doc: dict) -> Path:
+    """Scalars, lists and nested tables: enough for ``trial_mission`` (tomllib reads, nothing here writes)."""
+    lines: list[str] = []
+
+    def table(prefix: str, t: dict) -> None:
+        subs = [(k, v) for k, v in t.items() if isinstance(v, dict)]
+        if prefix:
+            lines.append(f"[{prefix}]")
+        lines.extend(f"{k} = {_toml_value(v)}" for k, v in t.items() if not isinstance(v, dict))
+        for k, v in subs:
+            table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", doc)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _free_port(kind: int) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def untrained_weights(workdir: Path) -> str:
+    """The campaign's "untrained" networks written out as weights files, for the companion to load: the same
+    seeded networks as in-process, so both modes fly one pilot."""
+    from models import weights as wt
+
+    d = workdir / "weights"
+    if (d / "cmvae.pt").is_file():
+        return str(d)
+    d.mkdir(parents=True, exist_ok=True)
+    nets = _networks(UNTRAINED)
+    enc = nets["cmvae"].encoder.config
+    configs = {"cmvae": {"dropout_rate": enc.dropout_rate, "dropout_at": list(enc.dropout_at)},
+               "ensemble": {"members": nets["ensemble"].members}, "probabilistic": {}, "deterministic": {}}
+    for kind, net in nets.items():
+        state = wt.cmvae_state(net) if kind == "cmvae" else net.state_dict()
+        wt.save_weights(state, d / f"{kind}.pt", {"kind": kind, "config": configs[kind], "seed": 0})
+    return str(d)
+
+
+class _Process:
+    """`python -m <args>` with its output in a file; stopped (SIGTERM, then SIGKILL) by ``stop``."""
+
+    def __init__(self, args: list[str], log_path: Path):
+        import subprocess
+
+        self.log_path = log_path
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        with open(log_path, "w") as log:
+            self.proc = subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT,
+                                         env=env, cwd=Path(__file__).resolve().parent.parent)
+
+    def output(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> int:
+        import signal
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+class _Recorder:
+    """The campaign's own Zenoh peer: every pose and ack of the flight, keyed by frame stamp."""
+
+    def __init__(self, bridge_endpoint: str, listen_endpoint: str, vehicle: str):
+        import threading
+
+        from companion import wire
+        from companion.camera_feed import open_session
+
+        self._wire = wire
+        self._lock = threading.Lock()
+        self.poses: dict[int, dict] = {}
+        self.setpoints: dict[int, list[float]] = {}
+        # Peers do not forward for each other: the companion, which only connects, must connect here too.
+        self.session = open_session((bridge_endpoint,), (listen_endpoint,))
+        self._subs = [self.session.declare_subscriber(wire.pose_key(vehicle), self._on_pose),
+                      self.session.declare_subscriber(wire.ack_key(vehicle), self._on_ack)]
+
+    def _on_pose(self, sample) -> None:
+        d = self._wire.decode_json(sample.payload.to_bytes())
+        with self._lock:
+            self.poses[int(d["stamp_ns"])] = d
+
+    def _on_ack(self, sample) -> None:
+        d = self._wire.decode_json(sample.payload.to_bytes())
+        if d.get("setpoint") is not None:
+            with self._lock:
+                self.setpoints[int(d["stamp_ns"])] = [float(x) for x in d["setpoint"]]
+
+    def trajectory(self) -> np.ndarray:
+        """[K, 9] rows as ``inprocess.TRAJECTORY_COLUMNS``: pose of every frame, the setpoint acked for it."""
+        with self._lock:
+            poses, sps = dict(self.poses), dict(self.setpoints)
+        rows = []
+        for ns in sorted(poses):
+            p = poses[ns]
+            w, x, y, z = p["quat_wxyz"]
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            rows.append((ns / 1e9, *p["pos_ned"], yaw, *sps.get(ns, (math.nan,) * 4)))
+        return np.array(rows, dtype=float).reshape(-1, 9)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _vehicle_events(bridge_out: str) -> list[tuple[float, str]]:
+    """The bridge's sim-stamped vehicle events, e.g. (0.004, "armed"), (6.068, "mode OFFBOARD")."""
+    import re
+
+    return [(float(m.group(1)), m.group(2)) for m in re.finditer(r"^\[\s*([0-9.]+)\] (.*)$", bridge_out, re.M)]
+
+
+def _wait_for(proc: _Process, text: str, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in proc.output():
+        if not proc.running() or time.monotonic() > deadline:
+            raise RuntimeError(f"SITL trial: {what} ({'exited' if not proc.running() else 'timed out'}):\n"
+                               f"{proc.output()[-3000:]}")
+        time.sleep(0.05)
+
+
+def _fly_processes(mission: Path, workdir: Path, endpoints: tuple[str, str], timeout_s: float):
+    """Run bridge and companion on ``mission`` until the trial is decided; both always stopped.
+    ``endpoints``: (the bridge's Zenoh listen endpoint, the recorder's). Returns (bridge output, companion
+    output, trajectory)."""
+    from sim_bridge.fly import referee_events
+
+    bridge = _Process(["sim_bridge", "run", "--mission", str(mission)], workdir / "bridge.log")
+    companion = recorder = None
+    try:
+        _wait_for(bridge, "sim-bridge: mission", SITL_START_TIMEOUT_S, "sim-bridge did not start")
+        recorder = _Recorder(*endpoints, SITL_VEHICLE)       # before the first ack: the flight waits for it
+        companion = _Process(["companion", "run", "--mission", str(mission)], workdir / "companion.log")
+        deadline = time.monotonic() + timeout_s
+        while companion.running():
+            # The trial is decided once the companion ends its mission or the referee ends the trial; landing
+            # afterwards changes nothing that is scored.
+            if "mission end (" in companion.output() or any(
+                    e.get("kind") == "summary" for e in referee_events(bridge.output().splitlines())):
+                break
+            if time.monotonic() > deadline or not bridge.running():
+                why = "bridge exited" if not bridge.running() else f"not done after {timeout_s:.0f} s"
+                raise RuntimeError(f"SITL trial: {why}:\n{bridge.output()[-2000:]}\n{companion.output()[-2000:]}")
+            time.sleep(0.1)
+        time.sleep(0.3)                                      # the last pose and ack reach the recorder
+        return bridge.output(), companion.output(), recorder.trajectory()
+    finally:
+        if companion is not None:
+            companion.stop(20.0)
+        bridge.stop()
+        if recorder is not None:
+            recorder.close()
+
+
+def _sitl_end(comp_out: str, summary: dict | None, t_stop: float | None,
+              t_limit: float) -> tuple[float, str, str]:
+    """(end time, reason, detail) as ``fly_trial`` names them, from the referee or the companion's end."""
+    import re
+
+    if summary is not None and summary["stamp_s"] < t_limit:
+        return float(summary["stamp_s"]), str(summary["reason"]), str(summary.get("reason_detail", ""))
+    m = re.search(r"mission end \(([^)]*)\)", comp_out)
+    why = m.group(1) if m else ""
+    if why.startswith("max_duration_s") or t_stop is None or t_stop >= t_limit:
+        return t_limit, "time_limit", ""
+    if why == "uncertain":
+        return t_stop, "uncertain", ""
+    raise RuntimeError(f"SITL trial: the companion ended for {why or 'no stated reason'!r}:\n{comp_out[-3000:]}")
+
+
+def fly_trial_sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int,
+                   workdir: str | Path, timeout_s: float = 900.0):
+    """Fly one trial with the real processes: ``sim-bridge run`` and ``companion run`` on ``trial_mission``
+    in lockstep, on free ports (parallel workers never share one), both always stopped. Returns the
+    in-process ``TrialResult``: the trajectory is the bridge's pose topic (every frame, recorded here over
+    Zenoh) with the setpoints the companion acked, cut at the trial's end; the score is the bridge referee's
+    summary or, when the companion ends first (time limit, uncertain), the referee replayed on that
+    trajectory (its time and path are then at frame rate, not physics rate)."""
+    import socket
+    from dataclasses import replace
+
+    from sim_bridge.fly import referee_events
+    from sim_bridge.inprocess import TrialResult, _lap_time
+
+    check_sitl(replace(cfg, models=(model,)))
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    mav = _free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    recorder = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    doc = trial_mission(cfg, model, level, seed, trial, f"127.0.0.1:{mav}", endpoint)
+    doc["camera_feed"]["connect"].append(recorder)
+    if cfg.weights == UNTRAINED:
+        doc["model"]["weights"] = untrained_weights(workdir)
+    doc["link"].update({"url": f"udpin://127.0.0.1:{mav}", "connect_timeout_s": SITL_START_TIMEOUT_S,
+                        "health_timeout_s": SITL_START_TIMEOUT_S})
+    doc["logging"] = {"rrd": str(workdir / "{mission}-{model}.rrd")}
+    mission = write_toml(workdir / "trial.toml", doc)
+    bridge_out, comp_out, traj = _fly_processes(mission, workdir, (endpoint, recorder), timeout_s)
+
+    events = _vehicle_events(bridge_out)
+    t_arm = next((t for t, e in events if e == "armed"), None)
+    if t_arm is None:
+        raise RuntimeError(f"SITL trial: the vehicle was never armed:\n{comp_out[-3000:]}")
+    t_off = next((t for t, e in events if e == "mode OFFBOARD"), None)
+    t_stop = next((t for t, e in events if t_off is not None and t > t_off and e.startswith("mode ")), None)
+    ref = referee_events(bridge_out.splitlines())
+    summary = next((e for e in ref if e.get("kind") == "summary"), None)
+    t_end, reason, detail = _sitl_end(comp_out, summary, t_stop, t_arm + cfg.flight.time_limit_s)
+    traj = traj[traj[:, 0] < t_end - 1e-9]          # as in-process: the frame of the ending tick is not flown
+    gate_times = [float(e["stamp_s"]) for e in ref if e.get("kind") == "gate_passed" and e["stamp_s"] <= t_end]
+    track = trial_track(level, seed)
+    if summary is None or summary["stamp_s"] > t_end + 1e-9:
+        summary = _replayed_summary(track, cfg.flight.max_gates, traj, t_end, reason)
+    t_start = t_end - float(summary["time_s"])
+    return TrialResult(
+        gates_passed=len(gate_times), laps=len(gate_times) // len(track.gates), time_s=float(summary["time_s"]),
+        mean_speed_mps=float(summary["mean_speed_mps"]),
+        lap_time_s=_lap_time(gate_times, t_start, len(track.gates)), reason=reason,
+        detail=detail or str(summary.get("reason_detail", "")), sim_time_s=t_end - t_arm,
+        frames=int(np.isfinite(traj[:, 5]).sum()), gate_times_s=gate_times, trajectory=traj)
+
+
+def _replayed_summary(track, max_gates: int, traj: np.ndarray, t_end: float, reason: str) -> dict:
+    from sim_bridge.referee import Referee
+
+    ref = Referee(track, max_gates=max_gates)
+    for row in traj:
+        ref.update(float(row[0]), tuple(row[1:4]))
+    ref.finish(t_end, reason)
+    return ref.summary(t_end).data
 
 
 # -- the campaign -----------------------------------------------------------------------------------
@@ -425,7 +731,7 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
 
     SIGTERM is taken like Ctrl-C: workers are stopped and the rows written so far stay for a resume."""
     if cfg.mode == "sitl":
-        fly_trial_sitl(cfg, cfg.models[0], cfg.levels[0], cfg.seeds[0], 0)       # refuses, with the reason
+        check_sitl(cfg)                             # what SITL cannot fly is refused before flying
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     import signal
@@ -630,6 +936,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="track seeds")
     parser.add_argument("--trials", type=int, default=None, help="trials per track")
     parser.add_argument("--out", default=None, help="results folder (default from the config)")
+    parser.add_argument("--mode", choices=MODES, default=None,
+                        help="inprocess (one process per trial, fast) or sitl (bridge and companion processes "
+                             "in lockstep); default from the config")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     parser.add_argument("--weights", default=None, help=f"weights directory, or '{UNTRAINED}'")
     parser.add_argument("--ece", default=None, help="a `models evaluate` ece.csv for the table")
@@ -656,6 +965,8 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
         if args.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {args.trials}")
         kw["trials"] = args.trials
+    if args.mode is not None:
+        kw["mode"] = args.mode
     if args.workers is not None:
         if args.workers < 0:
             raise ValueError(f"--workers must be >= 0 (0: one per core), got {args.workers}")
@@ -679,7 +990,7 @@ def run(args: argparse.Namespace) -> int:
     except MissionError as e:
         print(f"sim-bridge campaign: {e}", file=sys.stderr)
         return 2
-    except (ValueError, OSError, NotImplementedError) as e:
+    except (ValueError, OSError, RuntimeError) as e:
         print(f"sim-bridge campaign: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -9,7 +9,7 @@ modes give the same results for the same seed:
    pilot's first setpoint is sent and the mode switched to OFFBOARD with body-velocity setpoints;
 4. every camera frame (``camera.rate_hz`` of sim time, published after the physics tick that reaches the
    frame time, as the bridge does): render -> pilot -> setpoint, held until the next frame (as MAVSDK resends
-   the last one); the pilot is not called before the offboard switch;
+   the last one); before the offboard switch frames are rendered and only observed (``pilot.observe``);
 5. the referee scores every physics tick; the trial ends at the first miss or crash, at ``max_gates``, or at
    ``time_limit_s`` of sim time.
 
@@ -208,10 +208,15 @@ def fly_trial(track: Track, pilot: Pilot, config: FlightConfig = FlightConfig(),
         if t + 1e-9 >= next_frame_t:
             next_frame_t += period
             s = vehicle.state()
+            # Every frame is rendered, and seen by the pilot, from the first one on, as the bridge and the
+            # companion do: the renderer's noise and the model's sampling then stay in step with SITL.
+            image = renderer.render(s.pos_ned, s.quat_wxyz)
             if not offboard and t - t_arm + 1e-9 < config.offboard_after_s:
+                observe = getattr(pilot, "observe", None)
+                if observe is not None:
+                    observe(image, t)
                 rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *(math.nan,) * 4))
                 continue
-            image = renderer.render(s.pos_ned, s.quat_wxyz)
             sp = _setpoint(pilot(image, t))
             frames += 1
             stop = getattr(pilot, "stop_reason", "")
@@ -301,6 +306,10 @@ class ModelPilot:
 
     def bind(self, state_fn: Callable[[], VehicleState]) -> None:
         self._state = state_fn
+
+    def observe(self, image: np.ndarray, stamp_s: float) -> None:
+        """A frame before the offboard switch: the companion runs its model on it too (for its log)."""
+        self.model.predict(image)
 
     def __call__(self, image: np.ndarray, stamp_s: float) -> np.ndarray:
         from companion.gating import gate_prediction
