@@ -1,0 +1,145 @@
+"""Weights files with a model card (JSON beside each .pt) that says how they were made and lets loading check them.
+
+A card holds: kind, architecture config, data config, seeds, epochs, validation metrics, training time, hardware,
+the file's sha256 and every tensor's shape. Loading refuses a file whose sha256 or shapes do not match its card.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from models import networks as nw
+
+DEFAULT_DIR = Path(__file__).resolve().parent / "weights"
+KINDS = ("cmvae", "ensemble", "probabilistic", "deterministic")
+
+
+class WeightsError(ValueError):
+    """Weights or card that cannot be used; the message names the file."""
+
+
+def sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def hardware() -> dict:
+    return {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+            "python": platform.python_version()}
+
+
+def card_path(path: str | Path) -> Path:
+    return Path(path).with_suffix(".json")
+
+
+def save_weights(state: dict[str, torch.Tensor], path: str | Path, card: dict) -> dict:
+    """Write state (tensors only) to path and its card beside it; returns the card as written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    card = dict(card)
+    card.update(file=path.name, sha256=sha256(path), bytes=path.stat().st_size,
+                tensors={k: list(v.shape) for k, v in state.items()},
+                written=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    card.setdefault("hardware", hardware())
+    card_path(path).write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    return card
+
+
+def read_card(path: str | Path) -> dict:
+    cp = card_path(path)
+    try:
+        card = json.loads(cp.read_text())
+    except FileNotFoundError:
+        raise WeightsError(f"{cp}: model card missing (every weights file needs its card)") from None
+    except json.JSONDecodeError as e:
+        raise WeightsError(f"{cp}: model card is not valid JSON: {e}") from None
+    for key in ("kind", "sha256", "tensors"):
+        if key not in card:
+            raise WeightsError(f"{cp}: model card lacks '{key}'")
+    return card
+
+
+def load_weights(path: str | Path, expected: torch.nn.Module | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+    """-> (state, card) after checking sha256 and the shapes against the card (and against `expected`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{path}: weights file missing")
+    card = read_card(path)
+    digest = sha256(path)
+    if digest != card["sha256"]:
+        raise WeightsError(f"{path}: sha256 {digest[:12]}... does not match its card ({card['sha256'][:12]}...): "
+                           "the file is corrupt or was replaced")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means the same thing to the user
+        raise WeightsError(f"{path}: cannot read weights: {e}") from None
+    shapes = {k: list(v.shape) for k, v in state.items()}
+    if shapes != card["tensors"]:
+        raise WeightsError(f"{path}: tensor names or shapes differ from its card")
+    if expected is not None:
+        want = {k: list(v.shape) for k, v in expected.state_dict().items()}
+        missing = sorted(set(want) - set(shapes))
+        extra = sorted(set(shapes) - set(want))
+        wrong = sorted(k for k in set(want) & set(shapes) if want[k] != shapes[k])
+        if missing or extra or wrong:
+            raise WeightsError(f"{path}: does not fit a {type(expected).__name__}: missing {missing[:3]}, "
+                               f"unexpected {extra[:3]}, wrong shape {wrong[:3]}")
+        if not all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point()):
+            raise WeightsError(f"{path}: contains non-finite values")
+    return state, card
+
+
+def cmvae_state(cmvae: nw.CMVAE) -> dict[str, torch.Tensor]:
+    """The flight part of a CMVAE (encoder + gate head); the decoder is not shipped."""
+    return {k: v for k, v in cmvae.state_dict().items() if not k.startswith("decoder.")}
+
+
+def build_network(kind: str, config: dict) -> torch.nn.Module:
+    if kind == "cmvae":
+        return nw.CMVAE(nw.EncoderConfig(float(config.get("dropout_rate", 0.2)),
+                                         tuple(config.get("dropout_at", ("trunk",)))), decoder=None)
+    if kind == "ensemble":
+        return nw.EnsemblePolicy(int(config.get("members", 5)))
+    if kind == "probabilistic":
+        return nw.ProbabilisticPolicy()
+    if kind == "deterministic":
+        return nw.DeterministicPolicy()
+    raise WeightsError(f"unknown network kind {kind!r}; known: {', '.join(KINDS)}")
+
+
+def load_network(path: str | Path) -> tuple[torch.nn.Module, dict]:
+    """A network rebuilt from its card's config and filled with checked weights."""
+    if not Path(path).is_file():
+        raise WeightsError(f"{path}: weights file missing")
+    card = read_card(path)
+    net = build_network(card["kind"], card.get("config", {}))
+    state, card = load_weights(path, net)
+    net.load_state_dict(state)
+    return net.eval(), card
+
+
+def load_networks(weights_dir: str | Path | None = None,
+                  policies: tuple[str, ...] = ("ensemble", "probabilistic", "deterministic")) -> dict:
+    """{'cmvae': CMVAE, policy kind: module, 'cards': {kind: card}} from `weights_dir/<kind>.pt`."""
+    d = Path(weights_dir) if weights_dir is not None else DEFAULT_DIR
+    out: dict = {"cards": {}}
+    for kind in ("cmvae", *policies):
+        net, card = load_network(d / f"{kind}.pt")
+        if card["kind"] != kind:
+            raise WeightsError(f"{d / f'{kind}.pt'}: card says kind {card['kind']!r}, expected {kind!r}")
+        out[kind], out["cards"][kind] = net, card
+    return out

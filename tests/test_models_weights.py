@@ -1,0 +1,82 @@
+"""Weights + model cards: round trip, sha256 and shape checks, shipped weights."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models import navigation as nav
+from models import networks as nw
+from models import weights as wt
+
+
+def save_all(d, members=5):
+    torch.manual_seed(0)
+    nets = {"cmvae": nw.CMVAE(decoder="small"), "ensemble": nw.EnsemblePolicy(members),
+            "probabilistic": nw.ProbabilisticPolicy(), "deterministic": nw.DeterministicPolicy()}
+    configs = {"cmvae": {"dropout_rate": 0.2, "dropout_at": ["trunk"]}, "ensemble": {"members": members},
+               "probabilistic": {}, "deterministic": {}}
+    for kind, net in nets.items():
+        state = wt.cmvae_state(net) if kind == "cmvae" else net.state_dict()
+        wt.save_weights(state, d / f"{kind}.pt", {"kind": kind, "config": configs[kind], "seed": 3, "epochs": 1,
+                                                   "validation": {"ece": 0.01}, "training_time_s": 1.0})
+    return nets
+
+
+def test_round_trip_with_card(tmp_path):
+    nets = save_all(tmp_path)
+    card = json.loads((tmp_path / "ensemble.json").read_text())
+    for key in ("sha256", "tensors", "hardware", "seed", "epochs", "validation", "training_time_s", "written"):
+        assert key in card
+    assert card["sha256"] == wt.sha256(tmp_path / "ensemble.pt")
+    loaded = wt.load_networks(tmp_path)
+    assert not any(k.startswith("decoder.") for k in loaded["cmvae"].state_dict())   # decoder not shipped
+    for k, v in nets["ensemble"].state_dict().items():
+        assert torch.equal(loaded["ensemble"].state_dict()[k], v)
+    img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    a = nav.load_model("M0", tmp_path, seed=5).predict(img)
+    b = nav.build_model("M0", nets["cmvae"].eval(), nets["ensemble"], None, None, seed=5).predict(img)
+    np.testing.assert_allclose(a.means, b.means, atol=1e-6)
+
+
+def test_corrupted_file_is_refused_naming_it(tmp_path):
+    save_all(tmp_path)
+    p = tmp_path / "probabilistic.pt"
+    raw = bytearray(p.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    with pytest.raises(wt.WeightsError, match=r"probabilistic\.pt.*sha256"):
+        nav.load_model("M4", tmp_path)
+
+
+def test_missing_files_name_the_file(tmp_path):
+    save_all(tmp_path)
+    (tmp_path / "deterministic.json").unlink()
+    with pytest.raises(wt.WeightsError, match=r"deterministic\.json: model card missing"):
+        nav.load_model("M3", tmp_path)
+    (tmp_path / "ensemble.pt").unlink()
+    with pytest.raises(wt.WeightsError, match=r"ensemble\.pt: weights file missing"):
+        nav.load_model("M1", tmp_path)
+    (tmp_path / "cmvae.json").write_text("{not json")
+    with pytest.raises(wt.WeightsError, match=r"cmvae\.json: model card is not valid JSON"):
+        nav.load_model("M4", tmp_path)
+
+
+def test_shapes_that_do_not_fit_are_refused(tmp_path):
+    save_all(tmp_path, members=3)
+    card = json.loads((tmp_path / "ensemble.json").read_text())
+    card["config"]["members"] = 5                    # card and file disagree with the network it builds
+    (tmp_path / "ensemble.json").write_text(json.dumps(card))
+    with pytest.raises(wt.WeightsError, match="does not fit a EnsemblePolicy"):
+        nav.load_model("M2", tmp_path)
+
+
+def test_shipped_weights_load_and_are_small():
+    if not (wt.DEFAULT_DIR / "cmvae.pt").is_file():
+        pytest.skip("no shipped weights yet (python -m models train perception / control)")
+    total = sum(p.stat().st_size for p in wt.DEFAULT_DIR.iterdir())
+    assert total < 30e6
+    img = np.zeros((64, 64, 3), np.uint8)
+    for name in nav.MODEL_NAMES:
+        p = nav.load_model(name).predict(img)
+        assert np.isfinite(p.mean).all()
