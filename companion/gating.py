@@ -13,7 +13,7 @@ import numpy as np
 
 COMMANDS = ("vx", "vy", "vz", "yaw_rate")
 VERDICTS = ("pass", "slow", "hold")
-ACTIONS = ("slow", "hold")
+ACTIONS = ("slow", "hold", "log")   # "log": pass the command, only report what exceeded
 SOURCES = ("total", "epistemic")
 SETPOINTS = ("mean", "mode")
 
@@ -23,7 +23,7 @@ class Thresholds:
     """Where the gate closes. std is per command in command units (m/s, rad/s)."""
     std: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 0.5)
     latent_dispersion: float = 1.0
-    action: str = "slow"            # what exceeding a threshold does: "slow" | "hold"
+    action: str = "slow"            # what exceeding a threshold does: "slow" | "hold" | "log" (nothing)
     slow_factor: float = 0.5        # setpoint scale under "slow"
     hold_factor: float = 2.0        # exceeding a threshold by this factor holds even under "slow"
     source: str = "total"           # which std is compared: "total" | "epistemic"
@@ -146,7 +146,7 @@ def gate_command(command: np.ndarray, std: np.ndarray, dispersion: float, thresh
         reasons.append(f"latent dispersion {dispersion:.3g} > {thresholds.latent_dispersion:.3g}")
         worst = max(worst, dispersion / thresholds.latent_dispersion)
 
-    if not reasons:
+    if not reasons or thresholds.action == "log":
         verdict = "pass"
     elif thresholds.action == "hold" or worst > thresholds.hold_factor:
         verdict = "hold"

@@ -16,7 +16,8 @@ gate is in view (Renderer.visible_gates). Randomisation on.
 
 D_c flights: the ExpertPilot flies noisy circular tracks (a new track every lap; radius noise U[-g, g) with
 g U[0, grn_max], height noise U[0, h) with h U[0, ghn_max]); every frame at the camera rate is labelled with the
-expert's body command. Recovery: now and then the vehicle is pushed off track by a random command for a while
+expert's body command. A flight starts hovering before a gate (the SITL start before gate 0, or a random gate,
+distance, offset and yaw) and, after a lap, starts again from rest or flies on into a new track. Recovery: now and then the vehicle is pushed off track by a random command for a while
 (frames not recorded), then the expert's correction is recorded (recovery = 1). The vehicle is the JSBSim F450
 with the Autopilot in OFFBOARD (default), or a first-order kinematic stand-in (vehicle="kinematic").
 """
@@ -57,6 +58,10 @@ class ControlData:
     recovery_s: float = 2.0             # frames after a push are marked as recovery
     camera_hz: float = 15.0
     vehicle: str = "jsbsim"             # or "kinematic"
+    restart_p: float = 0.3              # after a lap: start again from rest (else fly on into a new track)
+    exact_start_p: float = 0.3          # a start is the SITL one (4 m before gate 0, no offsets)
+    start_distance_m: tuple[float, float] = (2.5, 8.0)
+    start_yaw_deg: float = 20.0
     randomization: bool = True
 
 
@@ -247,10 +252,22 @@ class JsbsimVehicle:
         return self.ap.state()
 
 
-def _start_pose(track) -> tuple[np.ndarray, float]:
-    g = track.gates[0]
-    n = np.array([math.cos(g.yaw_rad), math.sin(g.yaw_rad), 0.0])
-    return np.array(g.center_ned) - 4.0 * n, g.yaw_rad
+def _start_pose(track, rng: np.random.Generator, cfg: "ControlData") -> tuple[np.ndarray, float, int]:
+    """Where a D_c flight (re)starts, hovering: (position, yaw, the gate to fly through first).
+
+    A flight in SITL starts hovering 4 m before gate 0 after take-off; D_c starts there with probability
+    cfg.exact_start_p, otherwise before a random gate with a random distance, offset and yaw, so the policy
+    learns to set off from rest towards a gate from where it may find itself."""
+    if rng.random() < cfg.exact_start_p:
+        g, dist, right, up, dyaw = 0, 4.0, 0.0, 0.0, 0.0
+    else:
+        g = int(rng.integers(len(track.gates)))
+        dist, right, up = rng.uniform(*cfg.start_distance_m), rng.uniform(-1.0, 1.0), rng.uniform(-0.6, 0.6)
+        dyaw = math.radians(rng.uniform(-cfg.start_yaw_deg, cfg.start_yaw_deg))
+    gate = track.gates[g]
+    pos = np.array(gate.center_ned) - dist * gate.normal + right * gate.right + np.array([0.0, 0.0, -up])
+    pos[2] = min(pos[2], -0.8)
+    return pos, gate.yaw_rad + dyaw, g
 
 
 def fly(cfg: ControlData, rng: np.random.Generator, frames: int, keep=lambda rec: True,
@@ -270,15 +287,19 @@ def fly(cfg: ControlData, rng: np.random.Generator, frames: int, keep=lambda rec
 
     lap, vehicle = 0, None
     while len(out["images"]) < frames and not stop():
-        if vehicle is None or vehicle.crashed:          # (re)start before gate 0 of a fresh track
+        if vehicle is None or vehicle.crashed:          # (re)start, hovering before a gate of a fresh track
             track, expert, ren = new_track()
-            pos, yaw = _start_pose(track)
+            pos, yaw, first_gate = _start_pose(track, rng, cfg)
+            expert.reset(first_gate)
             vehicle = (JsbsimVehicle if cfg.vehicle == "jsbsim" else KinematicVehicle)(pos, yaw)
-            push_left, recover_left, prev_gate, lap = 0.0, 0.0, 0, lap + 1
+            push_left, recover_left, prev_gate, lap = 0.0, 0.0, first_gate, lap + 1
         st = vehicle.state()
         label = np.asarray(expert.command(st), np.float32)
-        if expert.next_gate < prev_gate or expert.next_gate >= len(track.gates):   # lap done: a new track
-            track, expert, ren = new_track()
+        if expert.next_gate < prev_gate or expert.next_gate >= len(track.gates):   # lap done
+            if rng.random() < cfg.restart_p:
+                vehicle = None                           # set off from rest again
+                continue
+            track, expert, ren = new_track()             # fly on into a new track
             label, lap = np.asarray(expert.command(st), np.float32), lap + 1
         prev_gate = expert.next_gate
         if np.linalg.norm(st.pos_ned[:2]) > 25.0 or -st.pos_ned[2] > 12.0:

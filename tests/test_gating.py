@@ -45,6 +45,13 @@ def test_latent_dispersion_is_gated():
     assert d.verdict == "slow" and d.reasons == ("latent dispersion 1.5 > 1",)
 
 
+def test_action_log_passes_the_command_and_reports_what_exceeded():
+    th = Thresholds(action="log")
+    d = gate_command(np.array([2.0, 0.5, 0.0, 0.1]), np.array([5.0, 0.1, 0.1, 0.1]), 9.0, th, Limits())
+    assert d.verdict == "pass" and np.allclose(d.setpoint, [2.0, 0.5, 0.0, 0.1])
+    assert any("vx std" in r for r in d.reasons) and any("latent dispersion" in r for r in d.reasons)
+
+
 def test_action_hold_holds_on_any_exceed():
     th = Thresholds(action="hold")
     d = gate_command([4.0, 0, 0, 0], [1.01, 0.1, 0.1, 0.1], 0.1, th, L)
