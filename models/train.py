@@ -51,6 +51,13 @@ class ControlConfig:
     lr: float = 1e-3
     members: int = 5
     val_every_lap: int = 10      # every 10th lap is validation (90/10 split, whole laps so frames do not leak)
+    # The same policies serve M1-M4 (dropout off) and M0 (MC dropout on): each training latent comes from the
+    # dropout-off pass with probability 1 - dropout_mix, else from one of dropout_passes MC-dropout passes.
+    dropout_passes: int = 4
+    dropout_mix: float = 0.5
+    # Train a pool of probabilistic members and keep the ones that fly (models/selection.py); 0: no selection,
+    # the first `members` form the ensemble and the next one the single policy.
+    pool: int = 16
 
 
 def _gen(seed: int, epoch: int, stream: int = 0) -> torch.Generator:
@@ -199,14 +206,22 @@ def train_perception(images: np.ndarray, gates: np.ndarray, out_dir: str | Path,
 
 
 @torch.no_grad()
-def encode_all(cmvae: nw.CMVAE, images: np.ndarray, batch: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
-    """Latent mean and log-variance of every image, dropout off."""
+def encode_all(cmvae: nw.CMVAE, images: np.ndarray, batch: int = 256, dropout_passes: int = 0,
+               seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Latent mean and log-variance of every image: [n, 10] with dropout off, or, with dropout_passes P > 0,
+    [n, 1 + P, 10]: the dropout-off pass first, then P MC-dropout passes (seeded)."""
     cmvae.eval()
+    g = _gen(seed, 0, 7)
     mus, lvs = [], []
-    for i in range(0, len(images), batch):
-        mu, lv = cmvae.encoder.encode(images_to_tensor(images[i:i + batch]), 1, mc_dropout=False)
-        mus.append(mu[:, 0])
-        lvs.append(lv[:, 0])
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            x = images_to_tensor(images[i:i + batch])
+            mu, lv = cmvae.encoder.encode(x, 1, mc_dropout=False)
+            if dropout_passes:
+                mu_d, lv_d = cmvae.encoder.encode(x, dropout_passes, mc_dropout=True, generator=g)
+                mu, lv = torch.cat([mu, mu_d], 1), torch.cat([lv, lv_d], 1)
+            mus.append(mu if dropout_passes else mu[:, 0])
+            lvs.append(lv if dropout_passes else lv[:, 0])
     return torch.cat(mus), torch.cat(lvs)
 
 
@@ -229,10 +244,12 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
         raise ValueError(f"need matching images, commands and laps (>= 2), got {len(images)}, {len(commands)}, "
                          f"{len(laps)}")
     tr, va = split_laps(laps, cfg.val_every_lap)
-    mu, lv = encode_all(cmvae, images)
+    mu_all, lv_all = encode_all(cmvae, images, dropout_passes=cfg.dropout_passes, seed=seed)
+    mu_all, lv_all = mu_all.reshape(len(images), -1, nw.LATENT_DIM), lv_all.reshape(len(images), -1, nw.LATENT_DIM)
+    mu, lv = mu_all[:, 0], lv_all[:, 0]                  # dropout off: validation, and the checkpoint's identity
     y = nw.normalise_commands(torch.from_numpy(np.asarray(commands, dtype=np.float32)))
     torch.manual_seed(seed)
-    stack = nw.EnsemblePolicy(cfg.members + 1)   # members 0..N-1: ensemble; member N: the single policy (M4)
+    stack = nw.EnsemblePolicy(max(cfg.pool, cfg.members + 1))   # the pool the ensemble and M4's policy come from
     det = nw.DeterministicPolicy()
     opt = torch.optim.Adam(list(stack.parameters()) + list(det.parameters()), lr=cfg.lr)
     meta = {"kind": "control", "config": {**asdict(cfg), "epochs": None}, "seed": seed, "n": len(images),
@@ -253,7 +270,10 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
     for epoch in tqdm(range(start, cfg.epochs), desc="control", disable=not progress):
         t0 = time.perf_counter()
         g = _gen(seed, epoch)
-        z = nw.sample_latent(mu[trt], lv[trt], True, g)                      # fresh latent draws
+        passes = torch.randint(1, mu_all.shape[1], (len(tr),), generator=g) if mu_all.shape[1] > 1 else \
+            torch.zeros(len(tr), dtype=torch.long)
+        passes[torch.rand(len(tr), generator=g) >= cfg.dropout_mix] = 0
+        z = nw.sample_latent(mu_all[trt, passes], lv_all[trt, passes], True, g)   # fresh latent draws
         yt = y[trt]
         perms = torch.stack([torch.randperm(len(tr), generator=g) for _ in range(n_mem)])   # [N+1, n]
         total = 0.0
@@ -272,9 +292,22 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
                 history=history, elapsed_s=elapsed)
     if history:
         _log(f"control: {cfg.epochs} epochs, last val {history[-1]['val']} ({elapsed:.0f} s)")
-    ens = nw.EnsemblePolicy.from_members([stack.member(k) for k in range(cfg.members)])
-    single = stack.member(cfg.members)
+    pool = [stack.member(k) for k in range(stack.members)]
+    if cfg.pool:
+        from models import selection
+        t_sel = time.perf_counter()
+        scores = selection.member_scores(cmvae, pool, seed=seed)
+        order = selection.best(scores, cfg.members + 1)
+        chosen = {"ensemble": order[1:], "single": order[0]}    # the best flies alone as M4
+        picked = {"gates_by_member": scores, **chosen, "config": asdict(selection.SelectionConfig()),
+                  "time_s": round(time.perf_counter() - t_sel, 1)}
+        _log(f"control: closed-loop selection {scores} -> ensemble {order[1:]}, single {order[0]}")
+    else:
+        chosen, picked = {"ensemble": list(range(cfg.members)), "single": cfg.members}, None
+    ens = nw.EnsemblePolicy.from_members([pool[k] for k in chosen["ensemble"]])
+    single = pool[chosen["single"]]
     common = {"training": asdict(cfg), "seed": seed, "epochs": cfg.epochs, "data": data_info or {},
+              "selection": picked,
               "split": {"train": len(tr), "val": len(va), "val_every_lap": cfg.val_every_lap},
               "training_time_s": round(elapsed, 1), "hardware": wt.hardware(),
               "validation": history[-1]["val"] if history else {}}

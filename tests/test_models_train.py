@@ -36,7 +36,7 @@ def trained(tmp_path_factory):
     pcard = train.train_perception(images, gates, root / "w", root / "ck", cfg, seed=1, progress=False)
     cmvae, _ = load_network(root / "w" / "cmvae.pt")
     laps = np.arange(len(images)) // 16
-    ccfg = train.ControlConfig(epochs=2, batch=16)
+    ccfg = train.ControlConfig(epochs=2, batch=16, pool=0)
     ccards = train.train_control(images, commands, laps, cmvae, root / "w", root / "ck", ccfg, seed=1,
                                  progress=False)
     return root, (images, gates, commands, laps), pcard, ccards
