@@ -77,6 +77,9 @@ class CameraFeed:
             return
         with self._cond:
             last = self._last
+            if last is not None and header.seq == 0 and last.seq > 0:      # a restarted bridge counts from 0
+                log.warning("camera stream restarted (seq 0 after %d)", last.seq)
+                last = None
             if last is not None and header.seq <= last.seq:
                 self._reject("seq", f"seq {header.seq} after {last.seq}")
                 return

@@ -14,9 +14,8 @@ from pathlib import Path
 
 from companion import wire
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
-from companion.missionfile import Section, load_toml
+from companion.missionfile import COMPANION_TABLES, Section, check_tables, load_toml
 
-COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep")
 MODELS = ("M0", "M1", "M2", "M3", "M4")
 FAILSAFE_ACTIONS = ("hold", "land", "return")
 PATH_FIELDS = ("mission", "time", "vehicle", "model")
@@ -165,10 +164,11 @@ def _rrd_pattern(sec: Section, key: str, default: str) -> str:
     return v
 
 
-def load_config(path: str | Path) -> CompanionConfig:
+def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> CompanionConfig:
     """Read and validate the companion's tables; raises MissionError naming file, field and what is allowed."""
     path = Path(path)
     doc = load_toml(path)
+    check_tables(path, doc, other_tables)
     root = Section(path, "", doc)
 
     vehicle = root.string("vehicle", "f450")        # shared with the bridge: names the Zenoh keys

@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -82,10 +83,11 @@ def load_navigation_model(config: CompanionConfig):
 
 def quantise(setpoint) -> list[float]:
     """Four finite float32-exact values: what MAVLink carries, so the bridge's arrival check matches exactly."""
-    sp = np.asarray(setpoint, dtype=np.float64).reshape(-1)
-    if sp.shape != (4,) or not np.all(np.isfinite(sp)):
-        sp = HOVER
-    return [float(np.float32(x)) for x in sp]
+    with np.errstate(over="ignore", invalid="ignore"):
+        sp = np.asarray(setpoint, dtype=np.float64).reshape(-1).astype(np.float32)
+    if sp.shape != (4,) or not np.all(np.isfinite(sp)):          # after the cast: 1e39 is inf in float32
+        sp = np.asarray(HOVER, dtype=np.float32)
+    return [float(x) for x in sp]
 
 
 @dataclass
@@ -222,6 +224,10 @@ class Daemon:
             self.out(f"error: {e}")
             self._safe_end("land")
             return 1
+        except Exception as e:                      # a bug must not leave the vehicle in offboard: hold, report
+            self.out(f"error: unexpected {type(e).__name__}: {e}\n{traceback.format_exc()}")
+            self._safe_end("hold")
+            return 1
         finally:
             self._close()
             for s, h in old.items():
@@ -248,12 +254,14 @@ class Daemon:
             notify.ready(f"connected to {cfg.link.url}, healthy")
             self.out("vehicle healthy")
             in_air = self.link.vehicle_in_air()
+            self._pet_watchdog()
             self._commanded = True
             if in_air:
                 self.event("vehicle already in the air: not arming, not taking off")
             else:
                 if not self.link.telemetry().armed:
                     self.link.arm()
+                self._pet_watchdog()
                 self.link.takeoff(cfg.link.takeoff_altitude_m)
         except LinkError as e:
             raise DaemonError(str(e)) from None
@@ -478,6 +486,7 @@ class Daemon:
         """Ack frames (no setpoint) until the vehicle is on the ground, bounded in sim and wall time."""
         t_end, last_frame = None, time.monotonic()
         while not self.stop_requested:
+            self._pet_watchdog()
             tel = self.link.telemetry()
             if not tel.in_air:
                 self.event("landed")

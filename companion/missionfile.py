@@ -11,12 +11,25 @@ from pathlib import Path
 from typing import Any, Iterable
 
 
+# One mission file, two readers: each validates its own tables, and a table neither knows is a typo.
+BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee")
+COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep")
+
+
 class MissionError(ValueError):
     """A mission file that cannot be used; the message names the file, the field and what is allowed."""
 
     def __init__(self, path: str | Path, field: str, problem: str):
         self.path, self.field, self.problem = str(path), field, problem
         super().__init__(f"{path}: [{field}] {problem}")
+
+
+def check_tables(path: str | Path, doc: dict[str, Any], other_tables: tuple[str, ...] = ()) -> None:
+    """Refuse a table that neither the bridge nor the companion (nor the caller) reads (e.g. [gatting])."""
+    known = BRIDGE_TABLES + COMPANION_TABLES + tuple(other_tables)
+    for key, value in doc.items():
+        if isinstance(value, dict) and key not in known:
+            raise MissionError(path, key, f"unknown table; allowed: {', '.join(known)}")
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

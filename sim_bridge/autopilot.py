@@ -80,7 +80,7 @@ class Autopilot:
         self.params = params if params is not None else Params()
         self.on_event = on_event
         self.events: list[tuple[float, str]] = []
-        self.home_ned = np.zeros(3)
+        self.home_ned = np.zeros(3)                # where it armed on the ground; RTL and HOME_POSITION use it
         self._div = max(1, round(vehicle.rate_hz / OUTER_HZ))
         self._odt = self._div * vehicle.dt
         self._clear()
@@ -179,6 +179,8 @@ class Autopilot:
             self._set_mode(Mode.AUTO_LOITER)       # a finished Land / RTL must not launch on arming
         self.armed = True
         s = self.vehicle.raw()
+        if self.vehicle.on_ground():                # PX4 sets home where it arms on the ground
+            self.home_ned = np.array([s[0], s[1], 0.0])
         self._armed_t = self.vehicle.time_s
         self._has_flown = False
         self._landed = self.vehicle.on_ground()
@@ -562,14 +564,15 @@ class Autopilot:
                 self._rtl_phase = "return"
                 self._event("RTL: returning home")
             return (hold[0], hold[1], self._rtl_alt), none3, none3, yaw, 0.0, (lim_xy, lim_up, lim_dn, yaw_auto)
+        hn, he = float(self.home_ned[0]), float(self.home_ned[1])
         if self._rtl_phase == "return":
-            if math.hypot(s[0], s[1]) < p.get("NAV_ACC_RAD") and math.hypot(s[3], s[4]) < HOLD_CAPTURE_MPS:
+            if math.hypot(s[0] - hn, s[1] - he) < p.get("NAV_ACC_RAD") and math.hypot(s[3], s[4]) < HOLD_CAPTURE_MPS:
                 self._rtl_phase = "land"
                 self._event("RTL: landing")
-            return (0.0, 0.0, self._rtl_alt), none3, none3, yaw, 0.0, \
+            return (hn, he, self._rtl_alt), none3, none3, yaw, 0.0, \
                 (min(lim_xy, p.get("MPC_XY_CRUISE")), lim_up, lim_dn, yaw_auto)
         land = p.get("MPC_LAND_SPEED")
-        return (0.0, 0.0, NAN), (0.0, 0.0, land), none3, yaw, 0.0, (lim_xy, lim_up, land, yaw_auto)
+        return (hn, he, NAN), (0.0, 0.0, land), none3, yaw, 0.0, (lim_xy, lim_up, land, yaw_auto)
 
     # -- helpers ----------------------------------------------------------------------------------
 

@@ -58,7 +58,11 @@ class Bridge:
         self.zenoh = None
         if mission.zenoh.enabled:
             v = mission.vehicle
-            self.zenoh = open_zenoh(mission.zenoh.listen, mission.zenoh.connect)
+            try:
+                self.zenoh = open_zenoh(mission.zenoh.listen, mission.zenoh.connect)
+            except Exception:
+                self.endpoint.close()
+                raise
             self._pub_camera = self.zenoh.declare_publisher(wire.camera_key(v))
             self._pub_pose = self.zenoh.declare_publisher(wire.pose_key(v))
             self._pub_referee = self.zenoh.declare_publisher(wire.referee_key(v))

@@ -153,7 +153,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     ece = c.string("ece", "")
     out = c.string("out", CampaignConfig.out)
 
-    comp = load_companion(path)                              # [model] [gating] [limits] [failsafe], validated
+    comp = load_companion(path, TABLES)                      # [model] [gating] [limits] [failsafe], validated
     f = top.sub("flight", ("takeoff_altitude_m", "offboard_after_s", "physics_hz", "time_limit_s"))
     takeoff = f.number("takeoff_altitude_m", 0.0, 0.0, 100.0)
     if 0.0 < takeoff < 0.5:

@@ -23,7 +23,15 @@ def _run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    bridge = Bridge(mission, log=lambda s: print(s, flush=True))
+    import zenoh
+
+    try:
+        bridge = Bridge(mission, log=lambda s: print(s, flush=True))
+    except (OSError, zenoh.ZError) as e:     # a port in use
+        print(f"sim-bridge: cannot open the mission's links ([mavlink] bind {mission.mavlink.bind[0]}:"
+              f"{mission.mavlink.bind[1]}, [zenoh] listen {', '.join(mission.zenoh.listen)}): {e}",
+              file=sys.stderr)
+        return 1
     ep = bridge.endpoint
     print(f"sim-bridge: mission {mission.path} ({mission.clock.mode}); MAVLink udp {ep.local_port} -> "
           f"{mission.mavlink.target[0]}:{mission.mavlink.target[1]}; zenoh "
@@ -51,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_run)
     p = sub.add_parser("fly", help="start the bridge and the companion and fly the mission")
     p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    p.add_argument("--model", default=None, help="navigation model M0-M4 (default from the mission)")
+    p.add_argument("--model", default=None, choices=("M0", "M1", "M2", "M3", "M4"),
+                   help="navigation model (default from the mission)")
     p.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
     p.set_defaults(func=_fly)
     from sim_bridge import campaign

@@ -5,16 +5,17 @@ companion's (``[link]``, ``[model]``, ...), which the companion validates itself
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from companion.missionfile import MissionError, Section, load_toml
+from companion.missionfile import MissionError, Section, check_tables, load_toml
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
-BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee")
 TOP_LEVEL = ("name", "vehicle", "seed")
+VEHICLE_NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
 @dataclass(frozen=True)
@@ -120,19 +121,25 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
                       _endpoints(z, "connect", ()))
     r = top.sub("referee", ["max_gates"])
     referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000))
-    try:
-        track = track_from_mission(top.sub("track"))
-        camera = camera_from_mission(top.sub("camera"))
-    except MissionError:
-        raise
-    except ValueError as e:
-        raise MissionError(path, "track", str(e)) from None
+    tables = {}
+    for name, reader in (("track", track_from_mission), ("camera", camera_from_mission)):
+        try:
+            tables[name] = reader(top.sub(name))
+        except MissionError:
+            raise
+        except ValueError as e:
+            raise MissionError(path, name, str(e)) from None
+    vehicle = top.string("vehicle", "f450")
+    if not VEHICLE_NAME.fullmatch(vehicle):
+        raise top.error("vehicle", f"must be letters, digits, '_' or '-' (it names Zenoh keys), got {vehicle!r}")
     return BridgeMission(
-        path=str(path), name=top.string("name", Path(path).stem), vehicle=top.string("vehicle", "f450"),
+        path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicle,
         seed=top.integer("seed", 0, 0), home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
-        track=track, camera=camera, referee=referee)
+        track=tables["track"], camera=tables["camera"], referee=referee)
 
 
 def load_bridge_mission(path: str | Path | None = None) -> BridgeMission:
     path = Path(path) if path else DEFAULT_MISSION
-    return parse_bridge_mission(path, load_toml(path))
+    doc = load_toml(path)
+    check_tables(path, doc)
+    return parse_bridge_mission(path, doc)

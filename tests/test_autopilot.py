@@ -36,9 +36,9 @@ def fwd_lat(state):
     return c * vn + s * ve, -s * vn + c * ve
 
 
-def hovering(params=None, alt=2.5):
+def hovering(params=None, alt=2.5, start_ned=(0.0, 0.0, 0.0)):
     events = []
-    ap = Autopilot(F450(), Params(params), on_event=lambda t, m: events.append(m))
+    ap = Autopilot(F450(start_ned=start_ned), Params(params), on_event=lambda t, m: events.append(m))
     ap.events_seen = events
     assert ap.arm() == (True, "armed")
     assert ap.takeoff(alt)[0]
@@ -204,12 +204,15 @@ def test_land_touches_down_and_disarms_after_com_disarm_land():
     assert ap.landed and ap.state().on_ground
 
 
-def test_rtl_climbs_returns_home_and_lands():
-    ap = hovering()
+@pytest.mark.parametrize("start", [(0.0, 0.0, 0.0), (3.0, -2.0, 0.0)])
+def test_rtl_climbs_returns_home_and_lands(start):
+    """Home is where the vehicle armed on the ground, wherever that is in the local frame."""
+    ap = hovering(start_ned=start)
+    assert ap.home_ned[:2] == pytest.approx(start[:2], abs=0.01)
     away = lambda: ap.set_offboard_setpoint(1, LOCAL_POS_YAW, position=(6.0, -4.0, -2.5), yaw=1.0)
     start_offboard(ap, away)
     fly(ap, 8.0, away)
-    assert np.hypot(*ap.state().pos_ned[:2]) > 6.5
+    assert np.hypot(*(ap.state().pos_ned[:2] - start[:2])) > 3.0
     assert ap.return_to_launch() == (True, "returning")
     top = 0.0
     for _ in range(400):
@@ -220,7 +223,7 @@ def test_rtl_climbs_returns_home_and_lands():
     s = ap.state()
     assert not ap.armed and not ap.crashed and s.on_ground
     assert top == pytest.approx(5.0, abs=0.3)            # RTL_RETURN_ALT
-    assert np.hypot(*s.pos_ned[:2]) < 0.7
+    assert np.hypot(*(s.pos_ned[:2] - start[:2])) < 0.7
 
 
 def test_armed_on_the_ground_without_takeoff_disarms_itself():

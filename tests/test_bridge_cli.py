@@ -79,3 +79,19 @@ def test_lagging_subscriber_does_not_stall_realtime(start_bridge):
         (s1, w1) = sim_and_wall()
     assert (s1 - s0) / (w1 - w0) == pytest.approx(1.0, abs=0.1)
     assert bridge.stop() == 0
+
+
+def test_unknown_table_and_bad_vehicle_name_are_refused(tmp_path):
+    r = run_bridge(write_mission(tmp_path / "typo.toml", {"gatting": {"std": [1.0, 1.0, 1.0, 1.0]}}))
+    assert r.returncode == 2 and "[gatting]" in r.stderr and "unknown table" in r.stderr, r.stderr
+    r = run_bridge(write_mission(tmp_path / "veh.toml", {"vehicle": "a*b"}))
+    assert r.returncode == 2 and "[vehicle]" in r.stderr and "Zenoh keys" in r.stderr, r.stderr
+
+
+def test_a_zenoh_port_in_use_is_a_clear_error(tmp_path, start_bridge):
+    first = start_bridge()
+    mission = write_mission(tmp_path / "second.toml", {"zenoh": {"listen": [first.zenoh_endpoint]},
+                                                       "mavlink": {"target": "127.0.0.1:9"}})
+    r = run_bridge(mission)
+    assert r.returncode == 1 and "cannot open the mission's links" in r.stderr, r.stdout + r.stderr
+    assert "Traceback" not in r.stderr

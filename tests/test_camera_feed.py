@@ -121,3 +121,14 @@ def test_open_session_needs_an_endpoint():
         open_session()
     with pytest.raises(ValueError, match="bad Zenoh endpoint"):
         open_session(endpoints_connect=["127.0.0.1:7447"])
+
+
+def test_a_restarted_bridge_is_followed(feed):
+    """A bridge started again counts from seq 0 with sim time from 0: the feed takes it up, not rejects it."""
+    f, pub = feed
+    send(pub, 4000, image(1))
+    assert f.latest(3.0)[0].seq == 4000
+    send(pub, 0, image(2), stamp_ns=0)
+    send(pub, 1, image(3), stamp_ns=66_000_000)
+    assert wait_for(lambda: f.frames_received == 3)
+    assert f.latest(1.0)[0].seq == 1 and not f.rejects

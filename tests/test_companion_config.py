@@ -149,3 +149,10 @@ def test_describe_lists_every_resolved_field():
     for line in ("vehicle = 'f450'", "model.name = 'M0'", "gating.std = [1.0, 1.0, 1.0, 0.5]",
                  "limits.vx = [-1.0, 7.0]", "lockstep.enabled = false", "camera_feed.key = 'sim/f450/camera/front'"):
         assert line in text.splitlines()
+
+
+def test_a_table_neither_side_reads_is_refused(tmp_path):
+    p = tmp_path / "typo.toml"
+    p.write_text("[failsafes]\ncamera_lost = 'land'\n")
+    with pytest.raises(MissionError, match=r"\[failsafes\] unknown table"):
+        load_config(p)
