@@ -37,6 +37,9 @@ def cmd_generate(args) -> int:
         path = data.generate_perception(args.data_dir, pd, args.seed)
     elif args.what == "control":
         path = data.generate_control(args.data_dir, cd, args.seed)
+    elif args.what == "dagger":
+        path = data.generate_control(args.data_dir, replace(cd, driver=args.driver, driver_p=args.driver_p,
+                                                            round=args.round), args.seed)
     else:
         path = data.generate_subsets(args.data_dir, cd, args.seed)
     print(f"{args.what} data in {path} ({time.perf_counter() - t0:.0f} s)")
@@ -65,11 +68,12 @@ def cmd_train(args) -> int:
         print(f"cmvae: {card['file']} in {args.out}, validation {card['validation']}")
     else:
         data.generate_control(args.data_dir, cd, args.seed)
-        d = data.load_chunks(Path(args.data_dir) / "control")
+        d = data.load_control(args.data_dir)
         cmvae, _ = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
         cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
         cards = train.train_control(d["images"], d["commands"], d["lap"], cmvae, args.out, ckpt, cfg, args.seed,
-                                    _data_info(Path(args.data_dir) / "control"))
+                                    {**_data_info(Path(args.data_dir) / "control"),
+                                     "dagger": [_data_info(f) for f in sorted(Path(args.data_dir).glob(data.DAGGER + "*"))]})
         print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()))
     print(f"train {args.what}: {time.perf_counter() - t0:.0f} s")
     return 0
@@ -113,7 +117,11 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("generate", help="render a data set (resumable)")
-    g.add_argument("what", choices=("perception", "control", "subsets"))
+    g.add_argument("what", choices=("perception", "control", "dagger", "subsets"),
+                   help="dagger: D_c flights partly flown by --driver (shipped weights), labelled by the expert")
+    g.add_argument("--driver", default="M4", help="dagger: the model that flies")
+    g.add_argument("--driver-p", type=float, default=0.5, help="dagger: fraction of segments it flies")
+    g.add_argument("--round", type=int, default=1, help="dagger: the round (each adds data_dir/control_dagger<N>)")
     t = sub.add_parser("train", help="train the CMVAE or the policies (resumable)")
     t.add_argument("what", choices=("perception", "control"))
     t.add_argument("--epochs", type=int, default=None)

@@ -62,6 +62,10 @@ class ControlData:
     exact_start_p: float = 0.3          # a start is the SITL one (4 m before gate 0, no offsets)
     start_distance_m: tuple[float, float] = (2.5, 8.0)
     start_yaw_deg: float = 20.0
+    driver: str = ""                    # DAgger: a shipped model that flies some segments; the expert labels all
+    driver_p: float = 0.0               # fraction of segments (driver_segment_s long) the driver flies
+    driver_segment_s: float = 3.0
+    round: int = 0                      # DAgger round (1, 2, ...): its flights go to control_dagger<round>
     randomization: bool = True
 
 
@@ -285,7 +289,8 @@ def fly(cfg: ControlData, rng: np.random.Generator, frames: int, keep=lambda rec
         tr = noisy_circular_track(int(rng.integers(0, 2**31)), (-g, g), h)
         return tr, ExpertPilot(tr), Renderer(tr, cam, int(rng.integers(0, 2**31)))
 
-    lap, vehicle = 0, None
+    driver = _driver(cfg)
+    lap, vehicle, by_driver, segment_left = 0, None, False, 0.0
     while len(out["images"]) < frames and not stop():
         if vehicle is None or vehicle.crashed:          # (re)start, hovering before a gate of a fresh track
             track, expert, ren = new_track()
@@ -313,31 +318,63 @@ def fly(cfg: ControlData, rng: np.random.Generator, frames: int, keep=lambda rec
                 push_left, recover_left = rng.uniform(*cfg.perturb_s), cfg.recovery_s
                 push = np.array([rng.uniform(-1, 3), rng.uniform(-2.5, 2.5), rng.uniform(-1, 1),
                                  rng.uniform(-1, 1)], np.float32)
-            rec = {"images": ren.render(st.pos_ned, st.quat_wxyz), "commands": label, "lap": lap,
+            image = ren.render(st.pos_ned, st.quat_wxyz)
+            rec = {"images": image, "commands": label, "lap": lap,
                    "recovery": recover_left > 0, "visible": len(ren.visible_gates(st.pos_ned, st.quat_wxyz)),
                    "pose": np.concatenate([st.pos_ned, st.quat_wxyz]).astype(np.float32)}
             if keep(rec):
                 for k, v in rec.items():
                     out[k].append(v)
             recover_left -= dt
-            vehicle.command(label)
+            segment_left -= dt
+            if segment_left <= 0:
+                by_driver = driver is not None and rng.random() < cfg.driver_p
+                segment_left = cfg.driver_segment_s
+            vehicle.command(driver(image) if by_driver else label)
         vehicle.advance(dt)
     return out
 
 
+def _driver(cfg: ControlData):
+    """DAgger's driver: image -> the model's mixture-mean body command, or None without one."""
+    if not cfg.driver or cfg.driver_p <= 0:
+        return None
+    from models.navigation import load_model
+    from sim_bridge.expert import LABEL_HIGH, LABEL_LOW
+    model = load_model(cfg.driver)
+    return lambda image: np.clip(model.predict(image).mean, LABEL_LOW, LABEL_HIGH)
+
+
+DAGGER = "control_dagger"      # + round: DAgger flights beside "control": states the policy visits, expert labels
+
+
 def control_chunk(cfg: ControlData, seed: int, index: int, n: int) -> dict[str, np.ndarray]:
-    rec = fly(cfg, np.random.default_rng([seed, index]), n)
+    stream = [seed, index, cfg.round] if cfg.driver else [seed, index]  # each DAgger round draws other tracks
+    rec = fly(cfg, np.random.default_rng(stream), n)
     arrays = {k: np.asarray(v[:n]) for k, v in rec.items()}
-    arrays["lap"] = arrays["lap"].astype(np.int64) + index * 10_000   # lap ids unique across chunks
+    lap_base = index * 10_000 + 5_000_000 * cfg.round                   # lap ids unique across chunks and folders
+    arrays["lap"] = arrays["lap"].astype(np.int64) + lap_base
     return arrays
+
+
+def load_control(data_dir: str | Path) -> dict[str, np.ndarray]:
+    """D_c for training: the expert's flights, plus the DAgger flights when they exist."""
+    d = load_chunks(Path(data_dir) / "control")
+    for folder in sorted(Path(data_dir).glob(DAGGER + "*")):
+        extra = load_chunks(folder)
+        d = {k: np.concatenate([d[k], extra[k]]) for k in d}
+    return d
 
 
 def generate_control(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = ControlData(), seed: int = 0,
                      progress: bool = True) -> Path:
-    folder = Path(data_dir) / "control"
+    """D_c in data_dir/control; with a driver in cfg, that round's DAgger flights in control_dagger<round>."""
+    if cfg.driver and cfg.round < 1:
+        raise ValueError(f"a DAgger round must be >= 1, got {cfg.round}")
+    folder = Path(data_dir) / (f"{DAGGER}{cfg.round}" if cfg.driver else "control")
     _check_meta(folder, {"kind": "control", "seed": seed, **asdict(cfg)})
     chunks = math.ceil(cfg.count / cfg.chunk)
-    for i in tqdm(range(chunks), desc="D_c chunks", disable=not progress):
+    for i in tqdm(range(chunks), desc=f"D_c {folder.name} chunks", disable=not progress):
         path = folder / f"chunk_{i:05d}.npz"
         if not path.is_file():
             _save_npz(path, **control_chunk(cfg, seed, i, min(cfg.chunk, cfg.count - i * cfg.chunk)))

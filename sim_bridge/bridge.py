@@ -14,6 +14,7 @@ from typing import Callable
 
 
 from companion import wire
+from companion.camera_feed import open_session
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.camera import Renderer
 from sim_bridge.mavlink_endpoint import MavlinkEndpoint
@@ -24,18 +25,6 @@ from sim_bridge.vehicle import F450
 
 Log = Callable[[str], None]
 SETPOINT_MATCH_TOL = 1e-4   # m/s and rad/s: far below any command change that matters, above float32 round trips
-
-
-def open_zenoh(listen: tuple[str, ...], connect: tuple[str, ...]):
-    """A peer session with multicast scouting off: endpoints are always explicit."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return zenoh.open(conf)
 
 
 class Bridge:
@@ -59,7 +48,7 @@ class Bridge:
         if mission.zenoh.enabled:
             v = mission.vehicle
             try:
-                self.zenoh = open_zenoh(mission.zenoh.listen, mission.zenoh.connect)
+                self.zenoh = open_session(mission.zenoh.connect, mission.zenoh.listen)
             except Exception:
                 self.endpoint.close()
                 raise

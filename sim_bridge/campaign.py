@@ -433,17 +433,9 @@ class _Process:
         return self.proc.poll() is None
 
     def stop(self, timeout: float = 10.0) -> int:
-        import signal
-        import subprocess
+        from sim_bridge.fly import stop_process
 
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return stop_process(self.proc, timeout)
 
 
 class _Recorder:
@@ -465,15 +457,24 @@ class _Recorder:
                       self.session.declare_subscriber(wire.ack_key(vehicle), self._on_ack)]
 
     def _on_pose(self, sample) -> None:
-        d = self._wire.decode_json(sample.payload.to_bytes())
+        try:
+            d = self._wire.decode_json(sample.payload.to_bytes())
+            stamp = int(d["stamp_ns"])
+        except (self._wire.WireError, KeyError, TypeError, ValueError):
+            return                                   # a malformed message is not part of the trajectory
         with self._lock:
-            self.poses[int(d["stamp_ns"])] = d
+            self.poses[stamp] = d
 
     def _on_ack(self, sample) -> None:
-        d = self._wire.decode_json(sample.payload.to_bytes())
-        if d.get("setpoint") is not None:
+        try:
+            d = self._wire.decode_json(sample.payload.to_bytes())
+            stamp = int(d["stamp_ns"])
+            setpoint = None if d.get("setpoint") is None else [float(x) for x in d["setpoint"]]
+        except (self._wire.WireError, KeyError, TypeError, ValueError):
+            return
+        if setpoint is not None:
             with self._lock:
-                self.setpoints[int(d["stamp_ns"])] = [float(x) for x in d["setpoint"]]
+                self.setpoints[stamp] = setpoint
 
     def trajectory(self) -> np.ndarray:
         """[K, 9] rows as ``inprocess.TRAJECTORY_COLUMNS``: pose of every frame, the setpoint acked for it."""

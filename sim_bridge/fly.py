@@ -33,7 +33,8 @@ def _start(args: list[str], prefix: str, lines: list[str]) -> subprocess.Popen:
     return proc
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    """SIGTERM, then SIGKILL after timeout; returns the exit code."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -98,9 +99,9 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
         except KeyboardInterrupt:
             pass
     finally:                                   # both processes end with fly, whatever happened
-        comp_rc = _stop(companion) if companion is not None else 1
+        comp_rc = stop_process(companion) if companion is not None else 1
         time.sleep(0.2)
-        bridge_rc = _stop(bridge)
+        bridge_rc = stop_process(bridge)
     summary = [e for e in referee_events(bridge_lines) if e.get("kind") == "summary"]
     print(f"fly: mission {mission.name} ({'realtime' if realtime else mission.clock.mode})")
     print("fly: referee summary: " + (json.dumps(summary[-1]) if summary else "none (no trial ended)"))

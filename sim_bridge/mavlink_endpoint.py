@@ -369,8 +369,9 @@ class MavlinkEndpoint:
     def _altitude(self, s) -> mavlink.MAVLink_message:
         home_alt = self.autopilot.vehicle.home.alt_m
         agl = -float(s.pos_ned[2])
+        # monotonic, AMSL, local, relative to home, above terrain, bottom clearance (flat ground: AGL twice)
         return self._mav.altitude_encode(int(s.time_s * 1e6), s.alt_msl_m, s.alt_msl_m, agl,
-                                         s.alt_msl_m - home_alt, home_alt, agl)
+                                         s.alt_msl_m - home_alt, agl, agl)
 
     def _autopilot_version(self, _s) -> mavlink.MAVLink_message:
         return self._mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,

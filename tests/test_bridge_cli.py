@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from companion import wire
-from sim_bridge.bridge import open_zenoh
+from companion.camera_feed import open_session
 from conftest import ROOT, write_mission
 
 
@@ -62,7 +62,7 @@ def test_signal_stops_cleanly(start_bridge, sig):
 def test_lagging_subscriber_does_not_stall_realtime(start_bridge):
     """A camera subscriber that takes 0.3 s per frame: sim time still follows wall time."""
     bridge = start_bridge({"camera": {"width": 640, "height": 480}})
-    with open_zenoh((), (bridge.zenoh_endpoint,)) as slow, open_zenoh((), (bridge.zenoh_endpoint,)) as probe:
+    with open_session([bridge.zenoh_endpoint]) as slow, open_session([bridge.zenoh_endpoint]) as probe:
         slow.declare_subscriber(wire.camera_key("f450"), lambda _sample: time.sleep(0.3))
         poses = probe.declare_subscriber(wire.pose_key("f450"), zenoh.handlers.RingChannel(1))
         time.sleep(1.0)

@@ -10,7 +10,7 @@ import zenoh
 from pymavlink import mavutil
 
 from companion import wire
-from sim_bridge.bridge import open_zenoh
+from companion.camera_feed import open_session
 from sim_bridge.world import make_track
 
 mav = mavutil.mavlink
@@ -18,7 +18,7 @@ mav = mavutil.mavlink
 
 def test_frames_arrive_in_order_with_headers(start_bridge):
     bridge = start_bridge({"camera": {"width": 64, "height": 48, "rate_hz": 15.0}})
-    with open_zenoh((), (bridge.zenoh_endpoint,)) as session:
+    with open_session([bridge.zenoh_endpoint]) as session:
         sub = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(256))
         frames = []
         deadline = time.monotonic() + 10
@@ -53,7 +53,7 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> lis
                                    source_component=190)
     try:
         assert m.wait_heartbeat(timeout=10) is not None
-        with open_zenoh((), (bridge.zenoh_endpoint,)) as session:
+        with open_session([bridge.zenoh_endpoint]) as session:
             frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
             referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
             acks = session.declare_publisher(wire.ack_key("f450"))

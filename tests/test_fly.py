@@ -78,10 +78,8 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     assert m and Path(m.group(1)).name == "default-M4.rrd", out[-3000:]
 
 
-# The one-command flight through the real processes with a shipped Bayesian model. It flies M2 (the CMVAE with
-# the 5-member probabilistic ensemble): the shipped M0 (the same with MC dropout) still touches gate 0 or 1 from
-# the default start, so the default mission's M0 does not yet pass this check.
-FLYING_MODEL = "M2"
+# The one-command flight through the real processes with the shipped M0 (MC-dropout CMVAE, 5-member ensemble).
+FLYING_MODEL = "M0"
 
 
 @pytest.mark.timeout(600)
