@@ -1,11 +1,14 @@
 """`python -m models generate|train|evaluate`: data sets, training and evaluation of M0-M4.
 
   python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0]
-  python -m models train perception [--data-dir data] [--epochs 4] [--seed 0] [--out models/weights]
+  python -m models generate dagger --driver M4 --round N   # a shipped model flies, the expert labels
+  python -m models train perception [--data-dir data] [--epochs 8] [--seed 0] [--out models/weights]
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
                             [--dump-predictions FILE.npz]
 Training generates missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
+The shipped weights: train perception; train control; then twice: generate dagger --round N, train control
+(control trains on D_c plus every DAgger round found).
 """
 from __future__ import annotations
 
