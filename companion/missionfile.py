@@ -5,6 +5,7 @@ how to say "file, field, what is allowed". It imports nothing from either side's
 """
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -105,3 +106,42 @@ class Section:
             n = f"{length} " if length is not None else ""
             raise self.error(key, f"must be a list of {n}finite numbers, got {v!r}")
         return [float(x) for x in v]
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def dump_toml(doc: dict[str, Any]) -> str:
+    """TOML text of scalars, lists, tables and arrays of tables: missions written by campaigns and tests."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+
+    def table(name: str, t: dict) -> None:
+        lines.append(f"[{name}]")
+        subs = []
+        for k, v in t.items():
+            if isinstance(v, dict):
+                subs.append((f"{name}.{k}", v, False))
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                subs.extend((f"{name}.{k}", x, True) for x in v)
+            else:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for sub_name, sub, array in subs:
+            if array:
+                lines.append(f"[[{sub_name}]]")
+                lines.extend(f"{k} = {_toml_value(v)}" for k, v in sub.items())
+            else:
+                table(sub_name, sub)
+
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            table(k, v)
+    return "\n".join(lines) + "\n"

@@ -118,8 +118,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     from companion.config import load_config as load_companion
     from sim_bridge.camera import camera_from_mission
     from sim_bridge.inprocess import FlightConfig
-    from sim_bridge.params import Params
-    from sim_bridge.vehicle import Home
+    from sim_bridge.mission import home_from_mission, params_from_mission
 
     path = Path(path) if path else DEFAULT_CONFIG
     doc = load_toml(path)
@@ -160,24 +159,12 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         raise f.error("takeoff_altitude_m", f"must be 0 (the first gate's height) or in [0.5, 100] m, got {takeoff}")
     offboard_after = f.number("offboard_after_s", 6.0, 1.0, 60.0)
     time_limit = f.number("time_limit_s", offboard_after + comp.limits.max_duration_s, offboard_after + 1.0, 86400.0)
-    p = top.sub("params")
-    params = {}
-    for k, v in p.table.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise p.error(k, f"must be a number, got {v!r}")
-        params[k] = float(v)
-    try:
-        Params(params)
-    except (KeyError, ValueError) as e:
-        raise MissionError(path, "params", str(e).strip("'\"")) from None
+    params = params_from_mission(top.sub("params"))
     camera = camera_from_mission(top.sub("camera"))
     if camera.randomization is not None:
         raise MissionError(path, "camera.randomization", "is not used by a campaign: its image noise is "
                                                          "[perturbation] image_noise_std")
-    h = top.sub("home", ["lat_deg", "lon_deg", "alt_m"])
-    d = Home()
-    home = Home(h.number("lat_deg", d.lat_deg, -89, 89), h.number("lon_deg", d.lon_deg, -180, 180),
-                h.number("alt_m", d.alt_m, -500, 9000))
+    home = home_from_mission(top.sub("home"))
     flight = FlightConfig(f.number("physics_hz", 250.0, 250.0, 2000.0), camera, takeoff or None,
                           offboard_after, comp.limits.max_gates, time_limit, params, home)
     pt = top.sub("perturbation", ("start_position_m", "start_yaw_deg", "image_noise_std"))
@@ -358,32 +345,10 @@ def check_sitl(cfg: CampaignConfig) -> None:
                          f"{OFFBOARD_AFTER_S:g} s, got {cfg.flight.offboard_after_s:g}")
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
 def write_toml(path: Path, doc: dict) -> Path:
-    """Scalars, lists and nested tables: enough for ``trial_mission`` (tomllib reads, nothing here writes)."""
-    lines: list[str] = []
+    from companion.missionfile import dump_toml
 
-    def table(prefix: str, t: dict) -> None:
-        subs = [(k, v) for k, v in t.items() if isinstance(v, dict)]
-        if prefix:
-            lines.append(f"[{prefix}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in t.items() if not isinstance(v, dict))
-        for k, v in subs:
-            table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", doc)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(dump_toml(doc))
     return path
 
 

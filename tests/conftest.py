@@ -1,7 +1,6 @@
 """Shared fixtures: free ports, mission files, and the real sim-bridge process."""
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -12,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from companion.missionfile import dump_toml
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -21,43 +22,8 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
 def write_mission(path: Path, doc: dict) -> Path:
-    """A tiny TOML writer for test missions: scalars, lists, tables and arrays of tables."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
-
-    def table(name: str, t: dict):
-        lines.append(f"[{name}]")
-        subs = []
-        for k, v in t.items():
-            if isinstance(v, dict):
-                subs.append((f"{name}.{k}", v))
-            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-                subs.extend((f"[{name}.{k}]", x) for x in v)
-            else:
-                lines.append(f"{k} = {_toml_value(v)}")
-        for sub_name, sub in subs:
-            if sub_name.startswith("["):
-                lines.append(f"[{sub_name}]")
-                lines.extend(f"{k} = {_toml_value(v)}" for k, v in sub.items())
-            else:
-                table(sub_name, sub)
-
-    for k, v in doc.items():
-        if isinstance(v, dict):
-            table(k, v)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(dump_toml(doc))
     return path
 
 
