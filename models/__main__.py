@@ -7,8 +7,9 @@
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
                             [--dump-predictions FILE.npz]
 Training generates missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
-The shipped weights: train perception; train control; then twice: generate dagger --round N, train control
-(control trains on D_c plus every DAgger round found).
+The shipped weights: train perception; train control; then generate dagger --round 1 (driver M4), train control,
+generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control (control
+trains on D_c plus every DAgger round found).
 """
 from __future__ import annotations
 
