@@ -15,7 +15,7 @@ Modes (``[campaign] mode`` or ``--mode``): "inprocess" (``sim_bridge.inprocess``
 pipeline in one process, no Zenoh or MAVLink) and "sitl" (``fly_trial_sitl``: ``sim-bridge run`` and
 ``companion run`` as processes in lockstep on free ports, the mission of each trial is ``trial_mission``: same
 track, start pose, image noise, parameters). Both fly the same trial alike (tests/test_campaign_sitl.py):
-``inprocess_flight`` times the in-process flight as the companion times it. SITL cannot fly the "expert"
+the in-process flight arms on its first frame, as the companion does. SITL cannot fly the "expert"
 (no companion reads ground truth) and keeps each trial's mission, logs and .rrd under out/sitl/.
 """
 from __future__ import annotations
@@ -81,7 +81,7 @@ class CampaignConfig:
                 "flight": {"physics_hz": f.physics_hz, "camera": asdict(f.camera),
                            "takeoff_altitude_m": f.takeoff_altitude_m, "offboard_after_s": f.offboard_after_s,
                            "max_gates": f.max_gates, "time_limit_s": f.time_limit_s, "params": dict(f.params),
-                           "clocks_from_first_frame": True,        # see inprocess_flight
+                           "clocks_from_first_frame": True,        # in-process arms on frame 0, as in SITL
                            "home": asdict(f.home)},
                 "perturbation": {"start_position_m": self.start_position_m, "start_yaw_deg": self.start_yaw_deg,
                                  "image_noise_std": self.image_noise_std},
@@ -220,19 +220,6 @@ def trial_track(level: int, seed: int):
     return make_track(LEVELS[level], seed)
 
 
-def inprocess_flight(flight: "FlightConfig") -> "FlightConfig":
-    """The in-process flight timed as the companion times it, so both modes switch at the same frame.
-
-    The SITL bridge takes one physics step before its first frame and the companion takes off at that
-    frame's stamp (1 / physics_hz), counting offboard_after_s and the time limit from there; in-process the
-    clocks start at 0. Shifting both by one step makes the OFFBOARD switch and the end fall on the same
-    frames (without it SITL switches one frame, 67 ms, later)."""
-    from dataclasses import replace
-
-    step = 1.0 / flight.physics_hz
-    return replace(flight, offboard_after_s=flight.offboard_after_s + step, time_limit_s=flight.time_limit_s + step)
-
-
 def trial_pilot(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
     """The in-process pilot of a trial: the expert, or the model behind the companion's gating."""
     from sim_bridge.inprocess import ExpertReference, ModelPilot, perturbation
@@ -250,7 +237,7 @@ def fly_trial_inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, 
 
     pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
     pilot = trial_pilot(cfg, model, level, seed, trial)
-    return fly_trial(trial_track(level, seed), pilot, inprocess_flight(cfg.flight), pert), pilot
+    return fly_trial(trial_track(level, seed), pilot, cfg.flight, pert), pilot
 
 
 def sitl_workdir(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> Path:

@@ -175,16 +175,18 @@ def fly_trial(track: Track, pilot: Pilot, config: FlightConfig = FlightConfig(),
         pilot.bind(ap.state)
 
     alt = config.takeoff_altitude_m if config.takeoff_altitude_m is not None else track.gates[0].height_m
-    ok, why = ap.arm()
-    if not ok:
-        raise RuntimeError(f"in-process trial: arming refused: {why}")
-    ok, why = ap.takeoff(alt)
-    if not ok:
-        raise RuntimeError(f"in-process trial: {why}")
+
+    def arm_and_take_off() -> None:
+        ok, why = ap.arm()
+        if not ok:
+            raise RuntimeError(f"in-process trial: arming refused: {why}")
+        ok, why = ap.takeoff(alt)
+        if not ok:
+            raise RuntimeError(f"in-process trial: {why}")
 
     period = 1.0 / config.camera.rate_hz
     next_frame_t = 0.0
-    t_arm = vehicle.time_s
+    t_arm = math.inf                 # the SITL bridge steps once, publishes frame 0, and the companion arms then
     offboard = False
     gate_times: list[float] = []
     rows: list[tuple[float, ...]] = []
@@ -207,6 +209,9 @@ def fly_trial(track: Track, pilot: Pilot, config: FlightConfig = FlightConfig(),
             break
         if t + 1e-9 >= next_frame_t:
             next_frame_t += period
+            if t_arm == math.inf:
+                arm_and_take_off()
+                t_arm = t
             s = vehicle.state()
             # Every frame is rendered, and seen by the pilot, from the first one on, as the bridge and the
             # companion do: the renderer's noise and the model's sampling then stay in step with SITL.

@@ -10,16 +10,13 @@ turning) until the referee's gate timeout ends the trial. What must agree:
 - the OFFBOARD switch on the same frame, and the end within two frames;
 - trajectories: RMS position difference over the frames both flew, below ``TOLERANCE_M``.
 
-Tolerance. The flights start alike but not identically: the bridge steps once before its first frame, so SITL
-arms and takes off one physics step (4 ms) after in-process: up to ~2 cm apart while climbing, ~1 mm once
-hovering; ``campaign.inprocess_flight`` shifts the in-process clocks by that step, so the OFFBOARD switch and the
-end fall on the same frames. Both render every frame from the first and the pilot sees every one (the
-companion predicts on take-off frames too), so the image-noise and model-sampling random streams stay in step.
-Measured: about 0.01 m RMS for the random pilot. ``TOLERANCE_M`` = 0.05 m leaves room for that and still fails
-for any real disagreement: a different take-off altitude, start pose, switch frame (0.07 m at 1 m/s), limits,
-gating or random stream. The shipped M4 flies three gates (about 14 m) and reacts to what it sees, so the 4 ms
-take-off offset grows in the closed loop: measured 0.09 m RMS over the flight, 0.12 m after the switch; 0.25 m for
-shipped weights, still well below the 0.5 m a gate's opening leaves either side of the vehicle.
+Tolerance. Both modes step the physics once, publish or render frame 0, and arm and take off on it; both
+render every frame and the pilot sees every one (the companion predicts on take-off frames too), so the
+image-noise and model-sampling random streams stay in step and the OFFBOARD switch falls on the same frame.
+Measured with the shipped M4 over three gates (about 14 m): 0.0055 m RMS, the same end time; with random
+weights about 0.01 m. ``TOLERANCE_M`` = 0.05 m leaves room for float and message timing and still fails for any
+real disagreement: a different take-off altitude, start pose, switch frame (0.07 m at 1 m/s), limits, gating
+or random stream.
 """
 from __future__ import annotations
 
@@ -37,7 +34,7 @@ from conftest import write_mission
 
 MODEL, LEVEL, SEED, TRIAL = "M4", 1, 0, 0
 SHIPPED = not missing_weights(MODEL, DEFAULT_WEIGHTS)
-TOLERANCE_M = 0.25 if SHIPPED else 0.05
+TOLERANCE_M = 0.05
 FRAME_S = 1 / 15
 END_TOLERANCE_S = 2 * FRAME_S
 

@@ -22,7 +22,7 @@ def test_expert_passes_eight_gates_of_the_noise_free_circle():
     tr = r.trajectory
     assert tr.shape[1] == len(TRAJECTORY_COLUMNS)
     assert np.allclose(np.diff(tr[:, 0]), 1 / 15, atol=0.0041)
-    before = tr[:, 0] < cfg.offboard_after_s - 1e-6
+    before = tr[:, 0] < tr[0, 0] + cfg.offboard_after_s - 1e-6      # armed on the first frame, as in SITL
     assert np.isnan(tr[before, 5:]).all() and np.isfinite(tr[~before, 5:]).all()
     assert r.frames == int((~before).sum())
     # takeoff reached the first gate's height before the switch
