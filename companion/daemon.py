@@ -319,7 +319,7 @@ class Daemon:
 
     def _predict(self, image: np.ndarray):
         try:
-            return self.model.predict(np.array(image)), ""      # a writable copy: torch wants one
+            return self.model.predict(image), ""
         except (ValueError, FloatingPointError, RuntimeError) as e:
             return None, f"model failed on this frame: {e}"
 

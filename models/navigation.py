@@ -93,7 +93,9 @@ def check_images(image: np.ndarray) -> np.ndarray:
 
 def images_to_tensor(batch: np.ndarray) -> torch.Tensor:
     """uint8 [B, H, W, 3] -> float [B, 3, H, W] in [-1, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
+    # The float conversion is the one copy, made in numpy: camera frames are read-only views of their payload.
+    x = np.asarray(batch, dtype=np.float32)
+    return torch.from_numpy(x).permute(0, 3, 1, 2).div(127.5).sub_(1.0)
 
 
 class NavigationModel:

@@ -107,3 +107,14 @@ def start_bridge(tmp_path):
     yield _start
     for bp in started:
         bp.stop()
+
+
+@pytest.fixture
+def one_torch_thread():
+    """As in a campaign worker: two torch threads on shared cores mostly spin."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -53,17 +53,6 @@ def campaign_file(tmp_path, **campaign) -> str:
     return str(write_mission(tmp_path / "campaign.toml", doc))
 
 
-@pytest.fixture
-def one_torch_thread():
-    """As in a campaign worker (and fair to the companion process on shared cores)."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def first_setpoint_time(traj: np.ndarray) -> float:
     return float(traj[np.isfinite(traj[:, 5]), 0][0])
 

@@ -94,17 +94,6 @@ def test_bad_pilots_and_configs_fail_clearly():
         FlightConfig(params={"NOT_A_PARAM": 1.0})
 
 
-@pytest.fixture
-def one_torch_thread():
-    """As in a campaign worker: two torch threads on shared cores mostly spin."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_time_limit_and_untrained_model_pilot(one_torch_thread):
     """The real pipeline (untrained networks, seeded) with gating flies until the time limit."""
     import torch
