@@ -1,6 +1,6 @@
 """`python -m models generate|train|evaluate`: data sets, training and evaluation of M0-M4.
 
-  python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0]
+  python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0] [--workers N]
   python -m models generate dagger --driver M4 --round N   # a shipped model flies, the expert labels
   python -m models train perception [--data-dir data] [--epochs 8] [--seed 0] [--out models/weights]
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
@@ -23,6 +23,16 @@ from pathlib import Path
 from models import weights as wt
 
 
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return n
+
+
 def _data_cfgs(args):
     from models import data
     pd, cd = data.PerceptionData(), data.ControlData()
@@ -38,12 +48,12 @@ def cmd_generate(args) -> int:
     pd, cd = _data_cfgs(args)
     t0 = time.perf_counter()
     if args.what == "perception":
-        path = data.generate_perception(args.data_dir, pd, args.seed)
+        path = data.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
     elif args.what == "control":
-        path = data.generate_control(args.data_dir, cd, args.seed)
+        path = data.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
     elif args.what == "dagger":
         path = data.generate_control(args.data_dir, replace(cd, driver=args.driver, driver_p=args.driver_p,
-                                                            round=args.round), args.seed)
+                                                            round=args.round), args.seed, workers=args.workers)
     else:
         path = data.generate_subsets(args.data_dir, cd, args.seed)
     print(f"{args.what} data in {path} ({time.perf_counter() - t0:.0f} s)")
@@ -64,14 +74,14 @@ def cmd_train(args) -> int:
     ckpt = Path(args.ckpt_dir or Path(args.data_dir) / "checkpoints")
     t0 = time.perf_counter()
     if args.what == "perception":
-        data.generate_perception(args.data_dir, pd, args.seed)
+        data.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
         d = data.load_chunks(Path(args.data_dir) / "perception")
         cfg = train.PerceptionConfig() if args.epochs is None else replace(train.PerceptionConfig(), epochs=args.epochs)
         card = train.train_perception(d["images"], d["gate"], args.out, ckpt, cfg, args.seed,
                                       _data_info(Path(args.data_dir) / "perception"))
         print(f"cmvae: {card['file']} in {args.out}, validation {card['validation']}")
     else:
-        data.generate_control(args.data_dir, cd, args.seed)
+        data.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
         d = data.load_control(args.data_dir)
         cmvae, _ = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
         cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
@@ -134,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--ckpt-dir", default=None, help="default DATA_DIR/checkpoints")
     t.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
     for p in (g, t):
-        p.add_argument("--count", type=int, default=None, help="images to generate")
+        p.add_argument("--count", type=_positive, default=None, help="images to generate")
         p.add_argument("--vehicle", choices=("jsbsim", "kinematic"), default=None, help="D_c flights")
+        p.add_argument("--workers", type=_positive, default=None, help="generation processes (default: one per core)")
     e = sub.add_parser("evaluate", help="ECE table of M0-M4 and figures")
     e.add_argument("--weights-dir", default=None)
     e.add_argument("--out", default="data/eval")

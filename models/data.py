@@ -5,8 +5,9 @@ Layout under the data dir (default ./data, never committed):
   control/chunk_NNNNN.npz     images, commands [n,4] (body vx, vy, vz m/s, yaw_rate rad/s), lap [n], recovery [n],
                               visible [n] (gates in view), pose [n,7] (pos NED, quat wxyz)
   subsets/{one,none,several}.npz   200 labelled frames each with exactly one / no / several gates in view
-Chunk i is drawn from numpy.random.default_rng([seed, i]) alone, so an interrupted run resumes where it stopped
-and gives the same files; meta.json in each folder refuses a resume with another config.
+Chunk i is drawn from numpy.random.default_rng([seed, i]) alone, so chunks are made by a pool of processes
+(one per core by default), an interrupted run resumes where it stopped, and the files are the same for any
+number of workers; meta.json in each folder refuses a resume with another config or generator version.
 
 D_p sampling (reference sampler): drone height U[2, 3] m, yaw U[-pi, pi), roll and pitch U[-18, 18] deg; gate at
 r U[0.1, 20] m, theta U[-a, a], psi U[pi/2 - a, pi/2 + a] in the body frame (x = r cos(theta) sin(psi),
@@ -33,6 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 DEFAULT_DIR = Path("data")
+FORMAT = 2                 # generator version, in meta.json: chunks of another version are never mixed in
 _A = math.radians(90.0 * 0.85) / 2
 SUBSET_SIZE = 200
 
@@ -91,6 +93,49 @@ def _save_npz(path: Path, **arrays) -> None:
     os.replace(tmp, path)
 
 
+def default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+_IN_WORKER = False
+
+
+def _init_worker() -> None:
+    global _IN_WORKER
+    import cv2
+    cv2.setNumThreads(1)            # the pool is the parallelism
+    _IN_WORKER = True
+
+
+def _write_chunk(job: tuple) -> int:
+    make_chunk, cfg, seed, i, n, path = job
+    _save_npz(path, **make_chunk(cfg, seed, i, n))
+    return n
+
+
+def _generate(folder: Path, make_chunk, cfg, seed: int, desc: str, progress: bool, workers: int | None) -> None:
+    """Every missing chunk of folder, over a pool of processes: chunk i depends on (cfg, seed, i) alone, so
+    the files are the same for any number of workers, and a run cut off resumes with the chunks it lacks."""
+    sizes = [min(cfg.chunk, cfg.count - i * cfg.chunk) for i in range(math.ceil(cfg.count / cfg.chunk))]
+    jobs = [(make_chunk, cfg, seed, i, n, folder / f"chunk_{i:05d}.npz") for i, n in enumerate(sizes)]
+    jobs = [j for j in jobs if not j[-1].is_file()]
+    workers = max(1, min(default_workers() if workers is None else workers, len(jobs)))
+    with tqdm(total=cfg.count, initial=cfg.count - sum(j[4] for j in jobs), desc=f"{desc} {folder.name}",
+              unit="img", disable=not progress, dynamic_ncols=True) as bar:
+        if workers == 1:
+            for j in jobs:
+                bar.update(_write_chunk(j))
+            return
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+            try:
+                for n in pool.imap_unordered(_write_chunk, jobs):
+                    bar.update(n)
+            except BaseException:
+                pool.terminate()
+                raise
+
+
 def load_chunks(folder: str | Path) -> dict[str, np.ndarray]:
     """All chunk_*.npz of a folder concatenated, in chunk order."""
     files = sorted(Path(folder).glob("chunk_*.npz"))
@@ -121,15 +166,6 @@ def load_subsets(data_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray
 # ---------------------------------------------------------------- geometry
 
 
-def euler_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Body -> NED rotation for ZYX Euler angles."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
-                     [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-                     [-sp, sr * cp, cr * cp]])
-
-
 def _camera(randomization: bool, hz: float = 15.0):
     from sim_bridge.camera import CameraConfig, Randomization
     return CameraConfig(64, 64, 90.0, hz, Randomization() if randomization else None)
@@ -138,50 +174,68 @@ def _camera(randomization: bool, hz: float = 15.0):
 # ---------------------------------------------------------------- D_p
 
 
+def _perception_draws(cfg: PerceptionData, rng: np.random.Generator, m: int) -> dict[str, np.ndarray]:
+    """m candidate D_p poses at once (the reference sampler, vectorised), with the gate centre in NED."""
+    tilt = math.radians(cfg.tilt_deg)
+    d = {"h": rng.uniform(*cfg.height_m, m), "yaw": rng.uniform(-math.pi, math.pi, m),
+         "roll": rng.uniform(-tilt, tilt, m), "pitch": rng.uniform(-tilt, tilt, m),
+         "r": rng.uniform(*cfg.range_m, m), "th": rng.uniform(-_A, _A, m),
+         "ps": rng.uniform(math.pi / 2 - _A, math.pi / 2 + _A, m), "phi": rng.uniform(-math.pi, 0.0, m)}
+    rel = d["r"][:, None] * np.stack([np.cos(d["th"]) * np.sin(d["ps"]), np.sin(d["th"]) * np.sin(d["ps"]),
+                                      np.cos(d["ps"])], 1)                      # gate centre, body frame
+    cr, sr, cp, sp = np.cos(d["roll"]), np.sin(d["roll"]), np.cos(d["pitch"]), np.sin(d["pitch"])
+    cy, sy = np.cos(d["yaw"]), np.sin(d["yaw"])
+    rot = np.stack([np.stack([cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy], 1),
+                    np.stack([cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy], 1),
+                    np.stack([-sp, sr * cp, cr * cp], 1)], 1)                   # body -> NED, (m, 3, 3)
+    d["pos"] = np.stack([np.zeros(m), np.zeros(m), -d["h"]], 1)
+    d["center"] = d["pos"] + np.einsum("mij,mj->mi", rot, rel)
+    d["rel"] = rel
+    cr, sr, cp, sp, cy, sy = (np.cos(d[k] / 2) if f == "c" else np.sin(d[k] / 2)
+                              for k, f in (("roll", "c"), ("roll", "s"), ("pitch", "c"), ("pitch", "s"),
+                                           ("yaw", "c"), ("yaw", "s")))
+    d["quat"] = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                          cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], 1)
+    return d
+
+
 def perception_chunk(cfg: PerceptionData, seed: int, index: int, n: int) -> dict[str, np.ndarray]:
-    """n D_p samples of chunk `index`."""
+    """n D_p samples of chunk `index`: candidates drawn in batches, the first n kept rendered in order."""
     from sim_bridge.camera import Renderer
-    from sim_bridge.vehicle import euler_to_quat
     from sim_bridge.world import GATE_OUTER_M, Gate, Track
     rng = np.random.default_rng([seed, index])
     cam = _camera(cfg.randomization)
-    tilt = math.radians(cfg.tilt_deg)
+    ren = Renderer(Track(gates=()), cam, int(rng.integers(0, 2**31)))
+    th, tv = ren._tan
     images = np.empty((n, 64, 64, 3), np.uint8)
     gates = np.empty((n, 4), np.float32)
     poses = np.empty((n, 7), np.float32)
     k = 0
     while k < n:
-        h = rng.uniform(*cfg.height_m)
-        yaw, roll, pitch = rng.uniform(-math.pi, math.pi), rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt)
-        r, th = rng.uniform(*cfg.range_m), rng.uniform(-_A, _A)
-        ps, phi = rng.uniform(math.pi / 2 - _A, math.pi / 2 + _A), rng.uniform(-math.pi, 0.0)
-        rs = int(rng.integers(0, 2**31))
-        rel = r * np.array([math.cos(th) * math.sin(ps), math.sin(th) * math.sin(ps), math.cos(ps)])
-        pos = np.array([0.0, 0.0, -h])
-        center = pos + euler_matrix(roll, pitch, yaw) @ rel
-        if -center[2] < GATE_OUTER_M / 2 + 0.05:
-            continue
-        gyaw = math.atan2(math.sin(yaw + phi + math.pi / 2), math.cos(yaw + phi + math.pi / 2))
-        ren = Renderer(Track(gates=(Gate(tuple(center), gyaw),)), cam, rs)
-        quat = euler_to_quat(roll, pitch, yaw)
-        if 0 not in ren.visible_gates(pos, quat):
-            continue
-        images[k] = ren.render(pos, quat)
-        gates[k] = (r, th, ps, phi)
-        poses[k] = (*pos, *quat)
-        k += 1
+        d = _perception_draws(cfg, rng, n - k + 16)
+        x, y, z = d["rel"].T              # body frame = camera z, x, y: a centre inside the frustum is in view
+        in_view = (x > 0.05) & (np.abs(y) < th * x) & (np.abs(z) < tv * x)
+        for i in np.flatnonzero(-d["center"][:, 2] >= GATE_OUTER_M / 2 + 0.05):
+            if k == n:
+                break
+            gyaw = math.atan2(math.sin(d["yaw"][i] + d["phi"][i] + math.pi / 2),
+                              math.cos(d["yaw"][i] + d["phi"][i] + math.pi / 2))
+            ren.set_track(Track(gates=(Gate(tuple(d["center"][i]), gyaw),)))
+            pos, quat = d["pos"][i], d["quat"][i]
+            if not in_view[i] and not ren.visible_gates(pos, quat):
+                continue
+            images[k] = ren.render(pos, quat)
+            gates[k] = (d["r"][i], d["th"][i], d["ps"][i], d["phi"][i])
+            poses[k] = (*pos, *quat)
+            k += 1
     return {"images": images, "gate": gates, "pose": poses}
 
 
 def generate_perception(data_dir: str | Path = DEFAULT_DIR, cfg: PerceptionData = PerceptionData(), seed: int = 0,
-                        progress: bool = True) -> Path:
+                        progress: bool = True, workers: int | None = None) -> Path:
     folder = Path(data_dir) / "perception"
-    _check_meta(folder, {"kind": "perception", "seed": seed, **asdict(cfg)})
-    chunks = math.ceil(cfg.count / cfg.chunk)
-    for i in tqdm(range(chunks), desc="D_p chunks", disable=not progress):
-        path = folder / f"chunk_{i:05d}.npz"
-        if not path.is_file():
-            _save_npz(path, **perception_chunk(cfg, seed, i, min(cfg.chunk, cfg.count - i * cfg.chunk)))
+    _check_meta(folder, {"kind": "perception", "seed": seed, "format": FORMAT, **asdict(cfg)})
+    _generate(folder, perception_chunk, cfg, seed, "D_p", progress, workers)
     return folder
 
 
@@ -341,6 +395,9 @@ def _driver(cfg: ControlData):
         return None
     from models.navigation import load_model
     from sim_bridge.expert import LABEL_HIGH, LABEL_LOW
+    if _IN_WORKER:
+        import torch
+        torch.set_num_threads(1)
     model = load_model(cfg.driver)
     return lambda image: np.clip(model.predict(image).mean, LABEL_LOW, LABEL_HIGH)
 
@@ -367,17 +424,15 @@ def load_control(data_dir: str | Path) -> dict[str, np.ndarray]:
 
 
 def generate_control(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = ControlData(), seed: int = 0,
-                     progress: bool = True) -> Path:
+                     progress: bool = True, workers: int | None = None) -> Path:
     """D_c in data_dir/control; with a driver in cfg, that round's DAgger flights in control_dagger<round>."""
     if cfg.driver and cfg.round < 1:
         raise ValueError(f"a DAgger round must be >= 1, got {cfg.round}")
     folder = Path(data_dir) / (f"{DAGGER}{cfg.round}" if cfg.driver else "control")
-    _check_meta(folder, {"kind": "control", "seed": seed, **asdict(cfg)})
-    chunks = math.ceil(cfg.count / cfg.chunk)
-    for i in tqdm(range(chunks), desc=f"D_c {folder.name} chunks", disable=not progress):
-        path = folder / f"chunk_{i:05d}.npz"
-        if not path.is_file():
-            _save_npz(path, **control_chunk(cfg, seed, i, min(cfg.chunk, cfg.count - i * cfg.chunk)))
+    _check_meta(folder, {"kind": "control", "seed": seed, "format": FORMAT, **asdict(cfg)})
+    if cfg.driver:
+        _driver(cfg)                       # a missing or corrupt model fails here, in one clear line
+    _generate(folder, control_chunk, cfg, seed, "D_c", progress, workers)
     return folder
 
 

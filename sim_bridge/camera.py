@@ -14,10 +14,11 @@ camera never smears across the image. OpenCV fills the pixels within half a pixe
 edges are that much bolder than an exact pixel-centre rule would give.
 
 Randomisation (for data generation; drawn from the renderer's seeded Generator, per frame in this order:
-sky colour 3, ground colours 6, brightness 1, gate colours G x 3, blur sigma 1, then the noise):
+11 uniforms (sky colour 3, ground colours 6, brightness 1, blur sigma 1), G x 3 normals (gate colours),
+then the noise):
 ground and sky colours, brightness (scales every colour), per-gate colour jitter, blur (a box filter with
 the variance of a Gaussian of that sigma: much cheaper at 640x480), additive Gaussian pixel noise (drawn
-fresh each frame, H x W x 3 after the list above, up to 160x120; for larger images a 2H x 2W tile drawn at
+fresh each frame up to 160x120, by OpenCV's generator seeded with one integer draw; for larger images a 2H x 2W tile drawn at
 construction and cropped at a random offset, 2 draws, each frame). Without randomisation a frame depends
 on the pose only.
 """
@@ -43,6 +44,8 @@ MAX_SIZE = (1280, 960)
 TEXTURE_SEED = 20240601    # the ground tile is the same for every renderer
 _FRESH_NOISE_PX = 160 * 120    # up to this many pixels noise is drawn fresh each frame, above from a tile
 _SHIFT = 4                 # fillPoly sub-pixel bits
+_GATE_LOCAL = np.concatenate([np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * (GATE_OUTER_M / 2),
+                              np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * (GATE_INNER_M / 2)])
 _R_BC = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])   # camera axes in body frame
 
 
@@ -214,8 +217,10 @@ _CODES = np.linspace(-0.5, 1.5, 256, dtype=np.float32)[:, None]
 
 def _color_texture(pattern: np.ndarray, tones: np.ndarray) -> np.ndarray:
     """The pattern (uint8 codes of values in [-0.5, 1.5]) through a two-tone colour table."""
-    lut = np.clip(tones[0] + _CODES * (tones[1] - tones[0]), 0, 255).astype(np.uint8)
-    return cv2.LUT(pattern, lut[None])
+    lut = tones[0] + _CODES * (tones[1] - tones[0])
+    np.maximum(lut, 0.0, out=lut)
+    np.minimum(lut, 255.0, out=lut)           # (np.clip costs more than both on 768 numbers)
+    return cv2.LUT(pattern, lut.astype(np.uint8)[None])
 
 
 @lru_cache(maxsize=4)
@@ -235,7 +240,7 @@ class Renderer:
             raise ValueError(f"config must be a CameraConfig, got {type(config).__name__}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        self.track, self.config = track, config
+        self.config = config
         self.rng = np.random.default_rng(seed)
         w, h = config.width, config.height
         self.size = (w, h)
@@ -260,14 +265,7 @@ class Renderer:
         self._interp = cv2.INTER_NEAREST if big else cv2.INTER_LINEAR
         self._pattern = _ground_pattern(self._tex_px)
         self._texture = _base_texture(self._tex_px)
-        # Gates: outer contour (4) then inner contour (4) in NED, shape (G, 8, 3).
-        ta = track_arrays(track)
-        a, b = GATE_OUTER_M / 2, GATE_INNER_M / 2
-        sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
-        local = np.concatenate([sq * a, sq * b])                                  # (8, 2) right, up
-        self._centers = ta.centers
-        self._gate_pts = (ta.centers[:, None, :] + local[None, :, 0:1] * ta.rights[:, None, :]
-                          + local[None, :, 1:2] * ta.ups[:, None, :])
+        self._set_gates(track)
         self._look = self._base_look()
         rnd = config.randomization
         self._noise = None
@@ -278,6 +276,23 @@ class Renderer:
             if not rnd.per_frame:
                 self._look = self._draw_look()
         self.last_look = self._look      # colours of the last frame (e.g. to label data)
+
+    def set_track(self, track: Track) -> None:
+        """Draw another track from now on, with the same camera and random stream (cheaper than a new
+        renderer when every frame has its own gates, as in D_p). A look fixed per renderer is drawn anew."""
+        if not isinstance(track, Track):
+            raise ValueError(f"track must be a Track, got {type(track).__name__}")
+        self._set_gates(track)
+        rnd = self.config.randomization
+        self._look = self._draw_look() if rnd is not None and not rnd.per_frame else self._base_look()
+        self.last_look = self._look
+
+    def _set_gates(self, track: Track) -> None:
+        self.track = track
+        ta = track_arrays(track)          # gates: outer contour (4) then inner contour (4) in NED, (G, 8, 3)
+        self._centers = ta.centers
+        self._gate_pts = (ta.centers[:, None, :] + _GATE_LOCAL[None, :, 0:1] * ta.rights[:, None, :]
+                          + _GATE_LOCAL[None, :, 1:2] * ta.ups[:, None, :])
 
     # --- geometry ---------------------------------------------------------------------------------
 
@@ -343,20 +358,22 @@ class Renderer:
     def visible_gates(self, pos_ned, quat_wxyz) -> list[int]:
         """Gates with any part of the frame or opening inside the image, in front of the camera."""
         p, r_nc = self._cam(pos_ned, quat_wxyz)
-        th, tv = self._tan
-        planes = [(np.array([0.0, 0.0, 1.0]), -NEAR_M), (np.array([-1.0, 0.0, th]), 0.0),
-                  (np.array([1.0, 0.0, th]), 0.0), (np.array([0.0, -1.0, tv]), 0.0),
-                  (np.array([0.0, 1.0, tv]), 0.0)]
+        if len(self._centers) == 0:
+            return []
+        pc = (self._gate_pts[:, :4] - p) @ r_nc                             # (G, 4, 3) outer corners
+        side = pc @ self._planes[:3] + self._planes[3]                       # (G, 4, 5), > 0 inside a plane
         vis = []
-        pc = (self._gate_pts[:, :4] - p) @ r_nc
-        for i in range(len(pc)):
+        for i in np.flatnonzero(~(side < 0).all(1).any(1)):    # no frustum plane has all four corners outside
+            if (side[i] > 0).all(1).any():                      # a corner in view: visible without clipping
+                vis.append(int(i))
+                continue
             poly = pc[i]
-            for n, d in planes:
-                poly = _clip_plane(poly, n, d)
+            for k in range(5):
+                poly = _clip_plane(poly, self._planes[:3, k], self._planes[3, k])
                 if len(poly) < 3:
                     break
             else:
-                vis.append(i)
+                vis.append(int(i))
         return vis
 
     def gate_mask(self, pos_ned, quat_wxyz) -> np.ndarray:
@@ -386,20 +403,18 @@ class Renderer:
     def _draw_look(self) -> dict:
         rnd, rng = self.config.randomization, self.rng
         g = len(self._centers)
-        sky = rng.uniform(40, 255, 3)
-        ground = rng.uniform(10, 200, (2, 3))
-        bright = rng.uniform(*rnd.brightness)
-        gates = np.array(GATE_RGB, float) + rng.normal(0.0, rnd.gate_jitter_std, (g, 3))
-        blur = rng.uniform(0.0, rnd.blur_sigma_max) * self.size[0] / 64
-        k = bright if rnd.lighting else 1.0
-        sky = (sky if rnd.sky_colors else np.array(SKY_RGB, float)) * k
-        ground = (ground if rnd.ground_colors else np.array(GROUND_RGB, float)) * k
-        gates = (gates if rnd.gate_jitter else np.tile(np.array(GATE_RGB, float), (g, 1))) * k
+        u = rng.random(11)                    # sky 3, ground 6, brightness 1, blur 1
+        jitter = rng.standard_normal((g, 3)) * rnd.gate_jitter_std
+        lo, hi = rnd.brightness
+        k = lo + (hi - lo) * u[9] if rnd.lighting else 1.0
+        sky = (40.0 + 215.0 * u[:3] if rnd.sky_colors else np.array(SKY_RGB, float)) * k
+        ground = (10.0 + 190.0 * u[3:9].reshape(2, 3) if rnd.ground_colors else np.array(GROUND_RGB, float)) * k
+        gates = (np.array(GATE_RGB, float) + (jitter if rnd.gate_jitter else 0.0)) * k
         texture = self._texture if k == 1.0 and not rnd.ground_colors else self._color_texture(
             ground.astype(np.float32))
-        return {"sky": tuple(float(c) for c in np.clip(sky, 0, 255)), "texture": texture,
-                "gates": [tuple(float(c) for c in col) for col in np.clip(gates, 0, 255)],
-                "blur": blur if rnd.blur else 0.0}
+        return {"sky": tuple(min(255.0, max(0.0, c)) for c in sky.tolist()), "texture": texture,
+                "gates": [tuple(min(255.0, max(0.0, c)) for c in col) for col in np.broadcast_to(gates, (g, 3)).tolist()],
+                "blur": u[10] * rnd.blur_sigma_max * self.size[0] / 64 if rnd.blur else 0.0}
 
     # --- drawing ----------------------------------------------------------------------------------
 
@@ -441,8 +456,10 @@ class Renderer:
             pos, neg = self._noise
             img = cv2.subtract(cv2.add(img, pos[oy:oy + h, ox:ox + w]), neg[oy:oy + h, ox:ox + w])
         elif rnd is not None and rnd.noise and rnd.noise_std > 0:
-            n = self.rng.standard_normal((h, w, 3), dtype=np.float32) * rnd.noise_std
-            img = np.clip(img + np.rint(n), 0, 255).astype(np.uint8)
+            cv2.setRNGSeed(int(self.rng.integers(0, 2**31)))    # OpenCV's generator: 3x numpy's speed here
+            n = np.empty((h, w, 3), np.float32)
+            cv2.randn(n, 0.0, (rnd.noise_std,) * 3)
+            img = cv2.add(img, n, dtype=cv2.CV_8U)                 # rounds and saturates
         return img
 
     def _draw_ground(self, img: np.ndarray, p: np.ndarray, r_nc: np.ndarray, texture: np.ndarray,

@@ -211,6 +211,54 @@ def test_randomisation_off_is_fixed_and_on_is_seeded():
     assert changed[:20].mean() > 0.9 and changed[40:].mean() == 0
 
 
+def test_noise_has_the_configured_std_in_every_channel():
+    cfg = CameraConfig(randomization=Randomization(ground_colors=False, sky_colors=False, lighting=False,
+                                                   gate_jitter=False, blur=False, noise_std=6.0))
+    pose = (EYE, euler_to_quat(0, math.radians(80), 0))             # all sky: one flat colour
+    noisy = Renderer(one_gate(), cfg, seed=4)
+    diff = np.stack([noisy.render(*pose) for _ in range(4)]).astype(float) - np.array(SKY_RGB)
+    assert np.all(np.abs(diff.mean(axis=(0, 1, 2))) < 0.2)
+    assert np.all(np.abs(diff.std(axis=(0, 1, 2)) - 6.0) < 0.2)
+    assert np.all(diff == np.rint(diff))
+
+
+def _visible_by_clipping(r, pos, quat):
+    """Reference: clip every gate's outer square against the five frustum planes."""
+    from sim_bridge.camera import NEAR_M, _clip_plane, quat_to_matrix
+    th, tv = r._tan
+    planes = [((0, 0, 1), -NEAR_M), ((-1, 0, th), 0), ((1, 0, th), 0), ((0, -1, tv), 0), ((0, 1, tv), 0)]
+    r_nc = quat_to_matrix(quat) @ np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    vis = []
+    for i, corners in enumerate(r._gate_pts[:, :4]):
+        poly = (corners - np.asarray(pos)) @ r_nc
+        for n, d in planes:
+            poly = _clip_plane(poly, np.array(n, float), d)
+        if len(poly) >= 3:
+            vis.append(i)
+    return vis
+
+
+def test_visible_gates_agrees_with_clipping_every_gate():
+    rng = np.random.default_rng(5)
+    r = Renderer(make_track("level2", seed=3), CameraConfig(64, 48))
+    for _ in range(1500):
+        pos = (rng.uniform(-12, 12), rng.uniform(-12, 12), -rng.uniform(0.3, 4.0))
+        quat = euler_to_quat(rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-math.pi, math.pi))
+        assert r.visible_gates(pos, quat) == _visible_by_clipping(r, pos, quat)
+
+
+def test_set_track_renders_like_a_new_renderer():
+    pose = (EYE, LEVEL_NORTH)
+    r = Renderer(one_gate(north=30.0), CameraConfig())
+    assert r.visible_gates(*pose) == [0]
+    r.set_track(one_gate(north=4.0, east=1.0))
+    assert np.array_equal(r.render(*pose), Renderer(one_gate(north=4.0, east=1.0)).render(*pose))
+    r.set_track(Track(()))
+    assert r.visible_gates(*pose) == [] and not r.gate_mask(*pose).any()
+    with pytest.raises(ValueError, match="track must be a Track"):
+        r.set_track("circle")
+
+
 def test_inputs_are_checked():
     r = Renderer(one_gate(), CameraConfig())
     with pytest.raises(ValueError, match="pos_ned"):

@@ -36,14 +36,18 @@ def test_perception_samples_match_their_labels():
 
 def test_generation_resumes_and_refuses_another_config(tmp_path):
     cfg = data.PerceptionData(count=20, chunk=10)
-    data.generate_perception(tmp_path, cfg, seed=1, progress=False)
-    first = data.load_chunks(tmp_path / "perception")
-    (tmp_path / "perception" / "chunk_00001.npz").unlink()
-    data.generate_perception(tmp_path, cfg, seed=1, progress=False)
-    again = data.load_chunks(tmp_path / "perception")
+    data.generate_perception(tmp_path / "a", cfg, seed=1, progress=False, workers=2)
+    first = data.load_chunks(tmp_path / "a" / "perception")
+    (tmp_path / "a" / "perception" / "chunk_00001.npz").unlink()
+    data.generate_perception(tmp_path / "a", cfg, seed=1, progress=False, workers=1)
+    again = data.load_chunks(tmp_path / "a" / "perception")
     assert np.array_equal(first["images"], again["images"]) and len(again["images"]) == 20
     with pytest.raises(ValueError, match="another config or seed"):
-        data.generate_perception(tmp_path, cfg, seed=2, progress=False)
+        data.generate_perception(tmp_path / "a", cfg, seed=2, progress=False)
+    data.generate_perception(tmp_path / "b", cfg, seed=1, progress=False, workers=1)   # the pool changes nothing
+    alone = data.load_chunks(tmp_path / "b" / "perception")
+    assert all(np.array_equal(first[k], alone[k]) for k in first)
+    assert len(np.unique(first["images"].reshape(20, -1), axis=0)) == 20
 
 
 @pytest.mark.parametrize("vehicle", ["kinematic", "jsbsim"])
