@@ -191,9 +191,8 @@ def _perception_draws(cfg: PerceptionData, rng: np.random.Generator, m: int) -> 
     d["pos"] = np.stack([np.zeros(m), np.zeros(m), -d["h"]], 1)
     d["center"] = d["pos"] + np.einsum("mij,mj->mi", rot, rel)
     d["rel"] = rel
-    cr, sr, cp, sp, cy, sy = (np.cos(d[k] / 2) if f == "c" else np.sin(d[k] / 2)
-                              for k, f in (("roll", "c"), ("roll", "s"), ("pitch", "c"), ("pitch", "s"),
-                                           ("yaw", "c"), ("yaw", "s")))
+    hr, hp, hy = d["roll"] / 2, d["pitch"] / 2, d["yaw"] / 2
+    cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
     d["quat"] = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
                           cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], 1)
     return d
@@ -201,7 +200,7 @@ def _perception_draws(cfg: PerceptionData, rng: np.random.Generator, m: int) -> 
 
 def perception_chunk(cfg: PerceptionData, seed: int, index: int, n: int) -> dict[str, np.ndarray]:
     """n D_p samples of chunk `index`: candidates drawn in batches, the first n kept rendered in order."""
-    from sim_bridge.camera import Renderer
+    from sim_bridge.camera import NEAR_M, Renderer
     from sim_bridge.world import GATE_OUTER_M, Gate, Track
     rng = np.random.default_rng([seed, index])
     cam = _camera(cfg.randomization)
@@ -214,7 +213,7 @@ def perception_chunk(cfg: PerceptionData, seed: int, index: int, n: int) -> dict
     while k < n:
         d = _perception_draws(cfg, rng, n - k + 16)
         x, y, z = d["rel"].T              # body frame = camera z, x, y: a centre inside the frustum is in view
-        in_view = (x > 0.05) & (np.abs(y) < th * x) & (np.abs(z) < tv * x)
+        in_view = (x > NEAR_M) & (np.abs(y) < th * x) & (np.abs(z) < tv * x)
         for i in np.flatnonzero(-d["center"][:, 2] >= GATE_OUTER_M / 2 + 0.05):
             if k == n:
                 break

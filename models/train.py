@@ -1,7 +1,8 @@
 """Training of the CMVAE (on D_p) and of the control policies (on D_c, encoder frozen), seeded and resumable.
 
 Checkpoints are written after every epoch under `ckpt_dir` and picked up again by a run with the same config and
-seed; the final weights and their cards go to `out_dir` (models/weights/ when shipping).
+seed; the final weights and their cards go to `out_dir` (models/weights/ when shipping), and then the checkpoint
+is removed, so the next run (another DAgger round, other data) starts afresh.
 
 Perception loss: MSE(image) + gate_weight * MSE(gate) + kl_weight * KL, pixels and gate pose in [-1, 1], KL
 summed over the 10 latent dims and averaged over the batch; kl_weight = beta * 10 / (64*64*3) with beta = 8
@@ -101,6 +102,10 @@ class _Checkpoint:
         torch.save({"meta": self.meta, **state}, tmp)
         tmp.replace(self.path)
 
+    def finish(self) -> None:
+        """The weights are written: the next run (say, after a DAgger round) starts afresh."""
+        self.path.unlink(missing_ok=True)
+
 
 def _log(msg: str) -> None:
     tqdm.write(msg)
@@ -199,7 +204,9 @@ def train_perception(images: np.ndarray, gates: np.ndarray, out_dir: str | Path,
             "split": {"train": len(tr), "val": len(va), "val_fraction": cfg.val_fraction, "split_seed": seed},
             "validation": history[-1]["val"] if history else {}, "history": history,
             "training_time_s": round(elapsed, 1), "hardware": wt.hardware()}
-    return wt.save_weights(wt.cmvae_state(model), Path(out_dir) / "cmvae.pt", card)
+    saved = wt.save_weights(wt.cmvae_state(model), Path(out_dir) / "cmvae.pt", card)
+    ck.finish()
+    return saved
 
 
 # ---------------------------------------------------------------- control
@@ -312,7 +319,7 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
               "training_time_s": round(elapsed, 1), "hardware": wt.hardware(),
               "validation": history[-1]["val"] if history else {}}
     out = Path(out_dir)
-    return {
+    saved = {
         "ensemble": wt.save_weights(ens.state_dict(), out / "ensemble.pt",
                                     {"kind": "ensemble", "config": {"members": cfg.members}, **common}),
         "probabilistic": wt.save_weights(single.state_dict(), out / "probabilistic.pt",
@@ -320,3 +327,5 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
         "deterministic": wt.save_weights(det.state_dict(), out / "deterministic.pt",
                                          {"kind": "deterministic", "config": {}, **common}),
     }
+    ck.finish()
+    return saved

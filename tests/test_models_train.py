@@ -33,12 +33,14 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("train")
     images, gates, commands = synthetic(320, 0)
     cfg = train.PerceptionConfig(epochs=1, batch=16)
-    pcard = train.train_perception(images, gates, root / "w", root / "ck", cfg, seed=1, progress=False)
-    cmvae, _ = load_network(root / "w" / "cmvae.pt")
     laps = np.arange(len(images)) // 16
-    ccfg = train.ControlConfig(epochs=2, batch=16, pool=0)
-    ccards = train.train_control(images, commands, laps, cmvae, root / "w", root / "ck", ccfg, seed=1,
-                                 progress=False)
+    with pytest.MonkeyPatch.context() as mp:         # keep the checkpoints, as if cut off after the last epoch
+        mp.setattr(train._Checkpoint, "finish", lambda self: None)
+        pcard = train.train_perception(images, gates, root / "w", root / "ck", cfg, seed=1, progress=False)
+        cmvae, _ = load_network(root / "w" / "cmvae.pt")
+        ccfg = train.ControlConfig(epochs=2, batch=16, pool=0)
+        ccards = train.train_control(images, commands, laps, cmvae, root / "w", root / "ck", ccfg, seed=1,
+                                     progress=False)
     return root, (images, gates, commands, laps), pcard, ccards
 
 
@@ -68,13 +70,26 @@ def test_checkpoint_resumes_and_refuses_another_run(trained, tmp_path):
     root, (images, gates, _, _), pcard, _ = trained
     import shutil
     shutil.copytree(root / "ck", tmp_path / "ck")
+    with pytest.raises(ValueError, match="checkpoint of a different run"):
+        train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
+                               train.PerceptionConfig(epochs=3, batch=32), seed=1, progress=False)
     card2 = train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
                                    train.PerceptionConfig(epochs=2, batch=16), seed=1, progress=False)
     assert [h["epoch"] for h in card2["history"]] == [0, 1, 2]
     assert card2["history"][1] == pcard["history"][1]               # epoch 1 came from the checkpoint
-    with pytest.raises(ValueError, match="checkpoint of a different run"):
-        train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
-                               train.PerceptionConfig(epochs=3, batch=32), seed=1, progress=False)
+    assert not (tmp_path / "ck" / "cmvae.ckpt").exists()
+
+
+def test_a_finished_run_leaves_no_checkpoint_so_the_next_round_trains(trained, tmp_path):
+    root, (images, _, commands, laps), _, _ = trained
+    cmvae, _ = load_network(root / "w" / "cmvae.pt")
+    ccfg = train.ControlConfig(epochs=1, batch=16, pool=0)
+    train.train_control(images, commands, laps, cmvae, tmp_path / "w", tmp_path / "ck", ccfg, seed=1, progress=False)
+    assert not (tmp_path / "ck" / "control.ckpt").exists()
+    more = np.concatenate([commands, commands + 0.1])            # a DAgger round: more data, the same ckpt dir
+    cards = train.train_control(np.concatenate([images, images]), more, np.concatenate([laps, laps + 20]), cmvae,
+                                tmp_path / "w", tmp_path / "ck", ccfg, seed=1, progress=False)
+    assert cards["ensemble"]["split"]["train"] == 2 * 288
 
 
 def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
