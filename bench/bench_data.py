@@ -71,7 +71,8 @@ def rate(generate, count: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--count", type=int, default=12000, help="images per pooled run (a sixth, at least 1000, on one process)")
+    ap.add_argument("--count", type=int, default=12000,
+                    help="images per pooled run (a sixth, at least 1000, on one process)")
     args = ap.parse_args()
     workers = data.default_workers()
     n, one = args.count, max(1000, args.count // 6)

@@ -8,8 +8,8 @@
                             [--dump-predictions FILE.npz]
 Training generates missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
 The shipped weights: train perception; train control; then generate dagger --round 1 (driver M4), train control,
-generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control (control
-trains on D_c plus every DAgger round found).
+generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control, generate
+dagger --round 4 --driver M0, train control (control trains on D_c plus every DAgger round found).
 """
 from __future__ import annotations
 

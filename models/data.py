@@ -18,8 +18,9 @@ gate is in view (Renderer.visible_gates). Randomisation on.
 D_c flights: the ExpertPilot flies noisy circular tracks (a new track every lap; radius noise U[-g, g) with
 g U[0, grn_max], height noise U[0, h) with h U[0, ghn_max]); every frame at the camera rate is labelled with the
 expert's body command. A flight starts hovering before a gate (the SITL start before gate 0, or a random gate,
-distance, offset and yaw) and, after a lap, starts again from rest or flies on into a new track. Recovery: now and then the vehicle is pushed off track by a random command for a while
-(frames not recorded), then the expert's correction is recorded (recovery = 1). The vehicle is the JSBSim F450
+distance, offset and yaw) and, after a lap, starts again from rest or flies on into a new track. Recovery: now
+and then the vehicle is pushed off track by a random command for a while (frames not recorded), then the
+expert's correction is recorded (recovery = 1). The vehicle is the JSBSim F450
 with the Autopilot in OFFBOARD (default), or a first-order kinematic stand-in (vehicle="kinematic").
 """
 from __future__ import annotations

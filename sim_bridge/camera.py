@@ -18,9 +18,9 @@ Randomisation (for data generation; drawn from the renderer's seeded Generator, 
 then the noise):
 ground and sky colours, brightness (scales every colour), per-gate colour jitter, blur (a box filter with
 the variance of a Gaussian of that sigma: much cheaper at 640x480), additive Gaussian pixel noise (drawn
-fresh each frame up to 160x120, by OpenCV's generator seeded with one integer draw; for larger images a 2H x 2W tile drawn at
-construction and cropped at a random offset, 2 draws, each frame). Without randomisation a frame depends
-on the pose only.
+fresh each frame up to 160x120, by OpenCV's generator seeded with one integer draw; for larger images a
+2H x 2W tile drawn at construction and cropped at a random offset, 2 draws, each frame). Without
+randomisation a frame depends on the pose only.
 """
 from __future__ import annotations
 
@@ -44,8 +44,8 @@ MAX_SIZE = (1280, 960)
 TEXTURE_SEED = 20240601    # the ground tile is the same for every renderer
 _FRESH_NOISE_PX = 160 * 120    # up to this many pixels noise is drawn fresh each frame, above from a tile
 _SHIFT = 4                 # fillPoly sub-pixel bits
-_GATE_LOCAL = np.concatenate([np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * (GATE_OUTER_M / 2),
-                              np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * (GATE_INNER_M / 2)])
+_SQUARE = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+_GATE_LOCAL = np.concatenate([_SQUARE * (GATE_OUTER_M / 2), _SQUARE * (GATE_INNER_M / 2)])   # (8, 2) right, up
 _R_BC = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])   # camera axes in body frame
 
 
@@ -412,8 +412,9 @@ class Renderer:
         gates = (np.array(GATE_RGB, float) + (jitter if rnd.gate_jitter else 0.0)) * k
         texture = self._texture if k == 1.0 and not rnd.ground_colors else self._color_texture(
             ground.astype(np.float32))
+        gates = np.broadcast_to(gates, (g, 3)).tolist()
         return {"sky": tuple(min(255.0, max(0.0, c)) for c in sky.tolist()), "texture": texture,
-                "gates": [tuple(min(255.0, max(0.0, c)) for c in col) for col in np.broadcast_to(gates, (g, 3)).tolist()],
+                "gates": [tuple(min(255.0, max(0.0, c)) for c in col) for col in gates],
                 "blur": u[10] * rnd.blur_sigma_max * self.size[0] / 64 if rnd.blur else 0.0}
 
     # --- drawing ----------------------------------------------------------------------------------

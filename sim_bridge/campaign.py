@@ -77,7 +77,7 @@ class CampaignConfig:
     def fingerprint(self) -> dict:
         """The settings that change a trial's result (not which trials run, nor where or how fast)."""
         f = self.flight
-        return {"mode": self.mode, "weights": self.weights or "shipped",
+        return {"mode": self.mode, "weights": self.weights or "shipped", "weights_sha256": weights_digest(self.weights),
                 "flight": {"physics_hz": f.physics_hz, "camera": asdict(f.camera),
                            "takeoff_altitude_m": f.takeoff_altitude_m, "offboard_after_s": f.offboard_after_s,
                            "max_gates": f.max_gates, "time_limit_s": f.time_limit_s, "params": dict(f.params),
@@ -196,6 +196,21 @@ def _networks(weights: str) -> dict:
         else:
             _worker_models[key] = wt.load_networks(weights or None)
     return _worker_models[key]
+
+
+def weights_digest(weights: str) -> dict[str, str]:
+    """{weights file: sha256 from its card}: a results folder is only resumed with the same weights."""
+    if weights == UNTRAINED:
+        return {}
+    from models import weights as wt
+    folder = Path(weights) if weights else wt.DEFAULT_DIR
+    out = {}
+    for card in sorted(folder.glob("*.json")):
+        try:
+            out[card.stem] = json.loads(card.read_text()).get("sha256", "")
+        except (OSError, ValueError):
+            out[card.stem] = "unreadable"
+    return out
 
 
 def navigation_model(name: str, weights: str, seed: int = 0):

@@ -72,6 +72,22 @@ def test_tiny_campaign_writes_all_files_then_resumes(tmp_path, capsys):
     assert "other settings (perturbation)" in capsys.readouterr().err
 
 
+def test_a_folder_is_not_resumed_with_other_weights(tmp_path, capsys):
+    import json
+    import shutil
+
+    from models.weights import DEFAULT_DIR
+    weights = tmp_path / "weights"
+    shutil.copytree(DEFAULT_DIR, weights)
+    cfg_path = tiny(tmp_path, models=["expert"], weights=str(weights))
+    assert cp.main(["--config", cfg_path, "--no-progress"]) == 0
+    card = json.loads((weights / "ensemble.json").read_text())      # retrained weights: another sha256
+    (weights / "ensemble.json").write_text(json.dumps({**card, "sha256": "0" * 64}))
+    capsys.readouterr()
+    assert cp.main(["--config", cfg_path, "--trials", "2", "--no-progress"]) == 2
+    assert "other settings (weights_sha256)" in capsys.readouterr().err
+
+
 def test_results_table_statistics_and_ece(tmp_path):
     def row(model, level, gates, speed, lap=""):
         return {"model": model, "level": str(level), "seed": "0", "trial": "0", "gates_passed": str(gates),
