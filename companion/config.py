@@ -172,7 +172,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     root = Section(path, "", doc)
 
     vehicle = root.string("vehicle", "f450")        # shared with the bridge: names the Zenoh keys
-    if not vehicle or not all(c.isalnum() or c in "_-" for c in vehicle):
+    if not wire.valid_vehicle_name(vehicle):
         raise root.error("vehicle", f"must be a non-empty name of letters, digits, '_' or '-', got {vehicle!r}")
     mission = root.string("name", path.stem)
     seed = root.integer("seed", 0, 0, 2**32 - 1)

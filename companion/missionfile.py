@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Any, Iterable
@@ -145,3 +146,12 @@ def dump_toml(doc: dict[str, Any]) -> str:
         if isinstance(v, dict):
             table(k, v)
     return "\n".join(lines) + "\n"
+
+
+def write_toml(path: str | Path, doc: dict[str, Any]) -> Path:
+    """dump_toml to a file, atomically (a reader never sees half a mission)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(dump_toml(doc))
+    os.replace(tmp, path)
+    return path

@@ -13,11 +13,17 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
 ENCODING_RGB8 = "rgb8"
+
+
+def valid_vehicle_name(vehicle: str) -> bool:
+    """A vehicle name is one key chunk: ASCII letters, digits, '_' or '-'."""
+    return bool(re.fullmatch(r"[A-Za-z0-9_-]+", vehicle))
 
 
 def camera_key(vehicle: str) -> str:

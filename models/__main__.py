@@ -85,9 +85,9 @@ def cmd_train(args) -> int:
         d = data.load_control(args.data_dir)
         cmvae, _ = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
         cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
+        dagger = [_data_info(f) for f in sorted(Path(args.data_dir).glob(data.DAGGER + "*"))]
         cards = train.train_control(d["images"], d["commands"], d["lap"], cmvae, args.out, ckpt, cfg, args.seed,
-                                    {**_data_info(Path(args.data_dir) / "control"),
-                                     "dagger": [_data_info(f) for f in sorted(Path(args.data_dir).glob(data.DAGGER + "*"))]})
+                                    {**_data_info(Path(args.data_dir) / "control"), "dagger": dagger})
         print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()))
     print(f"train {args.what}: {time.perf_counter() - t0:.0f} s")
     return 0

@@ -206,7 +206,7 @@ def perception_chunk(cfg: PerceptionData, seed: int, index: int, n: int) -> dict
     rng = np.random.default_rng([seed, index])
     cam = _camera(cfg.randomization)
     ren = Renderer(Track(gates=()), cam, int(rng.integers(0, 2**31)))
-    th, tv = ren._tan
+    th = tv = 32 / cam.focal_px          # tan of the half field of view (64 x 64, square pixels)
     images = np.empty((n, 64, 64, 3), np.uint8)
     gates = np.empty((n, 4), np.float32)
     poses = np.empty((n, 7), np.float32)

@@ -215,20 +215,19 @@ def train_perception(images: np.ndarray, gates: np.ndarray, out_dir: str | Path,
 @torch.no_grad()
 def encode_all(cmvae: nw.CMVAE, images: np.ndarray, batch: int = 256, dropout_passes: int = 0,
                seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Latent mean and log-variance of every image: [n, 10] with dropout off, or, with dropout_passes P > 0,
-    [n, 1 + P, 10]: the dropout-off pass first, then P MC-dropout passes (seeded)."""
+    """Latent mean and log-variance of every image, [n, 1 + P, 10]: the dropout-off pass first, then
+    P = dropout_passes MC-dropout passes (seeded)."""
     cmvae.eval()
     g = _gen(seed, 0, 7)
     mus, lvs = [], []
-    with torch.no_grad():
-        for i in range(0, len(images), batch):
-            x = images_to_tensor(images[i:i + batch])
-            mu, lv = cmvae.encoder.encode(x, 1, mc_dropout=False)
-            if dropout_passes:
-                mu_d, lv_d = cmvae.encoder.encode(x, dropout_passes, mc_dropout=True, generator=g)
-                mu, lv = torch.cat([mu, mu_d], 1), torch.cat([lv, lv_d], 1)
-            mus.append(mu if dropout_passes else mu[:, 0])
-            lvs.append(lv if dropout_passes else lv[:, 0])
+    for i in range(0, len(images), batch):
+        x = images_to_tensor(images[i:i + batch])
+        mu, lv = cmvae.encoder.encode(x, 1, mc_dropout=False)
+        if dropout_passes:
+            mu_d, lv_d = cmvae.encoder.encode(x, dropout_passes, mc_dropout=True, generator=g)
+            mu, lv = torch.cat([mu, mu_d], 1), torch.cat([lv, lv_d], 1)
+        mus.append(mu)
+        lvs.append(lv)
     return torch.cat(mus), torch.cat(lvs)
 
 
@@ -252,7 +251,6 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
                          f"{len(laps)}")
     tr, va = split_laps(laps, cfg.val_every_lap)
     mu_all, lv_all = encode_all(cmvae, images, dropout_passes=cfg.dropout_passes, seed=seed)
-    mu_all, lv_all = mu_all.reshape(len(images), -1, nw.LATENT_DIM), lv_all.reshape(len(images), -1, nw.LATENT_DIM)
     mu, lv = mu_all[:, 0], lv_all[:, 0]                  # dropout off: validation, and the checkpoint's identity
     y = nw.normalise_commands(torch.from_numpy(np.asarray(commands, dtype=np.float32)))
     torch.manual_seed(seed)

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
 
-from companion.missionfile import MissionError, Section, load_toml
+from companion.missionfile import MissionError, Section, load_toml, write_toml
 
 if TYPE_CHECKING:
     from companion.gating import Limits, Thresholds
@@ -345,13 +345,6 @@ def check_sitl(cfg: CampaignConfig) -> None:
     if not math.isclose(cfg.flight.offboard_after_s, OFFBOARD_AFTER_S):
         raise ValueError(f"campaign mode 'sitl': [flight] offboard_after_s must be the companion's "
                          f"{OFFBOARD_AFTER_S:g} s, got {cfg.flight.offboard_after_s:g}")
-
-
-def write_toml(path: Path, doc: dict) -> Path:
-    from companion.missionfile import dump_toml
-
-    path.write_text(dump_toml(doc))
-    return path
 
 
 def _free_port(kind: int) -> int:

@@ -5,17 +5,16 @@ companion's (``[link]``, ``[model]``, ...), which the companion validates itself
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion import wire
 from companion.missionfile import MissionError, Section, check_tables, load_toml
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
 TOP_LEVEL = ("name", "vehicle", "seed")
-VEHICLE_NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
 @dataclass(frozen=True)
@@ -130,7 +129,7 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
         except ValueError as e:
             raise MissionError(path, name, str(e)) from None
     vehicle = top.string("vehicle", "f450")
-    if not VEHICLE_NAME.fullmatch(vehicle):
+    if not wire.valid_vehicle_name(vehicle):
         raise top.error("vehicle", f"must be letters, digits, '_' or '-' (it names Zenoh keys), got {vehicle!r}")
     return BridgeMission(
         path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicle,

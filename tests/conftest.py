@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.missionfile import dump_toml
+from companion.missionfile import write_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -23,8 +23,7 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 
 
 def write_mission(path: Path, doc: dict) -> Path:
-    path.write_text(dump_toml(doc))
-    return path
+    return write_toml(path, doc)
 
 
 class LoggedProcess:
