@@ -20,6 +20,7 @@ fly: $(STAMP)
 	$(BIN)/sim-bridge fly
 
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

@@ -13,36 +13,36 @@ Run: .venv/bin/python bench/bench_campaign.py [--quick]
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from sim_bridge import campaign as cp  # noqa: E402
-from sim_bridge.inprocess import ExpertReference, ModelPilot, fly_trial, perturbation  # noqa: E402
+from experiments import campaign as cp  # noqa: E402
+from experiments.inprocess import fly_trial, perturbation  # noqa: E402
+from experiments.pool import map_unordered  # noqa: E402
 
 BUDGET_MIN = 60.0
 
 
-class PipelineExpert(ModelPilot):
-    """Runs the model pipeline on every frame (its cost), flies the expert (a full-length trial)."""
+class PipelineExpert:
+    """A decider that runs the model's pipeline on every frame (its cost) and decides as the expert (a
+    full-length trial): the campaign's pilots, from ``trial_pilot``, with the expert's decider wrapped."""
 
-    def __init__(self, model, track, cfg):
-        super().__init__(model, cfg.thresholds, cfg.limits, cfg.setpoint, None)
-        self.expert = ExpertReference(track)
+    def __init__(self, model_decide, expert_decide):
+        self.model, self.expert = model_decide, expert_decide
 
     def bind(self, state_fn):
-        super().bind(state_fn)
         self.expert.bind(state_fn)
 
-    def __call__(self, image, stamp_s):
-        super().__call__(image, stamp_s)
-        return self.expert(image, stamp_s)
+    def __call__(self, image, altitude_m):
+        self.model(image, altitude_m)
+        return self.expert(image, altitude_m)
 
 
 def weights_choice() -> str:
@@ -61,14 +61,13 @@ def one_trial(args: tuple) -> tuple[float, float, int, int]:
     import torch
 
     torch.set_num_threads(1)
-    cfg = cp.load_campaign()
+    cfg = replace(cp.load_campaign(), weights=weights, uncertain_for_s=None)   # the pipeline never ends it
     track = cp.trial_track(1, 0)
     pert = perturbation(0, 1, 0, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
-    if model == "expert":
-        pilot = ExpertReference(track)
-    else:
-        pilot = PipelineExpert(cp.navigation_model(model, weights, pert.seed), track, cfg)
-        pilot.model.predict(np.zeros((64, 64, 3), np.uint8))          # warm-up outside the timing
+    pilot = cp.trial_pilot(cfg, "expert", 1, 0, 0)
+    if model != "expert":
+        cp.navigation_model(model, weights, pert.seed).predict(np.zeros((64, 64, 3), np.uint8))  # warm-up
+        pilot.decide = PipelineExpert(cp.trial_pilot(cfg, model, 1, 0, 0).decide, pilot.decide)
     t0 = time.perf_counter()
     r = fly_trial(track, pilot, cfg.flight, pert)
     return time.perf_counter() - t0, r.sim_time_s, r.frames, r.gates_passed
@@ -97,8 +96,7 @@ def main() -> None:
     eff = 1.0
     if workers > 1 and not quick:
         t0 = time.perf_counter()
-        with mp.get_context("spawn").Pool(workers) as pool:
-            par = pool.map(one_trial, [(cfg.models[0], weights)] * workers)
+        par = list(map_unordered(one_trial, [(cfg.models[0], weights)] * workers, workers))
         wall_par = time.perf_counter() - t0
         eff = walls[cfg.models[0]] * workers / wall_par
         print(f"parallel: {workers} x {cfg.models[0]} trials in {wall_par:.2f} s (incl. process start) against "

@@ -85,8 +85,9 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
 
 def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
     sys.path.insert(0, str(ROOT / "tests"))
-    from companion.daemon import OFFBOARD_AFTER_S
     from conftest import write_mission
+
+    from companion.pilot import OFFBOARD_AFTER_S
 
     mav, zen = free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     doc = {"name": f"bench-{model}", "clock": {"mode": "realtime"}, "camera": {"rate_hz": RATE_HZ},
@@ -174,7 +175,7 @@ def predict_baseline(model: str, weights: Path, n: int = 30) -> float:
 
 def weights_for(model: str, tmp: Path) -> tuple[Path, str]:
     from companion.config import DEFAULT_WEIGHTS
-    from companion.daemon import missing_weights
+    from models.catalog import missing_weights
 
     if not missing_weights(model, DEFAULT_WEIGHTS):
         return DEFAULT_WEIGHTS, "shipped"

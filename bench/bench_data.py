@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from models import data  # noqa: E402
+from experiments import datagen as data  # noqa: E402
 
 
 def naive_perception(cfg: data.PerceptionData, n: int, seed: int = 0) -> np.ndarray:

@@ -16,6 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sim_bridge.autopilot import Autopilot, Mode  # noqa: E402
+from sim_bridge.setpoints import PositionNed, VelocityBody  # noqa: E402
 from sim_bridge.vehicle import F450  # noqa: E402
 
 TARGET_X_REALTIME = 50.0
@@ -54,7 +55,7 @@ def main() -> None:
     ap = hovering_autopilot()
     x_hover = speed(lambda s: fly(ap, s), SIM_S)
 
-    body = lambda: ap.set_offboard_setpoint(8, 1479, velocity=(1.5, 0.0, 0.0), yaw_rate=0.3)  # noqa: E731
+    body = lambda: ap.set_offboard_setpoint(VelocityBody(1.5, 0.0, 0.0, 0.3))  # noqa: E731
     for _ in range(3):
         body()
         fly(ap, 0.05)
@@ -68,18 +69,18 @@ def main() -> None:
     fly(ap, 10.0)
     alt_err = abs(-ap.state().pos_ned[2] - 2.5)
     yaw60 = math.radians(60)
-    turn = lambda: ap.set_offboard_setpoint(1, 0b100111111000, position=(0.0, 0.0, -2.5), yaw=yaw60)  # noqa: E731
+    turn = lambda: ap.set_offboard_setpoint(PositionNed(0.0, 0.0, -2.5, yaw60))  # noqa: E731
     for _ in range(3):
         turn()
         fly(ap, 0.05)
     ap.set_mode(Mode.OFFBOARD)
     fly(ap, 3.0, turn)
-    fly(ap, 3.0, lambda: ap.set_offboard_setpoint(8, 1479, velocity=(1.5, 0.0, 0.0), yaw_rate=0.0))
+    fly(ap, 3.0, lambda: ap.set_offboard_setpoint(VelocityBody(1.5, 0.0, 0.0, 0.0)))
     s = ap.state()
     y = s.euler_rpy[2]
     fwd = math.cos(y) * s.vel_ned[0] + math.sin(y) * s.vel_ned[1]
     rate = math.radians(30)
-    spin = lambda: ap.set_offboard_setpoint(8, 1479, velocity=(0.0, 0.0, 0.0), yaw_rate=rate)  # noqa: E731
+    spin = lambda: ap.set_offboard_setpoint(VelocityBody(0.0, 0.0, 0.0, rate))  # noqa: E731
     fly(ap, 2.0, spin)
     y0, t0 = ap.state().euler_rpy[2], ap.state().time_s
     fly(ap, 2.0, spin)

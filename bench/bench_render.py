@@ -16,8 +16,16 @@ import time
 import cv2
 import numpy as np
 
-from sim_bridge.camera import (GATE_RGB, NEAR_M, SKY_RGB, CameraConfig, Randomization, Renderer, _clip_near,
-                               quat_to_matrix)
+from sim_bridge.camera import (
+    GATE_RGB,
+    NEAR_M,
+    SKY_RGB,
+    CameraConfig,
+    Randomization,
+    Renderer,
+    _clip_near,
+    quat_to_matrix,
+)
 from sim_bridge.world import GATE_INNER_M, GATE_OUTER_M, make_track
 
 R_BC = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])

@@ -17,7 +17,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from companion import wire  # noqa: E402
-from companion.camera_feed import open_session  # noqa: E402
 
 
 def free_tcp_port() -> int:
@@ -36,7 +35,7 @@ def zenoh_latencies(image: np.ndarray, n: int) -> np.ndarray:
         arrival[0] = time.perf_counter()
         got.set()
 
-    with open_session((), [endpoint]) as pub_s, open_session([endpoint]) as sub_s:
+    with wire.open_session((), [endpoint]) as pub_s, wire.open_session([endpoint]) as sub_s:
         sub_s.declare_subscriber("bench/camera", on_frame)
         pub = pub_s.declare_publisher("bench/camera")
         time.sleep(0.5)

@@ -10,7 +10,6 @@ import logging
 import threading
 import time
 from collections import Counter
-from typing import Iterable
 
 import numpy as np
 import zenoh
@@ -18,26 +17,6 @@ import zenoh
 from companion import wire
 
 log = logging.getLogger(__name__)
-
-
-def open_session(endpoints_connect: Iterable[str] = (), endpoints_listen: Iterable[str] = ()) -> zenoh.Session:
-    """A peer session on explicit endpoints only (no multicast scouting: nothing joins by accident)."""
-    connect, listen = list(endpoints_connect), list(endpoints_listen)
-    if not connect and not listen:
-        raise ValueError("open_session needs at least one endpoint to connect to or listen on")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", _json_list(connect))
-    conf.insert_json5("listen/endpoints", _json_list(listen))
-    return zenoh.open(conf)
-
-
-def _json_list(items: list[str]) -> str:
-    for e in items:
-        if not isinstance(e, str) or '"' in e or "/" not in e:
-            raise ValueError(f"bad Zenoh endpoint {e!r}; expected e.g. 'tcp/127.0.0.1:7447'")
-    return "[" + ", ".join(f'"{e}"' for e in items) + "]"
 
 
 class CameraFeed:

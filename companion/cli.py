@@ -10,14 +10,13 @@ import sys
 from pathlib import Path
 
 from companion.missionfile import MissionError
+from models.catalog import MODEL_NAMES
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
-MODELS = ("M0", "M1", "M2", "M3", "M4")
 
 
 def _config(args: argparse.Namespace):
-    from companion.config import load_config
-    from companion.daemon import with_model
+    from companion.config import load_config, with_model
 
     config = load_config(args.mission or DEFAULT_MISSION)
     return with_model(config, getattr(args, "model", None))
@@ -46,11 +45,11 @@ def parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command")
     run = sub.add_parser("run", help="fly the mission (see missions/)")
     run.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    run.add_argument("--model", choices=MODELS, help="navigation model (default: the mission's [model] name)")
+    run.add_argument("--model", choices=MODEL_NAMES, help="navigation model (default: the mission's [model] name)")
     run.set_defaults(func=_run)
     check = sub.add_parser("check", help="validate a mission file and print the resolved config")
     check.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    check.add_argument("--model", choices=MODELS, help="as for run")
+    check.add_argument("--model", choices=MODEL_NAMES, help="as for run")
     check.set_defaults(func=_check)
     demo = sub.add_parser("demo", help="a scripted offboard square (no model needed)")
     demo.add_argument("--mission", help="mission TOML (default missions/default.toml)")

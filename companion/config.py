@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import string
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from companion import wire
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
-from companion.missionfile import COMPANION_TABLES, Section, check_tables, load_toml
+from companion.missionfile import Section, check_tables, load_toml
+from companion.pilot import END_ACTIONS, PilotRules
+from models.catalog import MODEL_NAMES
 
-MODELS = ("M0", "M1", "M2", "M3", "M4")
-FAILSAFE_ACTIONS = ("hold", "land", "return")
 PATH_FIELDS = ("mission", "time", "vehicle", "model")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "models" / "weights"
 
@@ -45,6 +45,7 @@ class ModelConfig:
     weights: Path = DEFAULT_WEIGHTS
     seed: int = 0
     setpoint: str = "mean"          # "mean" (the paper) | "mode"
+    threads: int = 1                # torch threads: the same in SITL and in-process, so both fly alike
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,14 @@ class CompanionConfig:
         return Path(self.logging.rrd.format(mission=self.mission, time=stamp, vehicle=self.vehicle,
                                             model=self.model.name))
 
+    def pilot_rules(self) -> PilotRules:
+        """What the mission pilot (companion/pilot.py) decides by, from this mission's tables."""
+        f, c, lim = self.failsafe, self.camera_feed, self.limits
+        return PilotRules(self.gating, lim.command, self.model.setpoint, self.link.takeoff_altitude_m,
+                          uncertain_action=f.uncertain, uncertain_for_s=f.uncertain_for_s,
+                          camera_stale_s=c.stale_after_s, camera_lost_s=c.hold_after_s, camera_lost_action=f.camera_lost,
+                          mission_end_action=f.mission_end, max_duration_s=lim.max_duration_s, max_gates=lim.max_gates)
+
     def describe(self) -> str:
         """The resolved configuration, one `section.field = value` per line, for `companion check`."""
         lines = [f"# companion configuration from {self.path}", f"name = {self.mission!r}",
@@ -124,22 +133,6 @@ def _show(v) -> str:
     if isinstance(v, tuple):
         return "[" + ", ".join(_show(x) for x in v) + "]"
     return repr(v)
-
-
-def _strings(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
-    v = sec.table.get(key, list(default))
-    if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
-        raise sec.error(key, f"must be a list of non-empty strings, got {v!r}")
-    return tuple(v)
-
-
-def _endpoints(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
-    eps = _strings(sec, key, default)
-    for e in eps:
-        proto, sep, addr = e.partition("/")
-        if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream", "ws") or not addr:
-            raise sec.error(key, f"bad Zenoh endpoint {e!r}; expected e.g. 'tcp/127.0.0.1:7447'")
-    return eps
 
 
 def _band(sec: Section, key: str, default: tuple[float, float], lo: float, hi: float) -> tuple[float, float]:
@@ -190,8 +183,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     key = s.string("key", wire.camera_key(vehicle))
     if not key or any(c in key for c in "*$#?") or key.startswith("/") or key.endswith("/"):
         raise s.error("key", f"must be a plain Zenoh key expression without wildcards, got {key!r}")
-    connect = _endpoints(s, "connect", CameraFeedConfig.connect)
-    listen = _endpoints(s, "listen", ())
+    connect = s.endpoints("connect", CameraFeedConfig.connect)
+    listen = s.endpoints("listen", ())
     if not connect and not listen:
         raise s.error("connect", "needs at least one endpoint in camera_feed.connect or camera_feed.listen")
     stale = s.number("stale_after_s", 0.5, 0.01, 60.0)
@@ -200,7 +193,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
         raise s.error("hold_after_s", f"must be >= stale_after_s ({stale}), got {hold_after}")
     camera = CameraFeedConfig(key, connect, listen, stale, hold_after)
 
-    s = root.sub("model", ["name", "weights", "seed", "setpoint"])
+    s = root.sub("model", ["name", "weights", "seed", "setpoint", "threads"])
     weights = s.string("weights", "")
     wpath = DEFAULT_WEIGHTS if not weights else Path(weights)
     if not wpath.is_absolute():
@@ -208,8 +201,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     if weights and not wpath.is_dir():
         raise s.error("weights", f"directory {str(wpath)!r} does not exist; give a directory of weights "
                                  "or leave it out for the shipped ones")
-    model = ModelConfig(s.choice("name", "M0", MODELS), wpath, s.integer("seed", seed, 0, 2**32 - 1),
-                        s.choice("setpoint", "mean", SETPOINTS))
+    model = ModelConfig(s.choice("name", "M0", MODEL_NAMES), wpath, s.integer("seed", seed, 0, 2**32 - 1),
+                        s.choice("setpoint", "mean", SETPOINTS), s.integer("threads", 1, 1, 64))
 
     s = root.sub("gating", ["std", "latent_dispersion", "action", "slow_factor", "hold_factor", "source"])
     std = s.numbers("std", list(Thresholds.std), length=4)
@@ -231,10 +224,10 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
                                   _band(s, "altitude_m", d.altitude, 0.0, 500.0)))
 
     s = root.sub("failsafe", ["camera_lost", "uncertain", "uncertain_for_s", "mission_end"])
-    failsafe = FailsafeConfig(s.choice("camera_lost", "hold", FAILSAFE_ACTIONS),
-                              s.choice("uncertain", "land", FAILSAFE_ACTIONS),
+    failsafe = FailsafeConfig(s.choice("camera_lost", "hold", END_ACTIONS),
+                              s.choice("uncertain", "land", END_ACTIONS),
                               s.number("uncertain_for_s", 3.0, 0.0, 600.0),
-                              s.choice("mission_end", "land", FAILSAFE_ACTIONS))
+                              s.choice("mission_end", "land", END_ACTIONS))
 
     s = root.sub("logging", ["rrd", "live_url", "app_id", "jpeg_quality"])
     live = s.string("live_url", "")
@@ -252,3 +245,34 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     lockstep = LockstepConfig(s.boolean("enabled", bridge_lockstep), s.string("ack_key", wire.ack_key(vehicle)))
 
     return CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep)
+
+
+# -- writers: the tables load_config reads back into the same values (missions made by programs) ---------
+
+def gating_table(t: Thresholds) -> dict:
+    """The [gating] table of ``t``."""
+    return {"std": list(t.std), "latent_dispersion": t.latent_dispersion, "action": t.action,
+            "slow_factor": t.slow_factor, "hold_factor": t.hold_factor, "source": t.source}
+
+
+def limits_table(lim: MissionLimits) -> dict:
+    """The [limits] table of ``lim`` (command bands as [low, high])."""
+    c = lim.command
+    bands = {k: [c.low[i], c.high[i]] for i, k in enumerate(("vx", "vy", "vz", "yaw_rate"))}
+    return {"max_gates": lim.max_gates, "max_duration_s": lim.max_duration_s, **bands,
+            "altitude_m": list(c.altitude)}
+
+
+def failsafe_table(f: FailsafeConfig) -> dict:
+    """The [failsafe] table of ``f``."""
+    return {"camera_lost": f.camera_lost, "uncertain": f.uncertain, "uncertain_for_s": f.uncertain_for_s,
+            "mission_end": f.mission_end}
+
+
+def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:
+    """The config with `--model` applied (None: unchanged)."""
+    if name is None:
+        return config
+    if name not in MODEL_NAMES:
+        raise ValueError(f"--model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
+    return replace(config, model=replace(config.model, name=name))

@@ -1,9 +1,10 @@
 """The companion daemon: camera frames in, gated body-velocity setpoints out, one Rerun log per flight.
 
-One loop, driven by camera frames: every frame goes through the model and the uncertainty gate; the setpoint
-is sent over MAVSDK and, in lockstep, the frame is acknowledged with it so that the bridge's clock waits for
-us. Phases are decided by frame stamps (sim time), never by wall time, so two lockstep runs of one mission
-switch to offboard, gate and end at the same frames.
+One loop, driven by camera frames: each frame goes to the mission pilot (companion/pilot.py: the model, the
+uncertainty gate and the mission's phases, no I/O); what it decides is sent over MAVSDK first and, in lockstep,
+the frame is then acknowledged with it so that the bridge's clock waits for us; logging comes after. The pilot
+decides by frame stamps (sim time), so two lockstep runs of one mission switch to offboard, gate and end at the
+same frames. Phase changes and the mission's end are published on the companion's status topic.
 
 Start-up: connect, wait for health, then arm and take off BEFORE the first ack (the lockstep bridge keeps sim
 time at 0 until then and serves commands while it waits). A daemon restarted while the vehicle is flying
@@ -13,30 +14,25 @@ flushed, exit 0.
 from __future__ import annotations
 
 import logging
-import math
 import signal
 import sys
 import threading
 import time
 import traceback
-from dataclasses import dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from companion import notify, wire
 from companion.config import CompanionConfig
-from companion.gating import HOVER, Decision, gate_prediction
+from companion.pilot import Command, End, MissionPilot, Phase, PilotError, Step, model_decider
+from models.catalog import missing_weights
 
 log = logging.getLogger(__name__)
 
-OFFBOARD_AFTER_S = 6.0        # sim time from the take-off command to the offboard switch (as models were trained)
-ALTITUDE_TOLERANCE_M = 0.3    # take-off is done within this of the take-off altitude
-TAKEOFF_TIMEOUT_S = 20.0      # sim time to reach the take-off altitude
 LANDING_TIMEOUT_S = 20.0      # sim time to wait for "landed" at the end (frames keep being acked)
 NO_FRAME_WALL_S = 30.0        # wall time without any frame at the end before giving up waiting
-POLICY_FILE = {"M0": "ensemble", "M1": "ensemble", "M2": "ensemble", "M3": "deterministic", "M4": "probabilistic"}
 
 Out = Callable[[str], None]
 
@@ -49,28 +45,11 @@ class _Stopped(Exception):
     """SIGTERM / SIGINT before the vehicle was commanded: nothing to undo."""
 
 
-def missing_weights(name: str, weights_dir: str | Path) -> list[Path]:
-    """The weights files model `name` needs that `weights_dir` lacks (empty: it can be loaded)."""
-    if name not in POLICY_FILE:
-        raise ValueError(f"unknown model {name!r}; known: {', '.join(POLICY_FILE)}")
-    d = Path(weights_dir)
-    need = [d / f"{k}.{ext}" for k in ("cmvae", POLICY_FILE[name]) for ext in ("pt", "json")]
-    return [p for p in need if not p.is_file()]
-
-
-def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:
-    """The config with `--model` applied (None: unchanged)."""
-    if name is None:
-        return config
-    if name not in POLICY_FILE:
-        raise ValueError(f"--model must be one of {', '.join(POLICY_FILE)}, got {name!r}")
-    return replace(config, model=replace(config.model, name=name))
-
-
 def load_navigation_model(config: CompanionConfig):
     """models.navigation.load_model for the configured model; DaemonError naming what is missing."""
-    from models.navigation import load_model
+    from models.navigation import load_model, set_threads
 
+    set_threads(config.model.threads)
     missing = missing_weights(config.model.name, config.model.weights)
     if missing:
         raise DaemonError(f"model {config.model.name}: no weights in {config.model.weights} "
@@ -79,15 +58,6 @@ def load_navigation_model(config: CompanionConfig):
         return load_model(config.model.name, config.model.weights, seed=config.model.seed)
     except ValueError as e:
         raise DaemonError(f"model {config.model.name}: {e}") from None
-
-
-def quantise(setpoint) -> list[float]:
-    """Four finite float32-exact values: what MAVLink carries, so the bridge's arrival check matches exactly."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        sp = np.asarray(setpoint, dtype=np.float64).reshape(-1).astype(np.float32)
-    if sp.shape != (4,) or not np.all(np.isfinite(sp)):          # after the cast: 1e39 is inf in float32
-        sp = np.asarray(HOVER, dtype=np.float32)
-    return [float(x) for x in sp]
 
 
 @dataclass
@@ -110,20 +80,25 @@ class FrameStats:
 
 
 class Bus:
-    """The Zenoh side: latest camera frame, referee events, ground-truth pose, lockstep acks."""
+    """The Zenoh side: latest camera frame, referee events, ground-truth pose and track, lockstep acks.
+
+    Ground truth (pose, track) is for the flight log only: nothing that flies reads it."""
 
     def __init__(self, config: CompanionConfig):
-        from companion.camera_feed import CameraFeed, open_session
+        from companion.camera_feed import CameraFeed
 
         c = config.camera_feed
-        self.session = open_session(c.connect, c.listen)
+        self.session = wire.open_session(c.connect, c.listen)
         self.feed = CameraFeed(self.session, c.key)
         self._lock = threading.Lock()
         self._events: list[dict] = []
         self.pose: dict | None = None
+        self.track: wire.TrackInfo | None = None
         self._subs = [self.session.declare_subscriber(wire.referee_key(config.vehicle), self._on_referee),
-                      self.session.declare_subscriber(wire.pose_key(config.vehicle), self._on_pose)]
+                      self.session.declare_subscriber(wire.pose_key(config.vehicle), self._on_pose),
+                      self.session.declare_subscriber(wire.track_key(config.vehicle), self._on_track)]
         self._acks = (self.session.declare_publisher(config.lockstep.ack_key) if config.lockstep.enabled else None)
+        self._status = self.session.declare_publisher(wire.companion_status_key(config.vehicle))
 
     def _on_referee(self, sample) -> None:
         try:
@@ -140,6 +115,13 @@ class Bus:
         except wire.WireError:
             pass
 
+    def _on_track(self, sample) -> None:
+        if self.track is None:
+            try:
+                self.track = wire.decode_track(sample.payload.to_bytes())
+            except wire.WireError as e:
+                log.warning("track message ignored: %s", e)
+
     def events(self) -> list[dict]:
         with self._lock:
             out, self._events = self._events, []
@@ -148,6 +130,9 @@ class Bus:
     def ack(self, header: wire.FrameHeader, setpoint: list[float] | None) -> None:
         if self._acks is not None:
             self._acks.put(wire.encode_ack(header.seq, header.stamp_ns, setpoint))
+
+    def status(self, stamp_ns: int, kind: str, text: str = "", **fields) -> None:
+        self._status.put(wire.encode_status(stamp_ns, kind, text, **fields))
 
     def close(self) -> None:
         for s in self._subs:
@@ -170,23 +155,22 @@ class Daemon:
         self._plock = threading.Lock()
         self.stats = FrameStats()
         self.summary: dict | None = None
-        self.gates_passed = 0
+        self.pilot: MissionPilot | None = None
         self.flog = None
         self.link = None
         self.bus: Bus | None = None
-        self.offboard = False
-        self.camera_held = False
-        self.hover_sent = False
-        self.hold_since: float | None = None
-        self.t_takeoff: float | None = None
-        self.end_reason = ""
+        self.offboard = False               # what the vehicle was told (the pilot says what it should be)
+        self.end_reason = ""                # why the mission ends: a pilot End's reason, or "signal"
+        self._end_by: End | None = None
+        self._stamp_ns = 0
         self._next_watchdog = 0.0
         self._watchdog_s = notify.watchdog_interval_s()
-        self._link_was_up = True
-        self._end_action: str | None = None
         self._referee_pending: list[dict] = []
         self._time_set = False
-        self.resumed = False
+
+    @property
+    def gates_passed(self) -> int:
+        return self.pilot.gates_passed if self.pilot is not None else 0
 
     # -- reporting ---------------------------------------------------------------------------------------
     def event(self, text: str, level: str = "INFO") -> None:
@@ -201,10 +185,13 @@ class Daemon:
             pending, self._pending = self._pending, []
         referee, self._referee_pending = self._referee_pending, []
         if self.flog is not None:
+            if self.bus is not None and self.bus.track is not None:
+                self.flog.log_track(self.bus.track)            # once; later calls return at once
             for text, level in pending:
                 self.flog.log_text(text, level)
-            for ev in referee:
-                self.flog.log_event(ev)
+            pose = self.bus.pose if self.bus is not None else None
+            for ev in referee:                                  # a marker at the true position of now
+                self.flog.log_event(ev, pose.get("pos_ned") if isinstance(pose, dict) else None)
 
     def _on_signal(self, signum, _frame) -> None:
         self.stop_requested = True
@@ -265,7 +252,7 @@ class Daemon:
                 self.link.takeoff(cfg.link.takeoff_altitude_m)
         except LinkError as e:
             raise DaemonError(str(e)) from None
-        self.resumed = in_air
+        self.pilot = MissionPilot(cfg.pilot_rules(), model_decider(self.model, cfg.pilot_rules()), resumed=in_air)
         self._fly()
         self._end()
         return 0
@@ -279,72 +266,52 @@ class Daemon:
                 break
             frame = self.bus.feed.latest(0.05)
             if frame is None:
-                self._no_frame()
+                step = self.pilot.no_frame(self.bus.feed.seconds_since_frame())
+                if step is not None:
+                    self._apply(step)
                 continue
             header, image = frame
-            t = header.stamp_ns / 1e9
-            if self.t_takeoff is None:
-                self.t_takeoff = t
-            self._frame(header, image, t)
+            self._frame(header, image, header.stamp_ns / 1e9)
         if self.stop_requested:
             self.event("signal: stopping offboard (Hold)")
             self.end_reason = "signal"
 
     def _frame(self, header: wire.FrameHeader, image: np.ndarray, t: float) -> None:
-        cfg, tel = self.config, self.link.telemetry()
+        tel = self.link.telemetry()
         self.stats.seen(header.seq)
-        self._check_link(tel)
-        prediction, failure = self._predict(image)
-        if failure:
-            decision = Decision(HOVER.copy(), "hold", (failure,))
-        else:
-            decision = gate_prediction(prediction, cfg.gating, cfg.limits.command, cfg.model.setpoint,
-                                       tel.altitude_m if math.isfinite(tel.altitude_m) else None)
-        sent = None
-        if not self.offboard:
-            if self._takeoff_done(t, tel):
-                sent = quantise(decision.setpoint)
-                why = "camera back" if self.camera_held else "resumed in the air" if self.resumed else "take-off done"
-                self._start_offboard(sent, why)
-            else:
-                decision = Decision(HOVER.copy(), "hold", ("take-off phase: no setpoint sent",))
-        else:
-            sent = quantise(decision.setpoint)
-            self._send(sent)
-        self.hover_sent = False
-        self._uncertain(decision, t)
-        self._end_by_limits(t)
-        self._log_frame(header, image, t, prediction, decision, tel)
-        self.bus.ack(header, sent)
-
-    def _predict(self, image: np.ndarray):
+        self._stamp_ns = header.stamp_ns
         try:
-            return self.model.predict(image), ""
-        except (ValueError, FloatingPointError, RuntimeError) as e:
-            return None, f"model failed on this frame: {e}"
+            step = self.pilot.frame(image, t, tel.altitude_m, tel.connected, tel.flight_mode)
+        except PilotError as e:
+            raise DaemonError(str(e)) from None
+        self._apply(step)
+        self.bus.ack(header, step.setpoint)
+        self._log_frame(header, image, t, step, tel)
 
-    def _takeoff_done(self, t: float, tel) -> bool:
-        if self.camera_held or self.resumed:
-            return True
-        if t < self.t_takeoff + OFFBOARD_AFTER_S:
-            return False
-        alt = tel.altitude_m
-        if math.isfinite(alt) and alt >= self.config.link.takeoff_altitude_m - ALTITUDE_TOLERANCE_M:
-            return True
-        if t >= self.t_takeoff + TAKEOFF_TIMEOUT_S:
-            raise DaemonError(f"take-off did not reach {self.config.link.takeoff_altitude_m:.1f} m within "
-                              f"{TAKEOFF_TIMEOUT_S:.0f} s of sim time (at {alt:.2f} m)")
-        return False
+    def _apply(self, step: Step) -> None:
+        """Tell the vehicle what the pilot decided, then report it."""
+        phase_before = Phase.OFFBOARD if self.offboard else None
+        if step.command is Command.START_OFFBOARD:
+            self._start_offboard(step.setpoint)
+        elif step.command is Command.SETPOINT and self.offboard:
+            self._send(step.setpoint)
+        elif step.command is Command.STOP_OFFBOARD:
+            self._stop_offboard()
+        for text, level in step.events:
+            self.event(text, level)
+        if step.end is not None:
+            self._ending(step.end)
+        if (phase_before is Phase.OFFBOARD) != self.offboard or step.end is not None:
+            self.bus.status(self._stamp_ns, "phase", step.phase.value, phase=step.phase.value)
 
-    def _start_offboard(self, setpoint: list[float], why: str) -> None:
+    def _start_offboard(self, setpoint: list[float]) -> None:
         from companion.vehicle_link import LinkError
 
         try:
             self.link.start_offboard(setpoint)
         except LinkError as e:
             raise DaemonError(str(e)) from None
-        self.offboard, self.camera_held = True, False
-        self.event(f"{why}: offboard")
+        self.offboard = True
 
     def _send(self, setpoint: list[float]) -> None:
         from companion.vehicle_link import LinkError
@@ -354,80 +321,30 @@ class Daemon:
         except LinkError as e:
             self.event(f"setpoint not sent: {e}", "WARN")
 
-    def _check_link(self, tel) -> None:
-        """After a link loss the vehicle may have left offboard (its failsafe): take it back once it is back."""
-        if not tel.connected:
-            self._link_was_up = False
-            return
-        if not self._link_was_up:
-            self._link_was_up = True
-            if self.offboard and tel.flight_mode != "OFFBOARD":
-                self.event(f"link back with the vehicle in {tel.flight_mode}: restarting offboard", "WARN")
-                self.offboard = False
-                self.camera_held = True          # resume at the next frame without the take-off wait
-
-    def _no_frame(self) -> None:
-        """Stale camera: hover, then the camera-lost failsafe (Hold by default) if it lasts."""
-        if not self.offboard:
-            return
-        age = self.bus.feed.seconds_since_frame()
-        c = self.config.camera_feed
-        if age >= c.hold_after_s:
-            action = self.config.failsafe.camera_lost
-            self.event(f"camera lost: no valid frame for {age:.1f} s -> {action}", "ERROR")
-            if action == "hold":
-                self._stop_offboard()
-                self.camera_held = True
-            else:
-                self.end_reason = "camera_lost"
-                self._end_action = action
-        elif age >= c.stale_after_s and not self.hover_sent:
-            self.hover_sent = True
-            self.event(f"camera stale: no valid frame for {age:.2f} s -> hover", "WARN")
-            self._send(quantise(HOVER))
-
-    def _uncertain(self, decision: Decision, t: float) -> None:
-        if decision.verdict != "hold" or not self.offboard:
-            self.hold_since = None
-            return
-        if self.hold_since is None:
-            self.hold_since = t
-        if t - self.hold_since >= self.config.failsafe.uncertain_for_s:
-            self.event(f"uncertain for {t - self.hold_since:.1f} s ({decision.text}) -> "
-                       f"{self.config.failsafe.uncertain}", "ERROR")
-            self.end_reason = "uncertain"
-            self._end_action = self.config.failsafe.uncertain
-
-    def _end_by_limits(self, t: float) -> None:
-        lim = self.config.limits
-        if self.end_reason:
-            return
-        if self.offboard and t - self.t_takeoff >= lim.max_duration_s:
-            self.end_reason = f"max_duration_s {lim.max_duration_s:g} reached"
-        elif self.gates_passed >= lim.max_gates:
-            self.end_reason = f"max_gates {lim.max_gates} reached"
-
     def _referee(self) -> None:
         for ev in self.bus.events():
             self._referee_pending.append(ev)
             kind = ev.get("kind")
-            if kind == "gate_passed":
-                self.gates_passed += 1
             if kind == "summary":
                 self.summary = ev
                 self.out(f"referee summary: {wire.encode_json(ev).decode()}")
-                if self._commanded and not self.end_reason:
-                    self.end_reason = "referee summary"
             elif kind in ("miss", "crash"):
                 self.event(f"referee: {kind}: {ev.get('detail', '')}", "WARN")
+            end = self.pilot.referee_event(kind) if self._commanded and self.pilot is not None else None
+            if end is not None:
+                self._ending(end)
 
-    def _log_frame(self, header, image, t, prediction, decision, tel) -> None:
+    def _ending(self, end: End) -> None:
+        if not self.end_reason:
+            self.end_reason, self._end_by = end.reason, end
+
+    def _log_frame(self, header, image, t, step: Step, tel) -> None:
         fl = self.flog
         self._set_time(header.seq, t)
         fl.log_image(image)
-        if prediction is not None:
-            fl.log_prediction(prediction)
-        fl.log_decision(decision)
+        if step.prediction is not None:
+            fl.log_prediction(step.prediction)
+        fl.log_decision(step.decision, step.phase.value)
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
         pose = self.bus.pose
         if pose is not None and "pos_ned" in pose:
@@ -445,13 +362,15 @@ class Daemon:
     def _end(self) -> None:
         """Mission end: stop offboard, then the configured action; frames keep being acked while landing."""
         reason = self.end_reason
-        notify.stopping(f"mission end: {reason}")
+        end = self._end_by or End(reason, "hold", reason)          # no End: a signal, offboard stop (Hold) only
+        text = f"mission end ({end.text}): {end.action}"
+        notify.stopping(text)
+        self.bus.status(self._stamp_ns, "mission_end", text, reason=reason, action=end.action)
         if reason == "signal":
             self._stop_offboard()
             return
-        action = self._end_action or self.config.failsafe.mission_end
-        self.event(f"mission end ({reason}): {action}")
-        self._safe_end(action)
+        self.event(text)
+        self._safe_end(end.action)
 
     def _safe_end(self, action: str) -> None:
         """Leave offboard and hold / land / return; never raises (the vehicle's own failsafe is the backstop)."""
@@ -503,10 +422,10 @@ class Daemon:
             t = header.stamp_ns / 1e9
             t_end = t + LANDING_TIMEOUT_S if t_end is None else t_end
             self.stats.seen(header.seq)
+            self.bus.ack(header, None)
             self._set_time(header.seq, t)
             self.flog.log_image(image)
             self.flog.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
-            self.bus.ack(header, None)
             if t >= t_end:
                 self.event(f"not landed after {LANDING_TIMEOUT_S:.0f} s of sim time: leaving it to the autopilot",
                            "WARN")

@@ -12,9 +12,10 @@ import time
 from typing import Callable
 
 from companion.config import CompanionConfig
+from companion.pilot import OFFBOARD_AFTER_S as SETTLE_S
+from companion.pilot import quantise
 
 TURN_RATE = math.radians(45.0)        # rad/s: a 90 degree turn takes 2 s
-SETTLE_S = 6.0                        # sim time from the take-off command to the offboard switch
 LAND_TIMEOUT_S = 30.0
 
 
@@ -57,7 +58,7 @@ def square_setpoint(t: float, speed: float, side_s: float, sides: int) -> list[f
 
 def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides: int = 4, out=None) -> int:
     """Fly the square; 0 when it landed, 1 when the vehicle could not be flown."""
-    from companion.daemon import Bus, quantise
+    from companion.daemon import Bus
     from companion.vehicle_link import LinkError, VehicleLink
 
     for name, v, lo, hi in (("speed", speed, 0.0, 10.0), ("side_s", side_s, 0.1, 60.0), ("sides", sides, 1, 16)):

@@ -1,7 +1,13 @@
 """One Rerun .rrd per flight: what the vehicle saw, believed, decided and did, frame by frame.
 
 Logging is a passenger: a log that cannot be written (bad path, disk full, viewer gone) is reported once
-and then switched off; it never raises into the flight.
+and then switched off; input it cannot show is reported once per kind and counted; it never raises into the
+flight. The daemon logs after the setpoint went out, and every call costs a bounded amount per frame (the
+path so far is re-logged only every few frames; see ``_PathBuffer``). What the log looks like (entity paths,
+colours, the default blueprint) is companion/flight_view.py.
+
+Ground truth (the bridge's pose and track) is logged for people and scoring only; nothing here feeds back
+into the flight.
 """
 from __future__ import annotations
 
@@ -13,56 +19,54 @@ from typing import Callable
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
+
+from companion import flight_view as view
+from companion.flight_view import COMMANDS, ENTITIES, NO_SETPOINT, default_blueprint
+from companion.wire import TrackInfo
+
+__all__ = ["COMMANDS", "ENTITIES", "FlightLog", "default_blueprint"]
 
 log = logging.getLogger(__name__)
 
-COMMANDS = ["vx", "vy", "vz", "yaw_rate"]
-ENTITIES = {
-    "image": "camera/image",
-    "latent": "perception/latent",
-    "gate": "perception/gate_pose",
-    "mean": "commands/mean",
-    "std": "commands/std",
-    "aleatoric": "commands/aleatoric_std",
-    "epistemic": "commands/epistemic_std",
-    "setpoint": "commands/setpoint",
-    "verdict": "gating/verdict",
-    "position": "telemetry/position_ned",
-    "attitude": "telemetry/attitude_deg",
-    "status": "telemetry/status",
-    "vehicle": "world/vehicle",
-    "trajectory": "world/trajectory",
-    "truth": "world/truth",
-    "events": "events/referee",
-}
-_LEVEL = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.ERROR}
+FLYING_PHASES = ("offboard", "uncertain")     # the mission pilot's phases in which a setpoint is sent
+DEFAULT_HFOV_DEG = 90.0                        # the bridge's default camera, until its track message says
+PATH_EVERY_MIN = 5                             # frames between re-logs of the whole path, at least
+PATH_EVERY_FRACTION = 32                       # ... and at least 1/32 of its length: O(32 n) points in all
+_LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN}
 
 
-def default_blueprint() -> rrb.Blueprint:
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial2DView(origin="camera", name="camera"),
-                         # the trajectory is logged a segment per frame; the view shows all of them so far
-                         rrb.Spatial3DView(origin="world", name="trajectory (NED)", time_ranges=rrb.VisibleTimeRange(
-                             "frame", start=rrb.TimeRangeBoundary.infinite(),
-                             end=rrb.TimeRangeBoundary.cursor_relative()))),
-            rrb.Vertical(rrb.TimeSeriesView(origin="commands", name="commands and uncertainty"),
-                         rrb.TimeSeriesView(origin="telemetry", name="telemetry"),
-                         rrb.TensorView(origin="perception/latent", name="latent samples")),
-            rrb.Vertical(rrb.TextLogView(origin="gating", name="gating"),
-                         rrb.TextLogView(origin="telemetry/status", name="mode"),
-                         rrb.TextLogView(origin="events", name="referee")),
-            column_shares=[2, 3, 2],
-        ),
-        collapse_panels=True,
-    )
+class _PathBuffer:
+    """The flown path in a growing float32 array: appending is O(1), a strip is a view."""
+
+    def __init__(self, capacity: int = 1024):
+        self._pts = np.empty((capacity, 3), np.float32)
+        self.n = 0
+        self.logged_n = 0             # length at the last whole-path log
+
+    def append(self, p: np.ndarray) -> None:
+        if self.n == len(self._pts):
+            self._pts = np.concatenate([self._pts, np.empty_like(self._pts)])
+        self._pts[self.n] = p
+        self.n += 1
+
+    def whole_due(self) -> bool:
+        return self.n - self.logged_n >= max(PATH_EVERY_MIN, self.n // PATH_EVERY_FRACTION)
+
+    def whole(self) -> np.ndarray:
+        self.logged_n = self.n
+        return self._pts[:self.n]
+
+    def tail(self) -> np.ndarray:
+        """From the last point of the last whole path to now (two points at least, when there are two)."""
+        return self._pts[max(0, min(self.logged_n, self.n - 1) - 1):self.n]
 
 
 class FlightLog:
     """Per-flight Rerun recording on the "frame" and "sim_time" timelines.
 
-    Call set_time(frame, sim_time_s) first for every frame, then the log_* calls that apply.
+    Per frame call set_time(frame, sim_time_s) first, then those that apply in this order: log_image,
+    log_prediction, log_decision (its plots use the prediction logged for this frame), log_telemetry,
+    log_truth. log_track, log_event and log_text whenever they come (after a set_time).
     """
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,
@@ -70,11 +74,23 @@ class FlightLog:
         self.path = None if path is None else Path(path)
         self.jpeg_quality = jpeg_quality
         self.failed: str | None = None         # the first error, once the log gave up
+        self.rejected: dict[str, int] = {}     # input that could not be shown, by kind
         self._on_error = on_error or (lambda msg: log.error("%s", msg))
-        self._last_pos: np.ndarray | None = None
-        self._status: str | None = None
-        self._bad: set[str] = set()
         self._closed = False
+        self._statics: dict[str, list] = {}    # replayed into a live viewer that connects later
+        self._slock = threading.Lock()
+        # per-frame state
+        self._pred: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # mean, std, epistemic std
+        self._path = _PathBuffer()
+        self._last_pos: np.ndarray | None = None
+        self._truth: np.ndarray | None = None
+        self._status: str | None = None
+        self._gating: str | None = None
+        self._lanes: dict[str, str] = {}
+        self._markers: tuple[list, list, list] = ([], [], [])      # positions, colours, labels
+        self._track_logged = False
+        self._hfov_deg = DEFAULT_HFOV_DEG
+        self._pinhole_key: tuple | None = None
         # Two streams, not one stream with two sinks: a viewer that is gone must not stall or cut the file.
         self._recs: dict[str, rr.RecordingStream] = {}
         recording_id = str(uuid.uuid4())      # one recording, whichever sinks see it
@@ -86,7 +102,8 @@ class FlightLog:
                 self._recs["file"] = rec
             except Exception as e:             # noqa: BLE001 -- any failure of the log must stay in the log
                 self._fail("file", e)
-        self._static()
+        for entity, archetypes in view.static_styles():
+            self._log_static(entity, *archetypes)
         if live_url:                            # connecting waits up to 5 s for a viewer: not on the flight's time
             threading.Thread(target=self._connect_live, args=(app_id, recording_id, live_url),
                              name="flight-log-live", daemon=True).start()
@@ -95,14 +112,18 @@ class FlightLog:
         try:
             rec = rr.RecordingStream(app_id, recording_id=recording_id)
             rec.connect_grpc(url, default_blueprint=default_blueprint())
-            self._static_into(rec)
+            with self._slock:                  # what was static so far, then every log call from now on
+                for entity, archetypes in self._statics.items():
+                    for a in archetypes:
+                        rec.log(entity, a, static=True)
+                keep = not self._closed
+                if keep:
+                    self._recs["live"] = rec
         except Exception as e:                 # noqa: BLE001
             self._on_error(f"flight log (live viewer {url}) disabled: {type(e).__name__}: {e}")
             return
-        if self._closed:
+        if not keep:
             _let_go(rec)
-        else:
-            self._recs["live"] = rec            # from now on every log call goes here too
 
     # -- plumbing ---------------------------------------------------------------------------------------
     def _fail(self, sink: str, e: BaseException) -> None:
@@ -113,35 +134,42 @@ class FlightLog:
             self.failed = msg
         self._on_error(msg)
 
-    def _log(self, entity: str, *archetypes, static: bool = False) -> None:
+    def _log(self, entity: str, *archetypes) -> None:
         for sink, rec in list(self._recs.items()):
             try:
                 for a in archetypes:
-                    rec.log(entity, a, static=static)
+                    rec.log(entity, a)
             except Exception as e:             # noqa: BLE001
                 self._fail(sink, e)
+
+    def _log_static(self, entity: str, *archetypes) -> None:
+        with self._slock:
+            self._statics[entity] = list(archetypes)
+            for sink, rec in list(self._recs.items()):
+                try:
+                    for a in archetypes:
+                        rec.log(entity, a, static=True)
+                except Exception as e:         # noqa: BLE001
+                    self._fail(sink, e)
 
     @property
     def enabled(self) -> bool:
         return bool(self._recs)
 
-    def _static(self) -> None:
-        for sink, rec in list(self._recs.items()):
-            try:
-                self._static_into(rec)
-            except Exception as e:             # noqa: BLE001
-                self._fail(sink, e)
+    def _bad_input(self, what: str, e: BaseException) -> None:
+        """Input the log cannot show: counted, reported once per kind, the log goes on."""
+        self.rejected[what] = self.rejected.get(what, 0) + 1
+        if self.rejected[what] == 1:
+            self._on_error(f"flight log: cannot log {what}: {type(e).__name__}: {e}")
 
-    @staticmethod
-    def _static_into(rec: rr.RecordingStream) -> None:
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)     # NED: x north, y east, z down
-        for key in ("mean", "std", "aleatoric", "epistemic", "setpoint"):
-            rec.log(ENTITIES[key], rr.SeriesLines(names=COMMANDS), static=True)
-        rec.log(ENTITIES["position"], rr.SeriesLines(names=["north", "east", "down"]), static=True)
-        rec.log(ENTITIES["attitude"], rr.SeriesLines(names=["roll", "pitch", "yaw"]), static=True)
+    def _lane(self, key: str, state: str) -> None:
+        if self._lanes.get(key) != state:
+            self._lanes[key] = state
+            self._log(ENTITIES[key], rr.StateChange(state=state))
 
     # -- per frame --------------------------------------------------------------------------------------
     def set_time(self, frame: int, sim_time_s: float) -> None:
+        self._pred = None
         for sink, rec in list(self._recs.items()):
             try:
                 rec.set_time("frame", sequence=int(frame))
@@ -150,83 +178,177 @@ class FlightLog:
                 self._fail(sink, e)
 
     def log_image(self, image: np.ndarray) -> None:
+        """The camera frame, JPEG, under the camera's pinhole (so the 3D view shows it in the frustum)."""
         if not self._recs:
             return
         try:
-            img = rr.Image(np.asarray(image), color_model="RGB").compress(jpeg_quality=self.jpeg_quality)
+            a = np.asarray(image)
+            img = rr.Image(a, color_model="RGB").compress(jpeg_quality=self.jpeg_quality)
+            self._pinhole(a.shape[1], a.shape[0])
         except Exception as e:                 # noqa: BLE001 -- a bad frame is the caller's bug, not a crash
             self._bad_input("image", e)
             return
         self._log(ENTITIES["image"], img)
 
+    def _pinhole(self, width: int, height: int) -> None:
+        key = (width, height, self._hfov_deg)
+        if key != self._pinhole_key:
+            self._pinhole_key = key
+            self._log_static(ENTITIES["pinhole"], view.pinhole(width, height, self._hfov_deg))
+
     def log_prediction(self, prediction) -> None:
-        """Latent samples, mixture mean, total / aleatoric / epistemic std per command, gate pose if any."""
+        """Latent samples, the std per command (total, aleatoric, epistemic) and the gate pose if any; the
+        mixture mean and bands go into this frame's command plots (log_decision)."""
         if not self._recs:
             return
         try:
-            self._log(ENTITIES["latent"], rr.Tensor(np.asarray(prediction.latent, np.float32),
-                                                    dim_names=["sample", "latent"]))
-            self._log(ENTITIES["mean"], rr.Scalars(_finite(prediction.mean)))
-            self._log(ENTITIES["std"], rr.Scalars(_std(prediction.variance)))
-            self._log(ENTITIES["aleatoric"], rr.Scalars(_std(prediction.aleatoric)))
-            self._log(ENTITIES["epistemic"], rr.Scalars(_std(prediction.epistemic)))
-            gate = getattr(prediction, "gate_pose", None)
-            if gate is not None:
-                self._log(ENTITIES["gate"], rr.Scalars(_finite(gate)))
+            mean, total = _flat(prediction.mean), _std(prediction.variance)
+            alea, epi = _std(prediction.aleatoric), _std(prediction.epistemic)
+            if not (len(mean) == len(total) == len(alea) == len(epi) == len(COMMANDS)):
+                raise ValueError(f"expected {len(COMMANDS)} commands, got mean {mean.shape}, std {total.shape}")
+            latent = rr.Tensor(np.asarray(prediction.latent, np.float32), dim_names=["sample", "latent"])
         except Exception as e:                 # noqa: BLE001
             self._bad_input("prediction", e)
+            return
+        self._pred = (mean, total, epi)
+        self._log(ENTITIES["latent"], latent)
+        self._log(ENTITIES["std"], rr.Scalars(np.concatenate([total, alea, epi])))
+        gate = getattr(prediction, "gate_pose", None)
+        if gate is not None:
+            self._log(ENTITIES["gate"], rr.Scalars(_flat(gate)))
 
-    def log_decision(self, decision) -> None:
-        """Gating verdict and reasons as text, and the setpoint actually sent."""
-        self._log(ENTITIES["verdict"], rr.TextLog(decision.text, level=_LEVEL.get(decision.verdict)))
-        self._log(ENTITIES["setpoint"], rr.Scalars(_finite(decision.setpoint)))
-
-    def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool) -> None:
-        """Position and attitude as series, mode/armed as text on change, the 3D trajectory so far."""
+    def log_decision(self, decision, phase: str | None = None) -> None:
+        """One plot row per command (setpoint sent, mean, bands), the verdict and phase lanes, and the verdict's
+        text on change. ``phase``: the mission pilot's phase (None: flying); outside offboard nothing is sent,
+        so the verdict lane says "no setpoint" and its text is DEBUG, not an alarm."""
         if not self._recs:
             return
         try:
-            p = _finite(position_ned)
-            self._log(ENTITIES["position"], rr.Scalars(p))
-            self._log(ENTITIES["attitude"], rr.Scalars(_finite(attitude_deg)))
-            status = f"{mode} {'armed' if armed else 'disarmed'}"
-            if status != self._status:
-                self._status = status
-                self._log(ENTITIES["status"], rr.TextLog(status))
-            prev = self._last_pos if self._last_pos is not None else p
-            self._last_pos = p
-            self._log(ENTITIES["vehicle"], rr.Points3D([p], radii=0.15))
-            # one segment per frame (constant cost); the blueprint's time range shows the whole path
-            self._log(ENTITIES["trajectory"], rr.LineStrips3D([np.stack([prev, p])]))
+            flying = phase is None or phase in FLYING_PHASES
+            sp = _flat(decision.setpoint) if flying else np.full(len(COMMANDS), np.nan)
+            if len(sp) != len(COMMANDS):
+                raise ValueError(f"setpoint must have {len(COMMANDS)} values, got {len(sp)}")
+            verdict, text = str(decision.verdict), str(decision.text)
+        except Exception as e:                 # noqa: BLE001
+            self._bad_input("decision", e)
+            return
+        if self._pred is not None:
+            mean, std, epi = self._pred
+            rows = np.stack([sp, mean, mean + 2 * std, mean - 2 * std, mean + 2 * epi, mean - 2 * epi], axis=1)
+        else:
+            rows = np.full((len(COMMANDS), len(view.SERIES)), np.nan)
+            rows[:, 0] = sp
+        for i, c in enumerate(COMMANDS):
+            self._log(ENTITIES[f"cmd_{c}"], rr.Scalars(rows[i]))
+        self._lane("verdict", verdict if flying else NO_SETPOINT)
+        if phase is not None:
+            self._lane("phase", str(phase))
+        if text != self._gating:
+            self._gating = text
+            if not flying:
+                level = rr.TextLogLevel.DEBUG
+            elif verdict == "hold" and self._pred is None:       # the model gave nothing: a failure
+                level = rr.TextLogLevel.ERROR
+            else:
+                level = _LEVELS.get(verdict, rr.TextLogLevel.WARN)
+            self._log(ENTITIES["gating"], rr.TextLog(text, level=level))
+
+    def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool) -> None:
+        """Position and attitude as series, mode/armed as text on change, the vehicle's pose, the path so far."""
+        if not self._recs:
+            return
+        try:
+            p, att = _flat(position_ned), _flat(attitude_deg)
+            if len(p) != 3 or len(att) != 3:
+                raise ValueError(f"position and attitude must have 3 values, got {len(p)} and {len(att)}")
         except Exception as e:                 # noqa: BLE001
             self._bad_input("telemetry", e)
+            return
+        self._log(ENTITIES["position"], rr.Scalars(p))
+        self._log(ENTITIES["attitude"], rr.Scalars(att))
+        status = f"{mode} {'armed' if armed else 'disarmed'}"
+        if status != self._status:
+            self._status = status
+            self._log(ENTITIES["status"], rr.TextLog(status, level=rr.TextLogLevel.INFO))
+        if not np.all(np.isfinite(p)):          # no position yet: nothing to draw
+            return
+        self._last_pos = p
+        q = view.quat_xyzw(*att) if np.all(np.isfinite(att)) else [0.0, 0.0, 0.0, 1.0]
+        self._log(ENTITIES["vehicle"], rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q)))
+        self._path.append(p)
+        if self._path.whole_due():
+            self._log_path()
+        self._log(ENTITIES["trajectory_tail"], rr.LineStrips3D([self._path.tail()]))     # styles: static
+
+    def _log_path(self) -> None:
+        self._log(ENTITIES["trajectory"], rr.LineStrips3D([self._path.whole()]))
 
     def log_truth(self, position_ned) -> None:
         """Ground-truth position from the bridge (scoring only; never used to fly)."""
-        self._log(ENTITIES["truth"], rr.Points3D([_finite(position_ned)], radii=0.1, colors=[(0, 200, 0)]))
+        try:
+            p = _flat(position_ned)
+            if len(p) != 3:
+                raise ValueError(f"position must have 3 values, got {len(p)}")
+        except Exception as e:                 # noqa: BLE001
+            self._bad_input("truth", e)
+            return
+        self._truth = p
+        self._log(ENTITIES["truth"], rr.Points3D([p]))
 
-    def log_event(self, event: dict) -> None:
-        """A referee event: kind plus the rest of the message as text."""
+    def log_track(self, track: TrackInfo) -> None:
+        """The bridge's track, static, once: each gate's frame bars and a labelled centre (ground truth)."""
+        if self._track_logged:
+            return
+        self._track_logged = True
+        try:
+            bars = view.gate_bars(track.centers_ned, track.yaws_rad, track.inner_m, track.outer_m)
+            labels = view.gate_labels(track.centers_ned)
+        except Exception as e:                 # noqa: BLE001
+            self._bad_input("track", e)
+            return
+        self._log_static(ENTITIES["gates"], bars)
+        self._log_static(ENTITIES["gate_ids"], labels)
+        if track.camera_hfov_deg is not None:
+            self._hfov_deg = float(track.camera_hfov_deg)
+            if self._pinhole_key is not None:
+                self._pinhole(*self._pinhole_key[:2])
+        self.log_text(f"track {track.name}: {len(track.centers_ned)} gates", "INFO")
+
+    def log_event(self, event: dict, position_ned=None) -> None:
+        """A referee event as text, and as a marker where it happened: ``position_ned`` (the true position
+        then), else the last true or telemetry position."""
         kind = str(event.get("kind", "?"))
         rest = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "stamp_ns"))
         level = rr.TextLogLevel.ERROR if kind in ("crash", "miss") else rr.TextLogLevel.INFO
         self._log(ENTITIES["events"], rr.TextLog(f"{kind}: {rest}" if rest else kind, level=level))
+        try:
+            where = _flat(position_ned) if position_ned is not None else (
+                self._truth if self._truth is not None else self._last_pos)
+            if where is None or len(where) != 3 or not np.all(np.isfinite(where)):
+                return
+            label = kind if kind == "summary" else f"{kind} {event.get('gate', '')}".strip()
+        except Exception as e:                 # noqa: BLE001
+            self._bad_input("event position", e)
+            return
+        pos, colors, labels = self._markers
+        pos.append(where)
+        colors.append(view.EVENT_COLORS.get(kind, (200, 200, 200)))
+        labels.append(label)
+        self._log(ENTITIES["markers"], rr.Points3D(np.stack(pos), radii=0.25, colors=colors, labels=labels,
+                                                   show_labels=False))      # labels on hover: laps overlap
 
     def log_text(self, text: str, level: str = "INFO") -> None:
-        self._log("events/companion", rr.TextLog(text, level=level))
-
-    def _bad_input(self, what: str, e: BaseException) -> None:
-        """Input the log cannot show: reported once per kind, the log goes on."""
-        if what not in self._bad:
-            self._bad.add(what)
-            self._on_error(f"flight log: cannot log {what}: {type(e).__name__}: {e}")
+        self._log(ENTITIES["companion"], rr.TextLog(text, level=level))
 
     def close(self) -> None:
-        """Flush and finish the file: after this it is complete and readable. Idempotent.
+        """The whole path once more, then flush and finish the file: after this it is complete. Idempotent.
 
         The live viewer is let go in the background: one that is gone takes seconds to time out.
         """
-        self._closed = True
+        if not self._closed and self._path.n > self._path.logged_n:
+            self._log_path()
+        with self._slock:
+            self._closed = True
         live = self._recs.pop("live", None)
         rec = self._recs.pop("file", None)
         if rec is not None:
@@ -253,11 +375,11 @@ def _let_go(rec: rr.RecordingStream) -> None:
         log.warning("live viewer: %s", e)
 
 
-def _finite(v) -> np.ndarray:
+def _flat(v) -> np.ndarray:
     """Rerun shows NaN as gaps; keep them, but make sure it is a flat float array."""
     return np.asarray(v, dtype=np.float64).reshape(-1)
 
 
 def _std(variance) -> np.ndarray:
-    v = _finite(variance)
+    v = _flat(variance)
     return np.sqrt(np.where(v >= 0, v, np.nan))

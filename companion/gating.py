@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-COMMANDS = ("vx", "vy", "vz", "yaw_rate")
+from models.catalog import COMMANDS
+
 VERDICTS = ("pass", "slow", "hold")
 ACTIONS = ("slow", "hold", "log")   # "log": pass the command, only report what exceeded
 SOURCES = ("total", "epistemic")

@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Iterable
 
+from companion import wire
 
 # One mission file, two readers: each validates its own tables, and a table neither knows is a typo.
 BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee")
@@ -98,6 +99,16 @@ class Section:
         if v not in allowed:
             raise self.error(key, f"must be one of {', '.join(map(str, allowed))}; got {v!r}")
         return v
+
+    def endpoints(self, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+        """A list of Zenoh endpoints, each checked by the one rule in companion.wire."""
+        v = self.table.get(key, list(default))
+        if not isinstance(v, list):
+            raise self.error(key, f"must be a list of Zenoh endpoints like 'tcp/127.0.0.1:7447', got {v!r}")
+        for e in v:
+            if wire.endpoint_problem(e):
+                raise self.error(key, wire.endpoint_problem(e))
+        return tuple(v)
 
     def numbers(self, key: str, default: list[float], length: int | None = None) -> list[float]:
         v = self.table.get(key, default)

@@ -7,9 +7,9 @@ it arms or takes off. Telemetry arrives by subscription into one snapshot, so re
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import math
-import atexit
 import threading
 import time
 import weakref

@@ -6,6 +6,14 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
   ``{"seq", "stamp_ns", "width", "height", "encoding"}`` (stamp_ns is sim time).
 - ``sim/<vehicle>/pose``: JSON ground truth ``{"stamp_ns", "pos_ned", "quat_wxyz", "vel_ned"}``; logs and scoring only.
 - ``sim/<vehicle>/referee``: JSON events ``{"stamp_ns", "kind", ...}``; the last one has kind ``"summary"``.
+- ``sim/<vehicle>/status``: JSON bridge status ``{"stamp_ns", "kind", "text"}``: kind ``"ready"`` once the links are
+  open (stamp 0), ``"vehicle"`` for the autopilot's events (text e.g. ``"armed"``, ``"mode OFFBOARD"``).
+- ``companion/<vehicle>/status``: JSON daemon status ``{"stamp_ns", "kind", "text", ...}``: kind ``"phase"`` with
+  ``"phase"`` (the mission pilot's phase), ``"mission_end"`` with ``"reason"`` and ``"action"``.
+  Processes report to each other on these topics, never through parsed console output.
+- ``sim/<vehicle>/track``: JSON ground truth ``{"name", "gates": [{"center_ned", "yaw_rad", "inner_m", "outer_m"}],
+  "camera": {"width", "height", "hfov_deg"}}``, the track and camera as the bridge renders them, published at start
+  and again every ``TRACK_REPUBLISH_S`` of wall time for a late subscriber; logs and scoring only, never to fly by.
 - ``companion/<vehicle>/ack``: JSON ``{"seq", "stamp_ns", "setpoint"}``, sent in lockstep after the setpoint
   for frame seq went out over MAVLink; ``setpoint`` is that body-velocity command [vx, vy, vz, yaw_rate] or null,
   so the bridge can wait until it has arrived.
@@ -15,6 +23,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 
@@ -38,8 +47,57 @@ def referee_key(vehicle: str) -> str:
     return f"sim/{vehicle}/referee"
 
 
+def track_key(vehicle: str) -> str:
+    return f"sim/{vehicle}/track"
+
+
 def ack_key(vehicle: str) -> str:
     return f"companion/{vehicle}/ack"
+
+
+def bridge_status_key(vehicle: str) -> str:
+    return f"sim/{vehicle}/status"
+
+
+def companion_status_key(vehicle: str) -> str:
+    return f"companion/{vehicle}/status"
+
+
+def encode_status(stamp_ns: int, kind: str, text: str = "", **fields) -> bytes:
+    """One status message (see the module doc for the kinds)."""
+    return encode_json({"stamp_ns": int(stamp_ns), "kind": kind, "text": text, **fields})
+
+
+ZENOH_PROTOCOLS = ("tcp", "udp", "quic", "tls", "unixsock-stream", "ws")
+
+
+def endpoint_problem(endpoint: object) -> str:
+    """What is wrong with a Zenoh endpoint such as 'tcp/127.0.0.1:7447' ("" when nothing is)."""
+    if not isinstance(endpoint, str):
+        return f"bad Zenoh endpoint {endpoint!r}: not a string"
+    proto, sep, addr = endpoint.partition("/")
+    if not sep or proto not in ZENOH_PROTOCOLS or not addr or '"' in endpoint or any(c.isspace() for c in endpoint):
+        return (f"bad Zenoh endpoint {endpoint!r}; expected <protocol>/<address>, e.g. 'tcp/127.0.0.1:7447' "
+                f"(protocols: {', '.join(ZENOH_PROTOCOLS)})")
+    return ""
+
+
+def open_session(connect: Iterable[str] = (), listen: Iterable[str] = ()):
+    """A Zenoh peer session on explicit endpoints only (no multicast scouting: nothing joins by accident)."""
+    import zenoh
+
+    connect, listen = list(connect), list(listen)
+    if not connect and not listen:
+        raise ValueError("open_session needs at least one endpoint to connect to or listen on")
+    for e in connect + listen:
+        if endpoint_problem(e):
+            raise ValueError(endpoint_problem(e))
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return zenoh.open(conf)
 
 
 class WireError(ValueError):
@@ -120,3 +178,55 @@ def decode_ack(payload: bytes) -> tuple[int, list[float] | None]:
     except (KeyError, TypeError, ValueError) as e:
         raise WireError(f"bad ack: {e}") from None
     return seq, sp
+
+
+TRACK_REPUBLISH_S = 2.0     # wall time between the bridge's track messages
+
+
+@dataclass(frozen=True)
+class TrackInfo:
+    """The track message decoded: gate i is row i. Ground truth for logs and scoring only."""
+    name: str
+    centers_ned: np.ndarray       # (G, 3) m, centre of each opening
+    yaws_rad: np.ndarray          # (G,) direction of travel through each gate, NED heading
+    inner_m: np.ndarray           # (G,) side of the square opening
+    outer_m: np.ndarray           # (G,) outer side of the frame
+    camera_hfov_deg: float | None = None
+    camera_size: tuple[int, int] | None = None     # (width, height) px
+
+
+def encode_track(name: str, gates: Iterable[tuple[Iterable[float], float]], inner_m: float, outer_m: float,
+                 camera: dict | None = None) -> bytes:
+    """The track message from (center_ned, yaw_rad) pairs; ``camera`` e.g. {"width", "height", "hfov_deg"}."""
+    out = {"name": str(name), "gates": [{"center_ned": [float(x) for x in c], "yaw_rad": float(y),
+                                         "inner_m": float(inner_m), "outer_m": float(outer_m)} for c, y in gates]}
+    if camera is not None:
+        out["camera"] = {k: float(v) if k == "hfov_deg" else int(v) for k, v in camera.items()}
+    return encode_json(out)
+
+
+def decode_track(payload: bytes) -> TrackInfo:
+    """Validate a track message: finite numbers, 3-vector centres, 0 < inner < outer."""
+    d = decode_json(payload)
+    try:
+        gates = d["gates"]
+        if not isinstance(gates, list):
+            raise TypeError("gates must be a list")
+        centers = np.array([g["center_ned"] for g in gates], dtype=float).reshape(len(gates), 3)
+        yaws = np.array([g["yaw_rad"] for g in gates], dtype=float).reshape(len(gates))
+        inner = np.array([g["inner_m"] for g in gates], dtype=float).reshape(len(gates))
+        outer = np.array([g["outer_m"] for g in gates], dtype=float).reshape(len(gates))
+        camera = d.get("camera")
+        hfov = size = None
+        if camera is not None:
+            hfov = float(camera["hfov_deg"])
+            size = (int(camera["width"]), int(camera["height"]))
+            if not (0.0 < hfov < 180.0 and size[0] > 0 and size[1] > 0):
+                raise ValueError(f"bad camera {camera}")
+    except (KeyError, TypeError, ValueError) as e:
+        raise WireError(f"bad track: {e}") from None
+    if not all(np.all(np.isfinite(a)) for a in (centers, yaws, inner, outer)):
+        raise WireError("bad track: gate values must be finite")
+    if np.any(inner <= 0) or np.any(outer <= inner):
+        raise WireError("bad track: need 0 < inner_m < outer_m")
+    return TrackInfo(str(d.get("name", "")), centers, yaws, inner, outer, hfov, size)

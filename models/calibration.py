@@ -13,7 +13,6 @@ import math
 import numpy as np
 import torch
 
-COMMANDS = ("vx", "vy", "vz", "yaw_rate")
 DEFAULT_LEVELS = np.linspace(0.01, 0.99, 99)
 
 

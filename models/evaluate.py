@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from models import calibration as cal
-from models.navigation import MODEL_NAMES, NavigationModel, build_model
+from models.catalog import COMMANDS, MODEL_NAMES
+from models.navigation import NavigationModel, build_model
 
 SUBSETS = ("one", "none", "several")
 
@@ -74,8 +75,8 @@ def markdown_table(results: dict, gate_mae: dict | None = None) -> str:
 def write_csv(results: dict, path: Path) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["model", "set", "ece", "mace", "nll", *(f"ece_{c}" for c in cal.COMMANDS),
-                    *(f"rmse_{c}" for c in cal.COMMANDS), *(f"std_{c}" for c in cal.COMMANDS), "frames"])
+        w.writerow(["model", "set", "ece", "mace", "nll", *(f"ece_{c}" for c in COMMANDS),
+                    *(f"rmse_{c}" for c in COMMANDS), *(f"std_{c}" for c in COMMANDS), "frames"])
         for name, res in results.items():
             for sname, m in res.items():
                 w.writerow([name, sname, f"{m['ece']:.6f}", f"{m['mace']:.6f}", f"{m['nll']:.4f}",
@@ -83,16 +84,52 @@ def write_csv(results: dict, path: Path) -> None:
                             *(f"{x:.4f}" for x in m["std_mean"]), m["frames"]])
 
 
+DENSITY_MODELS = ("M0", "M4")      # the RQ3 comparison: full propagation against a single probabilistic policy
+
+
+def subset_figure_data(predictions: dict, models: tuple[str, ...] = DENSITY_MODELS, frame: int = 0) -> tuple:
+    """From ``evaluate_models``'s dump ({model}/{subset}/{key}, {subset}/labels): (frames, labels, sigmas) for
+    ``plots.predictive_density_figure`` (one example frame per sub-set) and ``plots.sigma_density_figure``."""
+    frames: dict = {}
+    labels: dict = {}
+    sigmas: dict = {}
+    for s in SUBSETS:
+        have = [m for m in models if f"{m}/{s}/means" in predictions and len(predictions[f"{m}/{s}/means"]) > frame]
+        if not have:
+            continue
+        frames[s] = {m: {k: np.asarray(predictions[f"{m}/{s}/{k}"][frame]) for k in ("means", "variances")}
+                     for m in have}
+        sigmas[s] = {m: np.sqrt(np.asarray(predictions[f"{m}/{s}/variance"])) for m in have}
+        if f"{s}/labels" in predictions:
+            labels[s] = np.asarray(predictions[f"{s}/labels"][frame])
+    return frames, labels, sigmas
+
+
+def write_figures(results: dict, out: Path, m0_examples: dict | None = None,
+                  predictions: dict | None = None) -> list[Path]:
+    """reliability.png; m0_density_<subset>.png from one M0 frame per sub-set; with ``predictions`` (the dump
+    of ``evaluate_models``), predictive_density.png and sigma_density.png (M0 against M4 on the sub-sets)."""
+    from models import plots
+
+    paths = [plots.save_png(plots.reliability_figure(results), out / "reliability.png")]
+    for sname, pred in (m0_examples or {}).items():
+        title = f"M0 on one frame with {plots.SUBSET_TITLES.get(sname, sname)}"
+        paths.append(plots.save_png(plots.frame_density_figure(pred, title), out / f"m0_density_{sname}.png"))
+    frames, labels, sigmas = subset_figure_data(predictions or {})
+    if frames:
+        images = {s: p["image"] for s, p in (m0_examples or {}).items() if "image" in p}   # the same frame 0
+        paths.append(plots.save_png(plots.predictive_density_figure(frames, labels, images=images),
+                                    out / "predictive_density.png"))
+        paths.append(plots.save_png(plots.sigma_density_figure(sigmas), out / "sigma_density.png"))
+    return paths
+
+
 def write_report(results: dict, out_dir: str | Path, gate_mae: dict | None = None,
-                 m0_examples: dict | None = None) -> list[Path]:
+                 m0_examples: dict | None = None, predictions: dict | None = None) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "ece.md", out / "ece.csv", out / "metrics.json"]
     paths[0].write_text(markdown_table(results, gate_mae))
     write_csv(results, paths[1])
     paths[2].write_text(json.dumps({"models": results, "gate_mae": gate_mae}, indent=1) + "\n")
-    from models import plots
-    paths.append(plots.reliability_png(results, out / "reliability.png"))
-    for sname, pred in (m0_examples or {}).items():
-        paths.append(plots.density_png(pred, out / f"m0_density_{sname}.png", f"M0, {sname} gate(s) visible"))
-    return paths
+    return paths + write_figures(results, out, m0_examples, predictions)

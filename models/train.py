@@ -16,8 +16,9 @@ epoch (the same draw the models make in flight); the deterministic policy is tra
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -27,6 +28,8 @@ from tqdm import tqdm
 from models import networks as nw
 from models import weights as wt
 from models.navigation import images_to_tensor
+
+Scorer = Callable[[nw.CMVAE, list, int], list[float]]
 
 THREADS = 2
 
@@ -56,7 +59,7 @@ class ControlConfig:
     # dropout-off pass with probability 1 - dropout_mix, else from one of dropout_passes MC-dropout passes.
     dropout_passes: int = 4
     dropout_mix: float = 0.5
-    # Train a pool of probabilistic members and keep the ones that fly (models/selection.py); 0: no selection,
+    # Train a pool of probabilistic members and keep the ones that fly (experiments/selection.py); 0: no selection,
     # the first `members` form the ensemble and the next one the single policy.
     pool: int = 16
 
@@ -243,8 +246,12 @@ def _control_val(stack, det, mu, lv, y, seed) -> dict:
 
 def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cmvae: nw.CMVAE,
                   out_dir: str | Path, ckpt_dir: str | Path, cfg: ControlConfig = ControlConfig(), seed: int = 0,
-                  data_info: dict | None = None, progress: bool = True) -> dict:
-    """Train ensemble, single probabilistic and deterministic policies on D_c; returns their cards."""
+                  data_info: dict | None = None, progress: bool = True, scorer: Scorer | None = None) -> dict:
+    """Train ensemble, single probabilistic and deterministic policies on D_c; returns their cards.
+
+    With cfg.pool, ``scorer(cmvae, members, seed) -> gates per member`` ranks the pool by flying it (closed
+    loop, experiments.selection); it is passed in because flying needs the simulator, which models never
+    imports. Its ``config`` attribute, if any, goes into the cards."""
     torch.set_num_threads(THREADS)
     if not (len(images) == len(commands) == len(laps)) or len(images) < 2:
         raise ValueError(f"need matching images, commands and laps (>= 2), got {len(images)}, {len(commands)}, "
@@ -299,12 +306,13 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
         _log(f"control: {cfg.epochs} epochs, last val {history[-1]['val']} ({elapsed:.0f} s)")
     pool = [stack.member(k) for k in range(stack.members)]
     if cfg.pool:
-        from models import selection
+        if scorer is None:
+            raise ValueError("control training with a pool needs a closed-loop scorer (experiments.selection)")
         t_sel = time.perf_counter()
-        scores = selection.member_scores(cmvae, pool, seed=seed)
-        order = selection.best(scores, cfg.members + 1)
+        scores = scorer(cmvae, pool, seed)
+        order = best(scores, cfg.members + 1)
         chosen = {"ensemble": order[1:], "single": order[0]}    # the best flies alone as M4
-        picked = {"gates_by_member": scores, **chosen, "config": asdict(selection.SelectionConfig()),
+        picked = {"gates_by_member": scores, **chosen, "config": getattr(scorer, "config", {}),
                   "time_s": round(time.perf_counter() - t_sel, 1)}
         _log(f"control: closed-loop selection {scores} -> ensemble {order[1:]}, single {order[0]}")
     else:
@@ -327,3 +335,8 @@ def train_control(images: np.ndarray, commands: np.ndarray, laps: np.ndarray, cm
     }
     ck.finish()
     return saved
+
+
+def best(scores: list[float], k: int) -> list[int]:
+    """Indices of the k best scores, ties to the lower index (deterministic)."""
+    return sorted(range(len(scores)), key=lambda i: (-scores[i], i))[:k]

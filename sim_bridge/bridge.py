@@ -4,6 +4,8 @@ Real time: sim time follows wall time; a slow subscriber never stalls the loop (
 Lockstep: after publishing frame k the loop waits for the companion's ack of frame k and, when the ack names a
 setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged and counted), then steps.
 MAVLink is served while waiting, so heartbeats and commands stay on wall time.
+Zenoh carries the camera, the pose, the referee's events and the bridge's status: "ready" once the links are
+open, then the autopilot's events ("armed", "mode OFFBOARD", ...), which the console shows too.
 """
 from __future__ import annotations
 
@@ -12,9 +14,7 @@ import select
 import time
 from typing import Callable
 
-
 from companion import wire
-from companion.camera_feed import open_session
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.camera import Renderer
 from sim_bridge.mavlink_endpoint import MavlinkEndpoint
@@ -22,6 +22,7 @@ from sim_bridge.mission import BridgeMission
 from sim_bridge.params import Params
 from sim_bridge.referee import Referee, RefereeEvent
 from sim_bridge.vehicle import F450
+from sim_bridge.world import GATE_INNER_M, GATE_OUTER_M
 
 Log = Callable[[str], None]
 SETPOINT_MATCH_TOL = 1e-4   # m/s and rad/s: far below any command change that matters, above float32 round trips
@@ -30,6 +31,7 @@ SETPOINT_MATCH_TOL = 1e-4   # m/s and rad/s: far below any command change that m
 class Bridge:
     def __init__(self, mission: BridgeMission, log: Log = print):
         self.mission, self.log = mission, log
+        self.zenoh = None                   # before the autopilot, whose events _vehicle_event reports
         track = mission.track
         self.vehicle = F450(mission.home, mission.clock.physics_hz, track.start_ned, track.start_yaw_rad)
         self.autopilot = Autopilot(self.vehicle, Params(mission.params), on_event=self._vehicle_event)
@@ -44,18 +46,27 @@ class Bridge:
         self._acked_once = False
         self._crash_reported = False
         self._summary_sent = False
-        self.zenoh = None
         if mission.zenoh.enabled:
             v = mission.vehicle
             try:
-                self.zenoh = open_session(mission.zenoh.connect, mission.zenoh.listen)
+                self.zenoh = wire.open_session(mission.zenoh.connect, mission.zenoh.listen)
             except Exception:
                 self.endpoint.close()
                 raise
             self._pub_camera = self.zenoh.declare_publisher(wire.camera_key(v))
             self._pub_pose = self.zenoh.declare_publisher(wire.pose_key(v))
             self._pub_referee = self.zenoh.declare_publisher(wire.referee_key(v))
+            self._pub_status = self.zenoh.declare_publisher(wire.bridge_status_key(v))
             self._acks = self.zenoh.declare_subscriber(wire.ack_key(v)) if self.lockstep else None
+            # Peers we connect to are known once the session is open, so they hear this (a recorder waits for it).
+            self._pub_status.put(wire.encode_status(0, "ready"))
+            # The track as rendered, for the companion's log only; re-sent on wall time for a late subscriber.
+            self._pub_track = self.zenoh.declare_publisher(wire.track_key(v))
+            cam = mission.camera
+            self._track_msg = wire.encode_track(
+                track.name, [(g.center_ned, g.yaw_rad) for g in track.gates], GATE_INNER_M, GATE_OUTER_M,
+                {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg})
+            self._publish_track()
 
     # --- one physics tick ----------------------------------------------------------------------
     def tick(self) -> int | None:
@@ -74,6 +85,8 @@ class Bridge:
             self._referee_event(self.referee.summary(state.time_s))
         self.endpoint.poll()
         self.endpoint.update(time.monotonic())
+        if self.zenoh is not None and time.monotonic() >= self._track_due:
+            self._publish_track()
         if state.time_s + 1e-9 >= self.next_frame_t:
             self.next_frame_t += self.frame_period
             return self._publish_frame(state)
@@ -94,6 +107,10 @@ class Bridge:
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
         return seq
 
+    def _publish_track(self) -> None:
+        self._pub_track.put(self._track_msg)
+        self._track_due = time.monotonic() + wire.TRACK_REPUBLISH_S
+
     def _referee_event(self, ev: RefereeEvent) -> None:
         d = ev.to_dict()
         self.log(f"referee: {json.dumps(d)}")
@@ -102,7 +119,9 @@ class Bridge:
             self._pub_referee.put(wire.encode_json(d))
 
     def _vehicle_event(self, t: float, text: str) -> None:
-        self.log(f"[{t:8.3f}] {text}")
+        self.log(f"[{t:8.3f}] {text}")                     # for people; programs read the status topic
+        if self.zenoh is not None:
+            self._pub_status.put(wire.encode_status(int(round(t * 1e9)), "vehicle", text))
 
     # --- clocks ----------------------------------------------------------------------------------
     def _serve_mavlink(self, timeout_s: float) -> None:

@@ -31,6 +31,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from companion.missionfile import MissionError, Section
 from sim_bridge.world import GATE_INNER_M, GATE_OUTER_M, Track, track_arrays
 
 SKY_RGB = (140, 185, 235)
@@ -99,8 +100,6 @@ class CameraConfig:
 def camera_from_mission(section) -> CameraConfig:
     """A camera table {width, height, hfov_deg, rate_hz, [randomization]}; randomisation is off unless
     the sub-table is given with enabled = true."""
-    from companion.missionfile import MissionError, Section
-
     s = Section(section.path, section.name, section.table,
                 ("width", "height", "hfov_deg", "rate_hz", "randomization"))
     width = s.integer("width", 64, MIN_SIZE[0], MAX_SIZE[0])
@@ -123,6 +122,19 @@ def camera_from_mission(section) -> CameraConfig:
             except ValueError as e:
                 raise MissionError(r.path, r.name, str(e)) from None
     return CameraConfig(width, height, hfov, rate, rnd)
+
+
+def camera_table(camera: CameraConfig) -> dict:
+    """The camera table that ``camera_from_mission`` reads back into ``camera`` (missions made by programs)."""
+    table = {"width": camera.width, "height": camera.height, "hfov_deg": camera.hfov_deg, "rate_hz": camera.rate_hz}
+    r = camera.randomization
+    if r is not None:
+        table["randomization"] = {
+            "enabled": True, "ground_colors": r.ground_colors, "sky_colors": r.sky_colors, "lighting": r.lighting,
+            "gate_jitter": r.gate_jitter, "blur": r.blur, "noise": r.noise, "per_frame": r.per_frame,
+            "brightness": list(r.brightness), "gate_jitter_std": r.gate_jitter_std,
+            "blur_sigma_max": r.blur_sigma_max, "noise_std": r.noise_std}
+    return table
 
 
 def quat_to_matrix(q) -> np.ndarray:

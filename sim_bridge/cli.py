@@ -1,4 +1,5 @@
-"""`sim-bridge`: run the SITL vehicle, fly a mission end to end, or run a campaign."""
+"""`python -m sim_bridge run`: the SITL vehicle alone. The `sim-bridge` command (experiments/cli.py) adds `fly`
+and `campaign`, which run experiments on top of it."""
 from __future__ import annotations
 
 import argparse
@@ -9,13 +10,25 @@ import sys
 from companion.missionfile import MissionError
 
 
-def _run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
+    """`sim-bridge run`: the vehicle until SIGINT / SIGTERM; the exit code."""
     from sim_bridge.bridge import Bridge
     from sim_bridge.mission import load_bridge_mission
 
     mission = load_bridge_mission(args.mission)
     if args.realtime:
         mission = dataclasses.replace(mission, clock=dataclasses.replace(mission.clock, mode="realtime"))
+    extra = list(getattr(args, "zenoh_connect", None) or [])
+    if extra:
+        from companion import wire
+
+        bad = next((wire.endpoint_problem(e) for e in extra if wire.endpoint_problem(e)), "")
+        if bad:
+            print(f"sim-bridge: --zenoh-connect: {bad}", file=sys.stderr)
+            return 2
+        zenoh_cfg = mission.zenoh
+        mission = dataclasses.replace(mission, zenoh=dataclasses.replace(
+            zenoh_cfg, connect=tuple(zenoh_cfg.connect) + tuple(e for e in extra if e not in zenoh_cfg.connect)))
     stop = {"flag": False}
 
     def on_signal(signum, _frame):
@@ -44,33 +57,21 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fly(args: argparse.Namespace) -> int:
-    from sim_bridge.fly import fly
-
-    return fly(args.mission, model=args.model, realtime=args.realtime)
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    parser.add_argument("--realtime", action="store_true", help="real time whatever the mission's clock says")
+    parser.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                        help="also connect to this Zenoh endpoint, e.g. a recorder's that waits for the bridge's "
+                             "'ready' status (repeatable)")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="sim-bridge", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("run", help="run the SITL vehicle until SIGINT/SIGTERM")
-    p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    p.add_argument("--realtime", action="store_true", help="real time whatever the mission's clock says")
-    p.set_defaults(func=_run)
-    p = sub.add_parser("fly", help="start the bridge and the companion and fly the mission")
-    p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    p.add_argument("--model", default=None, choices=("M0", "M1", "M2", "M3", "M4"),
-                   help="navigation model (default from the mission)")
-    p.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
-    p.set_defaults(func=_fly)
-    from sim_bridge import campaign
-
-    p = sub.add_parser("campaign", help="fly every (model, level, seed, trial) of a campaign and tabulate")
-    campaign.add_arguments(p)
-    p.set_defaults(func=campaign.run)
+    add_run_arguments(sub.add_parser("run", help="run the SITL vehicle until SIGINT/SIGTERM"))
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        return run(args)
     except MissionError as e:
         print(f"sim-bridge: {e}", file=sys.stderr)
         return 2

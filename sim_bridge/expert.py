@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sim_bridge.control import wrap_pi
 from sim_bridge.world import GATE_OUTER_M, Track, track_arrays, validate_track
 
 if TYPE_CHECKING:
@@ -36,9 +37,6 @@ def yaw_of(quat_wxyz) -> float:
     w, x, y, z = (float(v) for v in quat_wxyz)
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class ExpertPilot:
@@ -146,7 +144,7 @@ class ExpertPilot:
         else:
             yaw_des = self.track.gates[self.next_gate].yaw_rad
         cy, sy = math.cos(yaw), math.sin(yaw)
-        body = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2], self.k_yaw * _wrap(yaw_des - yaw)])
+        body = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2], self.k_yaw * wrap_pi(yaw_des - yaw)])
         body = np.clip(body, LABEL_LOW, LABEL_HIGH)
         self._v_cmd = np.array([cy * body[0] - sy * body[1], sy * body[0] + cy * body[1], body[2]])
         return body

@@ -3,7 +3,8 @@
 One plain UDP socket. Everything we send goes to ``target`` (PX4 SITL's companion port 14540 by default);
 peers answer to our socket. MAVLink 2 through pymavlink's encoder. Inbound datagrams are parsed one at a time,
 so a truncated packet never swallows the next one. Bad input is dropped with one rate-limited log line per kind;
-``poll()`` never raises.
+``poll()`` never raises. SET_POSITION_TARGET_LOCAL_NED becomes the named setpoints of ``setpoints.py`` here
+(the only place MAVLink frame numbers and type masks appear); the telemetry encoders are ``mavlink_telemetry.py``.
 
 Timing: HEARTBEAT at 1 Hz of wall time (links stay alive while the clock is paused in lockstep), plus one
 immediately on every change of mode, armed state or system status, so a mode switch is seen at once. The other
@@ -21,6 +22,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.autopilot import Autopilot
+from sim_bridge.mavlink_telemetry import Telemetry
+from sim_bridge.setpoints import Frame, OffboardSetpoint, PositionNed, TrajectorySetpoint, VelocityBody, VelocityNed
 
 Log = Callable[[str], None]
 
@@ -42,14 +45,6 @@ MIN_INTERVAL_S = 0.001          # faster requests are clamped; we send at most o
 LOG_EVERY_S = 5.0               # one line per kind of bad input in this period
 MAX_DATAGRAMS_PER_POLL = 512    # a flood cannot starve the physics loop
 
-SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-           | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-           | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
-PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
-FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255     # reported as PX4 1.15.0 release
 FORCE_MAGIC = 21196                                           # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 PARAM_TYPE_INT32 = mavlink.MAV_PARAM_TYPE_INT32
@@ -59,8 +54,11 @@ _INT_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8:
                 mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
 _TYPE_MASK_FIELDS = (("x", 0x1), ("y", 0x2), ("z", 0x4), ("vx", 0x8), ("vy", 0x10), ("vz", 0x20),
                      ("afx", 0x40), ("afy", 0x80), ("afz", 0x100), ("yaw", 0x400), ("yaw_rate", 0x800))
-_WGS84_A = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
+_IGNORE_POS, _IGNORE_VEL, _IGNORE_ACC, _IGNORE_YAW, _IGNORE_YAW_RATE = 0x7, 0x38, 0x1C0, 0x400, 0x800
+_FIELD_BITS = _IGNORE_POS | _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE    # the rest mean nothing here
+_VELOCITY_YAW_RATE = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW         # 1479: MAVSDK set_velocity_body
+_POSITION_YAW = _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW_RATE          # 2552: MAVSDK set_position_ned
+_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: Frame.NED, mavlink.MAV_FRAME_BODY_NED: Frame.BODY}
 
 
 def int_to_param_float(value: int) -> float:
@@ -75,12 +73,37 @@ def param_float_to_int(value: float, param_type: int = PARAM_TYPE_INT32) -> int:
     return struct.unpack(fmt, raw[:struct.calcsize(fmt)])[0]
 
 
+def setpoint_from_mavlink(msg) -> tuple[OffboardSetpoint | None, str]:
+    """SET_POSITION_TARGET_LOCAL_NED as a named setpoint, or None and why not (the autopilot checks the values).
+
+    Frames LOCAL_NED and BODY_NED; a set type_mask bit ignores that field, and an ignored component of a used
+    vector reads 0, as in PX4. MAVSDK's velocity + yaw rate and position + yaw masks become VelocityBody /
+    VelocityNed / PositionNed, any other mix a TrajectorySetpoint.
+    """
+    frame, mask = _FRAMES.get(msg.coordinate_frame), msg.type_mask
+    if frame is None:
+        return None, f"setpoint refused: frame {msg.coordinate_frame!r} not supported (1 LOCAL_NED, 8 BODY_NED)"
+    if isinstance(mask, bool) or not isinstance(mask, (int, np.integer)) or not 0 <= mask <= 0xFFFF:
+        return None, f"setpoint refused: type_mask must be an integer in [0, 65535], got {mask!r}"
+    no_pos, no_vel, no_acc = (mask & bits == bits for bits in (_IGNORE_POS, _IGNORE_VEL, _IGNORE_ACC))
+    if no_pos and no_vel and no_acc:
+        return None, "setpoint refused: type_mask must use position, velocity or acceleration"
+    f = {name: 0.0 if mask & bit else float(getattr(msg, name)) for name, bit in _TYPE_MASK_FIELDS}
+    used = mask & _FIELD_BITS
+    if used == _VELOCITY_YAW_RATE:
+        named = VelocityBody if frame is Frame.BODY else VelocityNed
+        return named(f["vx"], f["vy"], f["vz"], f["yaw_rate"]), "ok"
+    if used == _POSITION_YAW and frame is Frame.NED:
+        return PositionNed(f["x"], f["y"], f["z"], f["yaw"]), "ok"
+    return TrajectorySetpoint(None if no_pos else (f["x"], f["y"], f["z"]),
+                              None if no_vel else (f["vx"], f["vy"], f["vz"]),
+                              None if no_acc else (f["afx"], f["afy"], f["afz"]),
+                              None if mask & _IGNORE_YAW else f["yaw"],
+                              None if mask & _IGNORE_YAW_RATE else f["yaw_rate"], frame), "ok"
+
+
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
-
-
-def _clip_int(x: float, lo: int, hi: int) -> int:
-    return int(min(max(round(x), lo), hi))
 
 
 class _UdpWriter:
@@ -114,6 +137,7 @@ class MavlinkEndpoint:
         self._sock.bind((str(bind[0]), int(bind[1])))
         self.local_port: int = self._sock.getsockname()[1]
         self._mav = mavlink.MAVLink(_UdpWriter(self), srcSystem=sysid, srcComponent=compid)
+        self._telemetry = tm = Telemetry(self._mav, autopilot, sysid)
         self._parser = self._new_parser()
         self.setpoints_received = 0
         self._intervals: dict[int, float | None] = dict(DEFAULT_INTERVALS)
@@ -142,20 +166,20 @@ class MavlinkEndpoint:
             mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_message_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
-            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_home,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda p, f: self._send_after_ack(tm.autopilot_version),
+            mavlink.MAV_CMD_GET_HOME_POSITION: lambda p, f: self._send_after_ack(tm.home_position),
         }
         self._producers: dict[int, Callable] = {
-            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
-            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
-            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
-            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw,
-            mavlink.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
-            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: tm.sys_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: tm.attitude,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: tm.attitude_quaternion,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: tm.local_position,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: tm.global_position,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: tm.home_position,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: tm.extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: tm.gps_raw,
+            mavlink.MAVLINK_MSG_ID_ALTITUDE: tm.altitude,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: tm.autopilot_version,
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
         }
         self._handlers = {
@@ -298,85 +322,6 @@ class MavlinkEndpoint:
         return self._mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, mode,
                                           status, 3)
 
-    def _sys_status(self, _state) -> mavlink.MAVLink_message:
-        health = SENSORS | (0 if self.autopilot.prearm_failures else PREARM)
-        return self._mav.sys_status_encode(SENSORS | PREARM, SENSORS | PREARM, health, 0, 65535, -1, -1,
-                                           0, 0, 0, 0, 0, 0)
-
-    @staticmethod
-    def _boot_ms(state) -> int:
-        return int(state.time_s * 1000.0) & 0xFFFFFFFF
-
-    def _attitude(self, s) -> mavlink.MAVLink_message:
-        r, p, y = s.euler_rpy
-        wx, wy, wz = s.rates_frd
-        return self._mav.attitude_encode(self._boot_ms(s), r, p, y, wx, wy, wz)
-
-    def _attitude_quaternion(self, s) -> mavlink.MAVLink_message:
-        w, x, y, z = s.quat_wxyz
-        wx, wy, wz = s.rates_frd
-        return self._mav.attitude_quaternion_encode(self._boot_ms(s), w, x, y, z, wx, wy, wz)
-
-    def _local_position(self, s) -> mavlink.MAVLink_message:
-        n, e, d = s.pos_ned
-        vn, ve, vd = s.vel_ned
-        return self._mav.local_position_ned_encode(self._boot_ms(s), n, e, d, vn, ve, vd)
-
-    def _global_position(self, s) -> mavlink.MAVLink_message:
-        vn, ve, vd = s.vel_ned
-        hdg = _clip_int(math.degrees(s.euler_rpy[2]) % 360.0 * 100.0, 0, 35999)
-        rel = s.alt_msl_m - self.autopilot.vehicle.home.alt_m
-        return self._mav.global_position_int_encode(
-            self._boot_ms(s), _clip_int(s.lat_deg * 1e7, -900000000, 900000000),
-            _clip_int(s.lon_deg * 1e7, -1800000000, 1800000000), _clip_int(s.alt_msl_m * 1000, -2**31, 2**31 - 1),
-            _clip_int(rel * 1000, -2**31, 2**31 - 1), _clip_int(vn * 100, -32768, 32767),
-            _clip_int(ve * 100, -32768, 32767), _clip_int(vd * 100, -32768, 32767), hdg)
-
-    def _home_geo(self) -> tuple[float, float, float, np.ndarray]:
-        """Home as lat, lon, alt AMSL and NED: NED from the autopilot, geodetic by offset from the origin."""
-        origin = self.autopilot.vehicle.home
-        ned = np.asarray(self.autopilot.home_ned, dtype=float).reshape(3)
-        lat0 = math.radians(origin.lat_deg)
-        k = 1.0 - _WGS84_E2 * math.sin(lat0) ** 2
-        r_meridian = _WGS84_A * (1.0 - _WGS84_E2) / k ** 1.5
-        r_normal = _WGS84_A / math.sqrt(k)
-        lat = origin.lat_deg + math.degrees(ned[0] / r_meridian)
-        lon = origin.lon_deg + math.degrees(ned[1] / (r_normal * math.cos(lat0)))
-        return lat, lon, origin.alt_m - ned[2], ned
-
-    def _home_position(self, s) -> mavlink.MAVLink_message:
-        lat, lon, alt, ned = self._home_geo()
-        return self._mav.home_position_encode(_clip_int(lat * 1e7, -900000000, 900000000),
-                                              _clip_int(lon * 1e7, -1800000000, 1800000000),
-                                              _clip_int(alt * 1000, -2**31, 2**31 - 1),
-                                              ned[0], ned[1], ned[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                              int(s.time_s * 1e6))
-
-    def _extended_sys_state(self, _s) -> mavlink.MAVLink_message:
-        return self._mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
-                                                   int(self.autopilot.landed_state))
-
-    def _gps_raw(self, s) -> mavlink.MAVLink_message:
-        vn, ve, _ = s.vel_ned
-        speed = math.hypot(vn, ve)
-        cog = _clip_int(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0, 0, 35999) if speed > 0.1 else 65535
-        return self._mav.gps_raw_int_encode(int(s.time_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX,
-                                            _clip_int(s.lat_deg * 1e7, -900000000, 900000000),
-                                            _clip_int(s.lon_deg * 1e7, -1800000000, 1800000000),
-                                            _clip_int(s.alt_msl_m * 1000, -2**31, 2**31 - 1), 70, 100,
-                                            _clip_int(speed * 100, 0, 65534), cog, 12)
-
-    def _altitude(self, s) -> mavlink.MAVLink_message:
-        home_alt = self.autopilot.vehicle.home.alt_m
-        agl = -float(s.pos_ned[2])
-        # monotonic, AMSL, local, relative to home, above terrain, bottom clearance (flat ground: AGL twice)
-        return self._mav.altitude_encode(int(s.time_s * 1e6), s.alt_msl_m, s.alt_msl_m, agl,
-                                         s.alt_msl_m - home_alt, agl, agl)
-
-    def _autopilot_version(self, _s) -> mavlink.MAVLink_message:
-        return self._mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
-                                                  [0] * 8, 0, 0, 0x5349544C00000000 | self.sysid)
-
     def _param_value(self, index: int) -> mavlink.MAVLink_message:
         params = self.autopilot.params
         name = self._param_names[index]
@@ -487,7 +432,7 @@ class MavlinkEndpoint:
             return mavlink.MAV_RESULT_DENIED, f"takeoff altitude (param7) must be finite or NaN, got {alt}"
         if frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
             return self.autopilot.takeoff(float(alt))
-        home_alt = float(self._home_geo()[2])
+        home_alt = float(self._telemetry.home_geo()[2])
         if alt <= home_alt:
             return (mavlink.MAV_RESULT_DENIED,
                     f"takeoff altitude {alt:.1f} m AMSL (param7) is not above home at {home_alt:.1f} m AMSL")
@@ -522,15 +467,10 @@ class MavlinkEndpoint:
         producer = self._producers.get(mid)
         if producer is None:
             return mavlink.MAV_RESULT_UNSUPPORTED, f"message id {p[0]} is not available"
+        return self._send_after_ack(producer)
+
+    def _send_after_ack(self, producer: Callable) -> tuple[bool, str]:
         self._after_ack.append(producer)
-        return True, "ok"
-
-    def _cmd_capabilities(self, p, _frame):
-        self._after_ack.append(self._autopilot_version)
-        return True, "ok"
-
-    def _cmd_home(self, p, _frame):
-        self._after_ack.append(self._home_position)
         return True, "ok"
 
     # offboard
@@ -543,15 +483,8 @@ class MavlinkEndpoint:
                 self._warn(f"setpoint_nonfinite_{name}", f"mavlink: dropped SET_POSITION_TARGET_LOCAL_NED from "
                                                          f"{src[0]}/{src[1]}: {name} is {getattr(msg, name)}")
                 return
-
-        def used(name: str, bit: int) -> float:
-            return 0.0 if mask & bit else float(getattr(msg, name))
-
-        pos = np.array([used("x", 0x1), used("y", 0x2), used("z", 0x4)])
-        vel = np.array([used("vx", 0x8), used("vy", 0x10), used("vz", 0x20)])
-        acc = np.array([used("afx", 0x40), used("afy", 0x80), used("afz", 0x100)])
-        ok, reason = self.autopilot.set_offboard_setpoint(msg.coordinate_frame, mask, pos, vel, acc,
-                                                          used("yaw", 0x400), used("yaw_rate", 0x800))
+        setpoint, reason = setpoint_from_mavlink(msg)
+        ok, reason = (False, reason) if setpoint is None else self.autopilot.set_offboard_setpoint(setpoint)
         if ok:
             self.setpoints_received += 1
         else:

@@ -66,13 +66,6 @@ def _host_port(sec: Section, key: str, default: tuple[str, int]) -> tuple[str, i
     return host, int(port)
 
 
-def _endpoints(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
-    v = sec.table.get(key, list(default))
-    if not isinstance(v, list) or not all(isinstance(e, str) and "/" in e for e in v):
-        raise sec.error(key, f"must be a list of Zenoh endpoints like 'tcp/127.0.0.1:7447', got {v!r}")
-    return tuple(v)
-
-
 def home_from_mission(sec: Section):
     """The [home] table: where the vehicle starts, on the ground."""
     from sim_bridge.vehicle import Home
@@ -116,8 +109,8 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target), _host_port(m, "bind", MavlinkConfig.bind))
     params = params_from_mission(top.sub("params"))
     z = top.sub("zenoh", ["enabled", "listen", "connect"])
-    zen = ZenohConfig(z.boolean("enabled", True), _endpoints(z, "listen", ZenohConfig.listen),
-                      _endpoints(z, "connect", ()))
+    zen = ZenohConfig(z.boolean("enabled", True), z.endpoints("listen", ZenohConfig.listen),
+                      z.endpoints("connect", ()))
     r = top.sub("referee", ["max_gates"])
     referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000))
     tables = {}

@@ -24,6 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.missionfile import MissionError, Section
+from sim_bridge.control import wrap_pi
+
 GATE_INNER_M = 1.5          # side of the square opening
 GATE_FRAME_M = 0.2          # width of each frame bar
 GATE_OUTER_M = GATE_INNER_M + 2 * GATE_FRAME_M   # 1.9 m outer side
@@ -150,7 +153,7 @@ def circular_track(n_gates: int = 8, radius_m: float = 8.0, height_m: float = GA
             raise ValueError(f"gate {i}: radius {r:.3f} m must be > 0 (radius_m {radius_m} + noise {dr[i]:.3f})")
         a = 2 * math.pi * i / n_gates
         c = (center_ne[0] + r * math.cos(a), center_ne[1] + r * math.sin(a), -(height_m + dh[i]))
-        gates.append(Gate(c, _wrap(a + math.pi / 2)))
+        gates.append(Gate(c, wrap_pi(a + math.pi / 2)))
     track = Track(tuple(gates), name)
     validate_track(track)
     return track
@@ -230,8 +233,6 @@ def track_from_mission(section) -> Track:
     """The [track] table: ``preset`` (+ ``seed``, ``n_gates``, ``radius_m``, ``height_m``) or an explicit
     ``[[track.gates]]`` list of {north, east, height | down, yaw_deg}; optional [track.start]
     {north, east, height | down, yaw_deg}. Errors are MissionErrors naming the field."""
-    from companion.missionfile import MissionError, Section
-
     known = ("preset", "seed", "n_gates", "radius_m", "height_m", "gates", "start", "name")
     sec = Section(section.path, section.name, section.table, known)
     gates_raw = sec.table.get("gates")
@@ -293,8 +294,6 @@ def _pose(s, required: bool) -> tuple[float, float, float]:
 
 
 def _start(sec) -> tuple[tuple[float, float, float] | None, float | None]:
-    from companion.missionfile import Section
-
     if "start" not in sec.table:
         return None, None
     ss = Section(sec.path, sec._field("start"), sec.table["start"], ("north", "east", "height", "down", "yaw_deg"))
@@ -303,7 +302,3 @@ def _start(sec) -> tuple[tuple[float, float, float] | None, float | None]:
     if pos is not None and not {"north", "east"} <= set(ss.table):
         raise ss.error("north", "start needs both north and east")
     return pos, yaw
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -1,63 +1,43 @@
 """Shared fixtures: free ports, mission files, and the real sim-bridge process."""
 from __future__ import annotations
 
-import os
 import signal
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from companion.missionfile import write_toml
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from experiments.processes import ROOT, Process, free_port
 
 
 def write_mission(path: Path, doc: dict) -> Path:
     return write_toml(path, doc)
 
 
-class LoggedProcess:
-    """A child process whose stdout and stderr go to a log file; stop() always leaves it ended."""
+class LoggedProcess(Process):
+    """``python -m ...`` (args start with "-m") run from the repository, its output in a log file; stop()
+    always leaves it ended."""
 
     def __init__(self, args: list[str], log_path: Path):
-        self.log_path = log_path
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        with open(log_path, "w") as log:
-            self.proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=log,
-                                         stderr=subprocess.STDOUT)
-
-    def output(self) -> str:
-        return self.log_path.read_text(errors="replace")
+        if args[:1] != ["-m"]:
+            raise ValueError(f"LoggedProcess runs `python -m <module> ...`, got {args!r}")
+        super().__init__(args[1:], log_path, cwd=ROOT)
 
     def wait_for(self, text: str, timeout: float) -> bool:
+        """Whether ``text`` appeared in the output within ``timeout`` s (tests read the console)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if text in self.output():
                 return True
-            if self.proc.poll() is not None:
+            if not self.running():
                 return text in self.output()
             time.sleep(0.05)
         return False
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return super().stop(timeout, sig)
 
 
 class BridgeProcess(LoggedProcess):

@@ -1,0 +1,201 @@
+"""A campaign's settings: the campaign file (missions/campaign.toml) read and validated, and the command
+line's overrides; errors name the file, the field and what is allowed.
+
+The file's [model] setpoint, [gating], [limits], [failsafe], [params], [camera] and [home] tables are a mission
+file's own (read by the companion's and the bridge's readers), so a trial's SITL mission is made from them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Iterable
+
+from companion.config import load_config as load_companion
+from companion.gating import Limits, Thresholds
+from companion.missionfile import MissionError, Section, load_toml
+from experiments.inprocess import FlightConfig
+from models.catalog import MODEL_NAMES
+from sim_bridge.camera import camera_from_mission
+from sim_bridge.mission import home_from_mission, params_from_mission
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "missions" / "campaign.toml"
+PILOTS = MODEL_NAMES + ("expert",)
+LEVELS = {0: "circle", 1: "level1", 2: "level2"}
+MODES = ("inprocess", "sitl")
+UNTRAINED = "untrained"
+MAX_THREADS = 64
+TABLES = ("campaign", "flight", "perturbation", "model", "gating", "limits", "failsafe", "params", "camera",
+          "home", "link", "camera_feed", "logging", "lockstep")
+TOP_LEVEL = ("name", "vehicle", "seed")
+
+
+@dataclass(frozen=True)
+class CampaignConfig:
+    path: str
+    models: tuple[str, ...] = MODEL_NAMES
+    levels: tuple[int, ...] = (1, 2)
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    trials: int = 3
+    mode: str = "inprocess"
+    workers: int = 0                      # 0: one per core
+    weights: str = ""                     # "": shipped weights; a directory; "untrained" (seeded random)
+    ece: str = ""                         # a `models evaluate` ece.csv; "": data/eval/ece.csv if present
+    out: str = "runs/campaign"
+    flight: FlightConfig | None = None
+    start_position_m: float = 0.3
+    start_yaw_deg: float = 5.0
+    image_noise_std: float = 4.0
+    setpoint: str = "mean"
+    thresholds: Thresholds | None = None
+    limits: Limits | None = None
+    uncertain_for_s: float | None = 3.0   # companion failsafe.uncertain; None when it is "hold"
+    threads: int = 1                      # torch threads per trial (a model's samples differ with the count)
+
+    def fingerprint(self) -> dict:
+        """The settings that change a trial's result (not which trials run, nor where or how fast)."""
+        f = self.flight
+        return {"mode": self.mode, "weights": self.weights or "shipped", "weights_sha256": weights_digest(self.weights),
+                "threads": self.threads,
+                "flight": {"physics_hz": f.physics_hz, "camera": asdict(f.camera),
+                           "takeoff_altitude_m": f.takeoff_altitude_m, "offboard_after_s": f.offboard_after_s,
+                           "max_gates": f.max_gates, "time_limit_s": f.time_limit_s, "params": dict(f.params),
+                           "clocks_from_first_frame": True,        # in-process arms on frame 0, as in SITL
+                           "home": asdict(f.home)},
+                "perturbation": {"start_position_m": self.start_position_m, "start_yaw_deg": self.start_yaw_deg,
+                                 "image_noise_std": self.image_noise_std},
+                "pipeline": {"setpoint": self.setpoint, "thresholds": asdict(self.thresholds),
+                             "limits": asdict(self.limits), "uncertain_for_s": self.uncertain_for_s}}
+
+
+def weights_digest(weights: str) -> dict[str, str]:
+    """{weights file: sha256 from its card}: a results folder is only resumed with the same weights."""
+    if weights == UNTRAINED:
+        return {}
+    from models import weights as wt
+
+    folder = Path(weights) if weights else wt.DEFAULT_DIR
+    out = {}
+    for card in sorted(folder.glob("*.json")):
+        try:
+            out[card.stem] = json.loads(card.read_text()).get("sha256", "")
+        except (OSError, ValueError):
+            out[card.stem] = "unreadable"
+    return out
+
+
+def _int_list(sec: Section, key: str, default: Iterable[int], lo: int, hi: int) -> tuple[int, ...]:
+    v = sec.table.get(key, list(default))
+    if not isinstance(v, list) or not v or not all(
+            isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi for x in v):
+        raise sec.error(key, f"must be a non-empty list of integers in [{lo}, {hi}], got {v!r}")
+    if len(set(v)) != len(v):
+        raise sec.error(key, f"has duplicates: {v!r}")
+    return tuple(v)
+
+
+def check_models(models: Iterable[str], where: str = "models") -> tuple[str, ...]:
+    """The pilots named, each known and given once; ValueError naming ``where`` otherwise."""
+    models = tuple(models)
+    bad = [m for m in models if m not in PILOTS]
+    if not models or bad:
+        raise ValueError(f"{where}: unknown pilot {bad[0] if bad else '(none given)'!r}; known: {', '.join(PILOTS)}")
+    if len(set(models)) != len(models):
+        raise ValueError(f"{where}: duplicates in {list(models)}")
+    return models
+
+
+def load_campaign(path: str | Path | None = None) -> CampaignConfig:
+    """Read and validate a campaign file (missions/campaign.toml by default); errors name file and field."""
+
+    path = Path(path) if path else DEFAULT_CONFIG
+    doc = load_toml(path)
+    for key, value in doc.items():
+        if isinstance(value, dict) and key not in TABLES:
+            raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}")
+        if not isinstance(value, dict) and key not in TOP_LEVEL:
+            raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
+    top = Section(path, "", doc)
+    c = top.sub("campaign", ("models", "levels", "seeds", "trials", "mode", "workers", "threads", "weights", "ece",
+                             "out"))
+    models = c.table.get("models", list(CampaignConfig.models))
+    if not isinstance(models, list):
+        raise c.error("models", f"must be a list of names from {', '.join(PILOTS)}, got {models!r}")
+    try:
+        models = check_models(models)
+    except ValueError as e:
+        raise c.error("models", str(e).split(": ", 1)[1]) from None
+    levels = _int_list(c, "levels", CampaignConfig.levels, 0, 2)
+    seeds = _int_list(c, "seeds", CampaignConfig.seeds, 0, 2**31 - 1)
+    trials = c.integer("trials", CampaignConfig.trials, 1, 1000)
+    mode = c.choice("mode", CampaignConfig.mode, MODES)
+    workers = c.integer("workers", CampaignConfig.workers, 0, 256)
+    threads = c.integer("threads", CampaignConfig.threads, 1, MAX_THREADS)
+    weights = c.string("weights", "")
+    if weights and weights != UNTRAINED:
+        wp = Path(weights)
+        wp = wp if wp.is_absolute() else (path.parent / wp).resolve()
+        if not wp.is_dir():
+            raise c.error("weights", f"directory {str(wp)!r} does not exist; give a weights directory, "
+                                     f"\"{UNTRAINED}\" or \"\" for the shipped weights")
+        weights = str(wp)
+    ece = c.string("ece", "")
+    out = c.string("out", CampaignConfig.out)
+
+    comp = load_companion(path, TABLES)                      # [model] [gating] [limits] [failsafe], validated
+    f = top.sub("flight", ("takeoff_altitude_m", "offboard_after_s", "physics_hz", "time_limit_s"))
+    takeoff = f.number("takeoff_altitude_m", 0.0, 0.0, 100.0)
+    if 0.0 < takeoff < 0.5:
+        raise f.error("takeoff_altitude_m", f"must be 0 (the first gate's height) or in [0.5, 100] m, got {takeoff}")
+    offboard_after = f.number("offboard_after_s", 6.0, 1.0, 60.0)
+    time_limit = f.number("time_limit_s", offboard_after + comp.limits.max_duration_s, offboard_after + 1.0, 86400.0)
+    params = params_from_mission(top.sub("params"))
+    camera = camera_from_mission(top.sub("camera"))
+    if camera.randomization is not None:
+        raise MissionError(path, "camera.randomization", "is not used by a campaign: its image noise is "
+                                                         "[perturbation] image_noise_std")
+    home = home_from_mission(top.sub("home"))
+    flight = FlightConfig(f.number("physics_hz", 250.0, 250.0, 2000.0), camera, takeoff or None,
+                          offboard_after, comp.limits.max_gates, time_limit, params, home)
+    pt = top.sub("perturbation", ("start_position_m", "start_yaw_deg", "image_noise_std"))
+    return CampaignConfig(
+        str(path), models, levels, seeds, trials, mode, workers, weights, ece, out, flight,
+        pt.number("start_position_m", 0.3, 0.0, 2.0), pt.number("start_yaw_deg", 5.0, 0.0, 45.0),
+        pt.number("image_noise_std", 4.0, 0.0, 100.0), comp.model.setpoint, comp.gating, comp.limits.command,
+        comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads)
+
+
+def config_from_args(args: argparse.Namespace) -> CampaignConfig:
+    """The config file with the command line's overrides (experiments/campaign/cli.py), validated."""
+    cfg = load_campaign(args.config)
+    kw: dict = {}
+    if args.models is not None:
+        kw["models"] = check_models(args.models, "--models")
+    if args.levels is not None:
+        if not args.levels or any(lv not in LEVELS for lv in args.levels) or len(set(args.levels)) != len(args.levels):
+            raise ValueError(f"--levels: each of {sorted(LEVELS)} at most once, got {args.levels}")
+        kw["levels"] = tuple(args.levels)
+    if args.seeds is not None:
+        if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
+            raise ValueError(f"--seeds: distinct non-negative integers, got {args.seeds}")
+        kw["seeds"] = tuple(args.seeds)
+    if args.trials is not None:
+        if args.trials < 1:
+            raise ValueError(f"--trials must be >= 1, got {args.trials}")
+        kw["trials"] = args.trials
+    if args.mode is not None:
+        kw["mode"] = args.mode
+    if args.workers is not None:
+        if args.workers < 0:
+            raise ValueError(f"--workers must be >= 0 (0: one per core), got {args.workers}")
+        kw["workers"] = args.workers
+    if args.weights is not None:
+        if args.weights and args.weights != UNTRAINED and not Path(args.weights).is_dir():
+            raise ValueError(f"--weights: directory {args.weights!r} does not exist (or give '{UNTRAINED}')")
+        kw["weights"] = str(Path(args.weights).resolve()) if args.weights not in ("", UNTRAINED) else args.weights
+    if args.ece is not None:
+        kw["ece"] = args.ece
+    if args.out is not None:
+        kw["out"] = args.out
+    return replace(cfg, **kw)

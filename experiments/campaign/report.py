@@ -1,0 +1,259 @@
+"""A campaign's results: ``results.md`` (the paper's table: ECE from a ``models evaluate`` CSV, gates passed per
+level as mean and std over trials, mean speed, lap time; how trials ended), ``gates.png`` (bars per model and
+level with one dot per track) from trials.csv rows, and ``topview_L<level>.png`` (flown paths over the gates)
+from the trajectories the trials kept in ``trajectories/``. Figures are matplotlib Figures (``gates_figure``,
+``topview_figure``), written atomically by ``models.plots.save_png``.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from experiments.campaign.config import LEVELS, PILOTS, CampaignConfig
+from experiments.campaign.trial import trajectory_path, trial_track
+from models.plots import model_color, save_png
+from sim_bridge.world import GATE_OUTER_M, PRESETS, Track
+
+
+def find_ece(cfg: CampaignConfig, explicit: str = "") -> dict[str, float]:
+    """{model: ECE on D_c validation} from a `models evaluate` ece.csv (explicit, config, or data/eval)."""
+    path = explicit or cfg.ece
+    p = Path(path) if path else Path("data") / "eval" / "ece.csv"
+    if not p.is_file():
+        if path:
+            raise ValueError(f"ECE file {str(p)!r} not found (write it with `python -m models evaluate`)")
+        return {}
+    out: dict[str, float] = {}
+    with open(p, newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("set") == "val" and row.get("model"):
+                try:
+                    out[row["model"]] = float(row["ece"])
+                except (KeyError, TypeError, ValueError):
+                    raise ValueError(f"{p}: row for {row.get('model')} has no numeric 'ece'") from None
+    return out
+
+
+def summarize(rows: list[dict]) -> dict:
+    """{model: {"levels": {level: (mean, std, n)}, "speed": mean, "lap": (mean, n_laps_trials), "reasons": {}}}."""
+    out: dict = {}
+    for r in rows:
+        m = out.setdefault(r["model"], {"gates": {}, "speed": [], "lap": [], "reasons": {}})
+        m["gates"].setdefault(int(r["level"]), []).append(int(r["gates_passed"]))
+        if float(r["time_s"]) > 0:
+            m["speed"].append(float(r["mean_speed_mps"]))
+        if r["lap_time_s"]:
+            m["lap"].append(float(r["lap_time_s"]))
+        m["reasons"][r["reason"]] = m["reasons"].get(r["reason"], 0) + 1
+    res = {}
+    for name, m in out.items():
+        res[name] = {"levels": {lv: (float(np.mean(g)), float(np.std(g)), len(g)) for lv, g in sorted(m["gates"].items())},
+                     "speed": float(np.mean(m["speed"])) if m["speed"] else math.nan,
+                     "lap": (float(np.mean(m["lap"])) if m["lap"] else math.nan, len(m["lap"])),
+                     "reasons": dict(sorted(m["reasons"].items()))}
+    return res
+
+
+def _order(names: Iterable[str]) -> list[str]:
+    rank = {n: i for i, n in enumerate(PILOTS)}
+    return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
+
+
+def results_markdown(rows: list[dict], ece: dict[str, float], cfg: CampaignConfig | None = None,
+                     figures: Iterable[str] = ()) -> str:
+    """The results table and how trials ended, as Markdown, then the folder's ``figures`` (file names)."""
+    s = summarize(rows)
+    levels = sorted({lv for m in s.values() for lv in m["levels"]})
+    lines = ["# Campaign results", ""]
+    if cfg is not None:
+        f = cfg.flight
+        lines += [f"Mode {cfg.mode}; weights {cfg.weights or 'shipped'}; at most {f.max_gates} gates, a trial ends at "
+                  f"the first miss or crash (or {f.time_limit_s:g} s of sim time); perturbation: start within "
+                  f"{cfg.start_position_m:g} m and {cfg.start_yaw_deg:g} deg, image noise std "
+                  f"{cfg.image_noise_std:g}; setpoint {cfg.setpoint}; torch threads {cfg.threads}.", ""]
+    lines += ["Gates passed: mean ± std (population) over the trials of a level, n trials in brackets. "
+              "Mean speed: path length / trial time, over trials that flew. Lap time: mean over completed laps, "
+              "over the trials with at least one (their count in brackets). ECE: regression ECE on D_c "
+              "validation from `models evaluate` (- when not found).", ""]
+    head = ["model", "ECE"] + [f"gates L{lv}" for lv in levels] + ["mean speed m/s", "lap time s", "trials"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in _order(s):
+        m = s[name]
+        cells = [name, f"{ece[name]:.5f}" if name in ece else "-"]
+        for lv in levels:
+            if lv in m["levels"]:
+                mean, std, n = m["levels"][lv]
+                cells.append(f"{mean:.2f} ± {std:.2f} ({n})")
+            else:
+                cells.append("-")
+        lap, nl = m["lap"]
+        cells += ["-" if math.isnan(m["speed"]) else f"{m['speed']:.2f}",
+                  "-" if math.isnan(lap) else f"{lap:.1f} ({nl})",
+                  str(sum(n for _, _, n in m["levels"].values()))]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "How trials ended:", "", "| model | " + " | ".join(["reasons"]) + " |", "|---|---|"]
+    for name in _order(s):
+        lines.append(f"| {name} | " + ", ".join(f"{k} {v}" for k, v in s[name]["reasons"].items()) + " |")
+    figures = list(figures)
+    if figures:
+        lines += ["", "Figures: gates passed per model and level (one dot per track); flown paths seen from above, "
+                      "for the first trial of each level.", ""]
+        lines += "\n\n".join(f"![{Path(f).stem}]({f})" for f in figures).split("\n")
+    return "\n".join(lines) + "\n"
+
+
+LEVEL_COLORS = {0: "0.6", 1: "#4C72B0", 2: "#DD8452"}
+
+
+def _level_label(lv: int) -> str:
+    preset = PRESETS.get(LEVELS.get(lv, ""))
+    return f"level {lv}: {preset.description}" if preset and preset.description else f"level {lv}"
+
+
+def gates_figure(rows: list[dict], max_gates: int = 32) -> Figure:
+    """Gates passed: per model, one bar per level at the mean over its trials with a ±std bar (clipped at 0),
+    and one dot per track (the mean over that seed's trials)."""
+    s = summarize(rows)
+    names = _order(s)
+    levels = sorted({lv for m in s.values() for lv in m["levels"]})
+    per_track: dict = {}
+    for r in rows:
+        per_track.setdefault((r["model"], int(r["level"]), int(r["seed"])), []).append(int(r["gates_passed"]))
+    fig = Figure(figsize=(max(6.5, 0.9 * len(names) * max(1, len(levels)) + 2.5), 5.2), layout="constrained")
+    ax = fig.subplots()
+    width = 0.8 / max(1, len(levels))
+    n_trials = max((n for m in s.values() for _, _, n in m["levels"].values()), default=0)
+    dots_labelled = False
+    for j, lv in enumerate(levels):
+        flown = [(i, name) for i, name in enumerate(names) if lv in s[name]["levels"]]
+        xs = [i + (j - (len(levels) - 1) / 2) * width for i, _ in flown]
+        stats = [s[name]["levels"][lv] for _, name in flown]
+        means = [mean for mean, _, _ in stats]
+        err = [[min(std, mean) for mean, std, _ in stats], [std for _, std, _ in stats]]
+        ax.bar(xs, means, width * 0.9, color=LEVEL_COLORS.get(lv, f"C{lv % 10}"), alpha=0.85,
+               label=_level_label(lv), yerr=err, capsize=4, error_kw={"elinewidth": 1.2, "ecolor": "k"})
+        for x, (_, name) in zip(xs, flown):
+            vals = [float(np.mean(per_track[k])) for k in sorted(per_track) if k[:2] == (name, lv)]
+            off = np.linspace(-0.3, 0.3, len(vals)) * width if len(vals) > 1 else np.zeros(len(vals))
+            ax.scatter(x + off, vals, s=16, facecolors="white", edgecolors="k", linewidths=0.8, zorder=3,
+                       label=None if dots_labelled else "one track (mean over its trials)")
+            dots_labelled = True
+    ax.axhline(max_gates, color="0.4", ls=":", lw=1, label=f"trial limit ({max_gates} gates)")
+    ax.set_xticks(range(len(names)), names)
+    ax.set_xlim(-0.6, len(names) - 0.4)
+    ax.set_ylim(0, max_gates * 1.12)
+    ax.set_xlabel("model")
+    ax.set_ylabel("gates passed")
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=8, frameon=False)
+    ax.set_title(f"Gates passed before the first miss or crash: bar mean ± std over the trials "
+                 f"(up to {n_trials} per bar)", fontsize=10)
+    return fig
+
+
+def gates_png(rows: list[dict], path: str | Path, max_gates: int = 32) -> Path:
+    """``gates_figure`` written as a PNG (atomically)."""
+    return save_png(gates_figure(rows, max_gates), path)
+
+
+def _gate_segments(track: Track) -> tuple[np.ndarray, np.ndarray]:
+    """(east, north) of each gate's outer edge seen from above, NaN-separated for one line."""
+    pts = []
+    for g in track.gates:
+        c, r = np.asarray(g.center_ned), g.right * (GATE_OUTER_M / 2)
+        pts += [c - r, c + r, (np.nan,) * 3]
+    a = np.asarray(pts, dtype=float).reshape(-1, 3)
+    return a[:, 1], a[:, 0]
+
+
+def topview_figure(track: Track, trajectories: Mapping[str, np.ndarray], notes: Mapping[str, str] | None = None,
+                   title: str = "") -> Figure:
+    """Top view (east right, north up) of flown paths over a track's gates: one panel per entry of
+    ``trajectories`` ({label: [K, >=3] rows as inprocess.TRAJECTORY_COLUMNS}), ``notes`` under each title."""
+    labels = list(trajectories)
+    n = max(1, len(labels))
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(3.7 * cols + 0.4, 3.9 * rows + 0.5), layout="constrained")
+    grid = np.atleast_1d(fig.subplots(rows, cols, sharex=True, sharey=True, squeeze=False)).ravel()
+    axes, spare = grid[:n], grid[n:]
+    ge, gn = _gate_segments(track)
+    centers = np.array([g.center_ned for g in track.gates], dtype=float).reshape(-1, 3)
+    for ax, label in zip(axes, labels or [""]):
+        ax.plot(ge, gn, color="#E07B00", lw=3.5, solid_capstyle="butt", label="gates", zorder=2)
+        middle = centers[:, :2].mean(0)
+        for i, g in enumerate(track.gates):
+            c = np.asarray(g.center_ned)
+            tip = c + 0.9 * g.normal                    # the direction of travel through the gate
+            ax.annotate("", (tip[1], tip[0]), (c[1], c[0]), zorder=2,
+                        arrowprops={"arrowstyle": "->", "color": "#E07B00", "lw": 1})
+            away = c[:2] - middle
+            at = c[:2] + 1.4 * away / max(1e-9, float(np.linalg.norm(away)))   # the gate's number, outside
+            ax.text(at[1], at[0], str(i), fontsize=7, ha="center", va="center", color="#9A5400")
+        ax.plot(track.start_ned[1], track.start_ned[0], marker="s", ms=5, color="k", ls="none", label="start")
+        if label:
+            tr = np.asarray(trajectories[label], dtype=float)
+            if len(tr):
+                color = model_color(label)
+                ax.plot(tr[:, 2], tr[:, 1], color=color, lw=1.3, label="flown path", zorder=3)
+                ax.plot(tr[-1, 2], tr[-1, 1], marker="X", ms=7, color=color, mec="k", ls="none", label="end",
+                        zorder=4)
+            ax.set_title(label + (f"\n{notes[label]}" if notes and label in notes else ""), fontsize=10)
+        ax.set_aspect("equal", adjustable="box")
+        ax.grid(True, alpha=0.3)
+    pts = [centers[:, :2], np.asarray(track.start_ned, dtype=float)[None, :2]]
+    pts += [np.asarray(t, dtype=float)[:, 1:3] for t in trajectories.values() if len(t)]
+    ne = np.concatenate(pts)
+    ne = ne[np.isfinite(ne).all(1)]
+    lo, hi = ne.min(0) - 2.0, ne.max(0) + 2.0
+    axes[0].set_xlim(lo[1], hi[1])                  # shared: the same square metres in every panel
+    axes[0].set_ylim(lo[0], hi[0])
+    for ax in axes:
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        ax.tick_params(labelbottom=True, labelleft=True)
+    if len(spare):                                  # the legend in the first empty panel
+        spare[0].legend(*axes[-1].get_legend_handles_labels(), loc="center", fontsize=9, frameon=False)
+    else:
+        axes[-1].legend(fontsize=7, loc="lower right", framealpha=0.9)
+    for ax in spare:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def topview_paths(rows: list[dict], out: Path) -> list[Path]:
+    """topview_L<level>.png: per level, the first (seed, trial) flown with a kept trajectory, every model's path
+    in its own panel over that track (the trials of one (seed, trial) meet the same perturbation)."""
+    paths = []
+    for lv in sorted({int(r["level"]) for r in rows}):
+        at = [r for r in rows if int(r["level"]) == lv]
+        for seed, trial in sorted({(int(r["seed"]), int(r["trial"])) for r in at}):
+            sel = {r["model"]: r for r in at if (int(r["seed"]), int(r["trial"])) == (seed, trial)
+                   and trajectory_path(out, r["model"], lv, seed, trial).is_file()}
+            if not sel:
+                continue
+            names = _order(sel)
+            trajs = {m: np.load(trajectory_path(out, m, lv, seed, trial)) for m in names}
+            notes = {m: f"{sel[m]['gates_passed']} gates; end: {sel[m]['reason']}" for m in names}
+            title = f"Flown paths seen from above: {_level_label(lv)}, track seed {seed}, trial {trial}"
+            fig = topview_figure(trial_track(lv, seed), trajs, notes, title)
+            paths.append(save_png(fig, out / f"topview_L{lv}.png"))
+            break
+    return paths
+
+
+def write_results(rows: list[dict], out: Path, cfg: CampaignConfig, ece_path: str = "") -> list[Path]:
+    """results.md, gates.png and topview_L<level>.png in ``out``; returns the folder's result files."""
+    out = Path(out)
+    ece = find_ece(cfg, ece_path)
+    figures = [gates_png(rows, out / "gates.png", cfg.flight.max_gates), *topview_paths(rows, out)]
+    md = out / "results.md"
+    md.write_text(results_markdown(rows, ece, cfg, [p.name for p in figures]))
+    return [out / "trials.csv", md, *figures]

@@ -1,0 +1,168 @@
+"""Running a campaign into its results folder: the trials not yet in ``trials.csv`` over a process pool, each
+row appended as it finishes, so an interrupted campaign resumes by skipping the rows already there.
+
+``campaign.json`` records the settings that change results (``CampaignConfig.fingerprint``); resuming into a
+folder written with other settings is refused, and one campaign at a time writes a folder (``FolderLock``).
+Every trial runs with ``[campaign] threads`` torch threads, in a worker or in this process.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import sys
+import time
+from pathlib import Path
+
+from experiments.campaign.config import CampaignConfig
+from experiments.campaign.report import write_results
+from experiments.campaign.trial import CSV_FIELDS, navigation_model, run_trial
+from experiments.pool import check_settings, map_unordered, set_threads
+
+
+def trial_keys(cfg: CampaignConfig) -> list[tuple[str, int, int, int]]:
+    """Every (model, level, seed, trial) of the campaign, in flying order."""
+    return [(m, lv, s, t) for lv in cfg.levels for s in cfg.seeds for t in range(cfg.trials) for m in cfg.models]
+
+
+def _row_key(row: dict) -> tuple[str, int, int, int]:
+    return row["model"], int(row["level"]), int(row["seed"]), int(row["trial"])
+
+
+def read_trials(path: Path) -> list[dict]:
+    """Complete rows of a trials.csv (a row cut short by an interruption is dropped)."""
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames is None:
+            return []
+        if tuple(reader.fieldnames) != CSV_FIELDS:
+            raise ValueError(f"{path}: columns {reader.fieldnames} are not a campaign's ({', '.join(CSV_FIELDS)})")
+        rows = []
+        for row in reader:
+            if None in row.values() or None in row:
+                continue
+            try:
+                _row_key(row)
+                int(row["gates_passed"])
+            except (TypeError, ValueError):
+                continue
+            rows.append(row)
+    return rows
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _check_fingerprint(out: Path, cfg: CampaignConfig) -> None:
+    differ = check_settings(out / "campaign.json", cfg.fingerprint())
+    if differ:
+        raise ValueError(f"{out}: written by a campaign with other settings ({', '.join(differ)}); "
+                         "resume with the same config or choose another --out")
+
+
+def _run_key(args: tuple) -> dict:
+    cfg, key = args
+    return run_trial(cfg, *key)
+
+
+def workers_for(cfg: CampaignConfig, todo: int) -> int:
+    n = cfg.workers or (os.cpu_count() or 1)
+    return max(1, min(n, todo))
+
+
+class FolderLock:
+    """One campaign per results folder: out/.lock holds the owner's pid; a dead owner's lock is taken over."""
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / ".lock"
+
+    def __enter__(self) -> "FolderLock":
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(self.path.read_text().strip() or 0)
+                    os.kill(pid, 0)
+                except (ValueError, ProcessLookupError):
+                    self.path.unlink(missing_ok=True)         # stale: its campaign was killed
+                    continue
+                except PermissionError:
+                    pass
+                raise ValueError(f"{self.path.parent}: another campaign (pid {pid}) is writing here; "
+                                 "wait for it or choose another --out") from None
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return self
+        raise ValueError(f"{self.path}: cannot take the folder lock")
+
+    def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) -> dict:
+    """Fly the trials not yet in out/trials.csv, then write results.md and the figures. Returns counts and paths.
+
+    SIGTERM is taken like Ctrl-C: workers are stopped and the rows written so far stay for a resume."""
+    import signal
+    import threading
+
+    if cfg.mode == "sitl":
+        from experiments.campaign.sitl import check_sitl
+
+        check_sitl(cfg)                             # what SITL cannot fly is refused before flying
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    main_thread = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+    try:
+        with FolderLock(out):
+            return _run_campaign(cfg, out, progress)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, old)
+
+
+def _run_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
+    from tqdm import tqdm
+
+    _check_fingerprint(out, cfg)
+    csv_path = out / "trials.csv"
+    rows = read_trials(csv_path)
+    _write_rows(csv_path, rows)                     # drops a cut-off last row, writes the header when new
+    done = {_row_key(r) for r in rows}
+    keys = trial_keys(cfg)
+    todo = [k for k in keys if k not in done]
+    for m in {k[0] for k in todo} - {"expert"}:
+        navigation_model(m, cfg.weights)            # fail here, in one clear line, when weights are missing
+    n_workers = workers_for(cfg, len(todo))
+    if n_workers == 1:
+        set_threads(cfg.threads)                    # the trials run here, as a worker would run them
+    bar = tqdm(total=len(todo), desc="campaign", unit="trial", disable=not progress or not todo,
+               file=sys.stderr, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    with open(csv_path, "a", newline="") as f:
+        writer = csv.DictWriter(f, CSV_FIELDS)
+        for row in map_unordered(_run_key, [(cfg, k) for k in todo], n_workers, cfg.threads):
+            writer.writerow(row)
+            f.flush()
+            bar.set_postfix_str(f"{row['model']} L{row['level']} s{row['seed']} t{row['trial']}: "
+                                f"{row['gates_passed']} gates ({row['reason']})")
+            bar.update(1)
+    bar.close()
+    wall = time.perf_counter() - t0
+    rows = read_trials(csv_path)
+    paths = write_results(rows, out, cfg)
+    return {"flown": len(todo), "skipped": len(keys) - len(todo), "rows": len(rows), "workers": n_workers,
+            "wall_s": wall, "paths": paths}

@@ -1,0 +1,130 @@
+"""One trial of a campaign: its track, its pilot (the model's networks cached per process), flying it in
+this process, and its row of trials.csv.
+
+Level L flies ``make_track(LEVELS[L], seed)`` (level 0 is the noise-free circle); trials of one track differ by
+``inprocess.perturbation(seed, level, trial)``, the same for every model so that models meet the same
+conditions. Every pilot is made in ``trial_pilot``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.pilot import PilotRules
+from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
+from experiments.inprocess import expert_pilot, flight_rules, fly_trial, model_pilot, perturbation
+from sim_bridge.world import make_track
+
+CSV_FIELDS = ("model", "level", "seed", "trial", "gates_passed", "laps", "time_s", "mean_speed_mps", "lap_time_s",
+              "reason", "detail", "sim_time_s", "frames", "holds", "slows", "wall_s", "threads", "mode", "weights")
+KEY_FIELDS = ("model", "level", "seed", "trial")
+TRAJECTORY_DIR = "trajectories"           # in the results folder: one .npy per trial, for the top views
+
+_cache: dict = {}                         # per process: networks per weights, models per (name, weights)
+
+
+def networks(weights: str) -> dict:
+    """{'cmvae', 'ensemble', 'probabilistic', 'deterministic'}: loaded once per process and weights
+    ("" shipped, a directory, or "untrained": seeded random networks)."""
+    key = ("nets", weights)
+    if key not in _cache:
+        import torch
+
+        from models import networks as nw
+        from models import weights as wt
+        if weights == UNTRAINED:
+            torch.manual_seed(0)
+            _cache[key] = {"cmvae": nw.CMVAE(decoder=None), "ensemble": nw.EnsemblePolicy(5),
+                           "probabilistic": nw.ProbabilisticPolicy(), "deterministic": nw.DeterministicPolicy()}
+        else:
+            _cache[key] = wt.load_networks(weights or None)
+    return _cache[key]
+
+
+def navigation_model(name: str, weights: str, seed: int = 0):
+    """M0-M4 from the campaign's weights, cached per process and reseeded for each trial."""
+    from models.navigation import build_model
+
+    nets = networks(weights)
+    key = (name, weights)
+    if key not in _cache:
+        _cache[key] = build_model(name, nets["cmvae"], nets.get("ensemble"), nets.get("probabilistic"),
+                                  nets.get("deterministic"), seed)
+    model = _cache[key]
+    model.reseed(seed)
+    return model
+
+
+def trial_track(level: int, seed: int):
+
+    if level not in LEVELS:
+        raise ValueError(f"level must be one of {sorted(LEVELS)}, got {level!r}")
+    return make_track(LEVELS[level], seed)
+
+
+def trial_pilot(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
+    """The in-process pilot of a trial: the expert, or the model behind the companion's gating and rules.
+    The one place a campaign makes a pilot."""
+
+    track = trial_track(level, seed)
+    uncertain = ("land", cfg.uncertain_for_s) if cfg.uncertain_for_s is not None else (
+        "hold", PilotRules.uncertain_for_s)
+    rules = flight_rules(track, cfg.flight, cfg.thresholds, cfg.limits, cfg.setpoint, *uncertain)
+    if model == "expert":
+        return expert_pilot(track, rules)
+    pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
+    return model_pilot(navigation_model(model, cfg.weights, pert.seed), rules)
+
+
+def fly_trial_inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
+    """(TrialResult, pilot) of one trial flown in this process."""
+
+    pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
+    pilot = trial_pilot(cfg, model, level, seed, trial)
+    return fly_trial(trial_track(level, seed), pilot, cfg.flight, pert), pilot
+
+
+def trajectory_path(out: str | Path, model: str, level: int, seed: int, trial: int) -> Path:
+    """Where a trial's trajectory is kept in a results folder."""
+    return Path(out) / TRAJECTORY_DIR / f"{model}_L{int(level)}_s{int(seed)}_t{int(trial)}.npy"
+
+
+def keep_trajectory(out: str | Path, model: str, level: int, seed: int, trial: int, trajectory) -> Path:
+    """Write a trial's trajectory ([K, 9] float32, columns inprocess.TRAJECTORY_COLUMNS) atomically."""
+    path = trajectory_path(out, model, level, seed, trial)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, np.asarray(trajectory, dtype=np.float32))
+    os.replace(tmp, path)
+    return path
+
+
+def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> dict:
+    """Fly one trial (in the configured mode), keep its trajectory in cfg.out/trajectories and return its
+    trials.csv row."""
+    t0 = time.perf_counter()
+    if cfg.mode == "sitl":
+        from experiments.campaign.sitl import fly_trial_sitl, sitl_workdir
+
+        r = fly_trial_sitl(cfg, model, level, seed, trial, sitl_workdir(cfg, model, level, seed, trial))
+        verdicts: dict = {}                       # the companion's verdicts are in its .rrd, not counted here
+        threads = cfg.threads                     # the companion's, from the trial mission's [model] threads
+    else:
+        r, pilot = fly_trial_inprocess(cfg, model, level, seed, trial)
+        verdicts = getattr(pilot, "verdicts", {})
+        import torch
+
+        threads = torch.get_num_threads()         # as set by the runner: cfg.threads
+    keep_trajectory(cfg.out, model, level, seed, trial, r.trajectory)
+    return {"model": model, "level": level, "seed": seed, "trial": trial, "gates_passed": r.gates_passed,
+            "laps": r.laps, "time_s": f"{r.time_s:.3f}", "mean_speed_mps": f"{r.mean_speed_mps:.3f}",
+            "lap_time_s": "" if math.isnan(r.lap_time_s) else f"{r.lap_time_s:.3f}", "reason": r.reason,
+            "detail": r.detail, "sim_time_s": f"{r.sim_time_s:.3f}", "frames": r.frames,
+            "holds": verdicts.get("hold", ""), "slows": verdicts.get("slow", ""),
+            "wall_s": f"{time.perf_counter() - t0:.2f}", "threads": threads, "mode": cfg.mode,
+            "weights": cfg.weights or "shipped"}

@@ -1,0 +1,167 @@
+"""`python -m models generate|train|evaluate` (models/__main__.py runs this): data sets, training and evaluation of M0-M4.
+
+  python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0] [--workers N]
+  python -m models generate dagger --driver M4 --round N   # a shipped model flies, the expert labels
+  python -m models train perception [--data-dir data] [--epochs 8] [--seed 0] [--out models/weights]
+  python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
+  python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
+                            [--dump-predictions FILE.npz]
+Training generates missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
+The shipped weights: train perception; train control; then generate dagger --round 1 (driver M4), train control,
+generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control, generate
+dagger --round 4 --driver M0, train control (control trains on D_c plus every DAgger round found).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from experiments import datagen, selection
+from models import datasets, evaluate, train
+from models import weights as wt
+
+
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return n
+
+
+def _data_cfgs(args):
+    pd, cd = datagen.PerceptionData(), datagen.ControlData()
+    if getattr(args, "count", None):
+        pd, cd = replace(pd, count=args.count), replace(cd, count=args.count)
+    if getattr(args, "vehicle", None):
+        cd = replace(cd, vehicle=args.vehicle)
+    return pd, cd
+
+
+def cmd_generate(args) -> int:
+    pd, cd = _data_cfgs(args)
+    t0 = time.perf_counter()
+    if args.what == "perception":
+        path = datagen.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
+    elif args.what == "control":
+        path = datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
+    elif args.what == "dagger":
+        path = datagen.generate_control(args.data_dir, replace(cd, driver=args.driver, driver_p=args.driver_p,
+                                                            round=args.round), args.seed, workers=args.workers)
+    else:
+        path = datagen.generate_subsets(args.data_dir, cd, args.seed)
+    print(f"{args.what} data in {path} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def _data_info(folder: Path) -> dict:
+    meta = folder / "meta.json"
+    return json.loads(meta.read_text()) if meta.is_file() else {}
+
+
+def cmd_train(args) -> int:
+    import torch
+
+    train.THREADS = args.threads
+    torch.set_num_threads(train.THREADS)
+    pd, cd = _data_cfgs(args)
+    ckpt = Path(args.ckpt_dir or Path(args.data_dir) / "checkpoints")
+    t0 = time.perf_counter()
+    if args.what == "perception":
+        datagen.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
+        d = datasets.load_chunks(Path(args.data_dir) / "perception")
+        cfg = train.PerceptionConfig() if args.epochs is None else replace(train.PerceptionConfig(), epochs=args.epochs)
+        card = train.train_perception(d["images"], d["gate"], args.out, ckpt, cfg, args.seed,
+                                      _data_info(Path(args.data_dir) / "perception"))
+        print(f"cmvae: {card['file']} in {args.out}, validation {card['validation']}")
+    else:
+        datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
+        d = datasets.load_control(args.data_dir)
+        cmvae, _ = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
+        cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
+        dagger = [_data_info(f) for f in sorted(Path(args.data_dir).glob(datasets.DAGGER + "*"))]
+        cards = train.train_control(d["images"], d["commands"], d["lap"], cmvae, args.out, ckpt, cfg, args.seed,
+                                    {**_data_info(Path(args.data_dir) / "control"), "dagger": dagger},
+                                    scorer=selection.scorer())
+        print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()))
+    print(f"train {args.what}: {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(train.THREADS)
+    nets = wt.load_networks(args.weights_dir)
+    models = evaluate.models_from(nets, args.seed)
+    dc = datasets.load_chunks(Path(args.data_dir) / "control")
+    _, va = train.split_laps(dc["lap"], nets["cards"]["ensemble"].get("split", {}).get("val_every_lap", 10))
+    subsets = datasets.load_subsets(args.data_dir)
+    dump: dict = {}                                   # every prediction: for the sub-set figures and --dump-predictions
+    t0 = time.perf_counter()
+    results = evaluate.evaluate_models(models, (dc["images"][va], dc["commands"][va]), subsets, dump)
+    gate_mae = None
+    dp_dir = Path(args.data_dir) / "perception"
+    if dp_dir.is_dir():
+        dp = datasets.load_chunks(dp_dir)
+        split = nets["cards"]["cmvae"].get("split", {})
+        _, pva = train.split_indices(len(dp["images"]), split.get("val_fraction", 0.2), split.get("split_seed", 0))
+        gate_mae = train.gate_errors(nets["cmvae"], dp["images"][pva], dp["gate"][pva])
+    examples = {}
+    for name, (images, _) in subsets.items():
+        p = vars(models["M0"].predict(images[0]))
+        examples[name] = {**p, "image": images[0]}
+    paths = evaluate.write_report(results, args.out, gate_mae, examples, dump)
+    if args.dump_predictions:
+        np.savez_compressed(args.dump_predictions, **dump)
+        paths.append(Path(args.dump_predictions))
+    print(evaluate.markdown_table(results, gate_mae))
+    print(f"evaluated in {time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m models", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("generate", help="render a data set (resumable)")
+    g.add_argument("what", choices=("perception", "control", "dagger", "subsets"),
+                   help="dagger: D_c flights partly flown by --driver (shipped weights), labelled by the expert")
+    g.add_argument("--driver", default="M4", help="dagger: the model that flies")
+    g.add_argument("--driver-p", type=float, default=0.5, help="dagger: fraction of segments it flies")
+    g.add_argument("--round", type=int, default=1, help="dagger: the round (each adds data_dir/control_dagger<N>)")
+    t = sub.add_parser("train", help="train the CMVAE or the policies (resumable)")
+    t.add_argument("what", choices=("perception", "control"))
+    t.add_argument("--epochs", type=int, default=None)
+    t.add_argument("--out", default=str(wt.DEFAULT_DIR), help="where weights and cards go")
+    t.add_argument("--weights-dir", default=None, help="control: where cmvae.pt is (default --out)")
+    t.add_argument("--ckpt-dir", default=None, help="default DATA_DIR/checkpoints")
+    t.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
+    for p in (g, t):
+        p.add_argument("--count", type=_positive, default=None, help="images to generate")
+        p.add_argument("--vehicle", choices=("jsbsim", "kinematic"), default=None, help="D_c flights")
+        p.add_argument("--workers", type=_positive, default=None, help="generation processes (default: one per core)")
+    e = sub.add_parser("evaluate", help="ECE table of M0-M4 and figures")
+    e.add_argument("--weights-dir", default=None)
+    e.add_argument("--out", default="data/eval")
+    e.add_argument("--dump-predictions", default=None, metavar="FILE.npz")
+    for p in (g, t, e):
+        p.add_argument("--data-dir", default="data")
+        p.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    try:
+        return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate}[args.cmd](args)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""Child processes of an experiment: `python -m <module> ...` with its output kept, always stopped.
+
+One wrapper for `sim-bridge fly`, the campaign's SITL trials and the tests: the output goes to a log file
+(kept for a post-mortem) and/or is echoed line by line with a prefix (for a person watching), and ``stop``
+leaves the child ended whatever state it is in. The processes report to each other over Zenoh
+(experiments/recorder.py); the output is for people and logs, not parsed for decisions.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port free on 127.0.0.1 now (SOCK_STREAM for Zenoh's tcp, SOCK_DGRAM for MAVLink's udp)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Process:
+    """``python -m <args>``: stdout and stderr to ``log_path`` and/or echoed as ``<echo> <line>``.
+
+    ``cwd`` None keeps the caller's working directory (relative paths in a user's mission stay valid)."""
+
+    def __init__(self, args: list[str], log_path: Path | None = None, echo: str | None = None,
+                 cwd: Path | None = None):
+        self.args = list(args)
+        self.log_path = Path(log_path) if log_path is not None else None
+        self._lines: list[str] = []
+        self._pump: threading.Thread | None = None
+        cmd = [sys.executable, "-m", *self.args]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if echo is None and self.log_path is not None:
+            with open(self.log_path, "w") as log:         # the child keeps its own descriptor
+                self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=cwd)
+            return
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     errors="replace", env=env, cwd=cwd)
+        self._pump = threading.Thread(target=self._read, args=(echo,), daemon=True)
+        self._pump.start()
+
+    def _read(self, echo: str | None) -> None:
+        log = open(self.log_path, "w") if self.log_path is not None else None
+        try:
+            for raw in self.proc.stdout:
+                line = raw.rstrip("\n")
+                if log is not None:
+                    log.write(raw)
+                    log.flush()
+                else:
+                    self._lines.append(line)
+                if echo is not None:
+                    print(f"{echo} {line}", flush=True)
+        finally:
+            if log is not None:
+                log.close()
+
+    def output(self) -> str:
+        """Everything the child printed so far."""
+        if self.log_path is not None:
+            try:
+                return self.log_path.read_text(errors="replace")
+            except FileNotFoundError:                      # the pump has not opened it yet
+                return ""
+        return "\n".join(self._lines) + ("\n" if self._lines else "")
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    @property
+    def returncode(self) -> int | None:
+        return self.proc.poll()
+
+    def wait(self, timeout: float | None = None) -> int | None:
+        """The exit code, or None if the child still runs after ``timeout`` seconds."""
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        self._join()
+        return rc
+
+    def stop(self, timeout: float = 10.0, sig: int = signal.SIGTERM) -> int:
+        """``sig`` (SIGTERM), then SIGKILL after ``timeout`` s; returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._join()
+        return self.proc.returncode
+
+    def _join(self) -> None:
+        if self._pump is not None:
+            self._pump.join(5.0)                           # the rest of the output, up to EOF

@@ -1,0 +1,134 @@
+"""CameraFeed over two real Zenoh sessions on a loopback TCP port."""
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from companion import wire
+from companion.camera_feed import CameraFeed
+
+KEY = wire.camera_key("testcopter")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def sessions():
+    port = free_port()
+    pub = wire.open_session(listen=[f"tcp/127.0.0.1:{port}"])
+    sub = wire.open_session(connect=[f"tcp/127.0.0.1:{port}"])
+    yield pub, sub
+    sub.close()
+    pub.close()
+
+
+@pytest.fixture
+def feed(sessions):
+    pub, sub = sessions
+    f = CameraFeed(sub, KEY, expect_size=(8, 6))
+    publisher = pub.declare_publisher(KEY)
+    # wait until the subscription has reached the publisher's side
+    deadline = time.monotonic() + 5
+    seq = 0
+    while f.latest(0.05) is None and time.monotonic() < deadline:
+        send(publisher, seq, image(seq))
+        seq += 1
+    assert f.frames_received > 0, "subscriber never saw a frame"
+    f.reset()
+    f.frames_received = f.frames_dropped = f.frames_skipped = 0
+    f.rejects.clear()
+    yield f, publisher
+    publisher.undeclare()
+    f.close()
+
+
+def image(seed: int, w: int = 8, h: int = 6) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def send(publisher, seq: int, img: np.ndarray, stamp_ns: int | None = None) -> None:
+    payload, att = wire.encode_frame(seq, seq * 50_000_000 if stamp_ns is None else stamp_ns, img)
+    publisher.put(payload, attachment=att)
+
+
+def wait_for(cond, timeout=3.0):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return cond()
+
+
+def test_frame_arrives_intact(feed):
+    f, pub = feed
+    img = image(7)
+    send(pub, 1000, img)
+    got = f.latest(3.0)
+    assert got is not None
+    header, out = got
+    assert header.seq == 1000 and header.stamp_ns == 1000 * 50_000_000
+    assert (header.width, header.height) == (8, 6)
+    np.testing.assert_array_equal(out, img)
+    assert f.latest(0.05) is None, "a frame is handed out once"
+
+
+def test_only_latest_kept_and_gaps_counted(feed):
+    f, pub = feed
+    for seq in (2000, 2001, 2002, 2005):           # 2003, 2004 never sent: a gap of 2
+        send(pub, seq, image(seq))
+    assert wait_for(lambda: f.frames_received == 4)
+    header, out = f.latest(1.0)
+    assert header.seq == 2005
+    np.testing.assert_array_equal(out, image(2005))
+    assert f.frames_dropped == 2
+    assert f.frames_skipped == 3
+    assert f.latest(0.05) is None
+
+
+def test_bad_frames_rejected_by_reason(feed):
+    f, pub = feed
+    send(pub, 3000, image(1))
+    assert f.latest(3.0)[0].seq == 3000
+    send(pub, 3000, image(2))                                    # duplicate sequence
+    send(pub, 2999, image(3))                                    # old sequence
+    send(pub, 3001, image(4), stamp_ns=1)                        # sim time went backwards
+    send(pub, 3002, image(5, w=16, h=16))                        # wrong size for this feed
+    pub.put(b"\x00" * 10, attachment=wire.FrameHeader(3003, 3003 * 50_000_000, 8, 6).to_json())   # short payload
+    pub.put(b"\x00" * 144)                                       # no header at all
+    bad = wire.FrameHeader(3004, 3004 * 50_000_000, 8, 6, encoding="bgr8")
+    pub.put(image(6).tobytes(), attachment=bad.to_json())        # unsupported encoding
+    assert wait_for(lambda: sum(f.rejects.values()) == 7)
+    assert f.rejects == {"seq": 2, "stamp": 1, "size": 1, "wire": 3}
+    assert f.latest(0.1) is None, "no rejected frame is handed out"
+    send(pub, 3010, image(9))                                    # the stream goes on afterwards
+    assert f.latest(3.0)[0].seq == 3010
+
+
+def test_latest_times_out_without_frames(feed):
+    f, _ = feed
+    t0 = time.monotonic()
+    assert f.latest(0.2) is None
+    assert 0.15 <= time.monotonic() - t0 < 2.0
+    assert f.seconds_since_frame() == float("inf")
+
+
+def test_open_session_needs_an_endpoint():
+    with pytest.raises(ValueError, match="endpoint"):
+        wire.open_session()
+    with pytest.raises(ValueError, match="bad Zenoh endpoint"):
+        wire.open_session(connect=["127.0.0.1:7447"])
+
+
+def test_a_restarted_bridge_is_followed(feed):
+    """A bridge started again counts from seq 0 with sim time from 0: the feed takes it up, not rejects it."""
+    f, pub = feed
+    send(pub, 4000, image(1))
+    assert f.latest(3.0)[0].seq == 4000
+    send(pub, 0, image(2), stamp_ns=0)
+    send(pub, 1, image(3), stamp_ns=66_000_000)
+    assert wait_for(lambda: f.frames_received == 3)
+    assert f.latest(1.0)[0].seq == 1 and not f.rejects

@@ -1,0 +1,159 @@
+"""The companion's mission tables: defaults, the shipped example, and errors that name file and field."""
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from companion import wire
+from companion.config import DEFAULT_WEIGHTS, load_config
+from companion.missionfile import COMPANION_TABLES
+from companion.missionfile import MissionError
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "missions" / "companion_example.toml"
+
+
+def mission(tmp_path, text: str, name: str = "m.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_empty_file_gives_documented_defaults(tmp_path):
+    c = load_config(mission(tmp_path, ""))
+    assert c.vehicle == "f450" and c.mission == "m"
+    assert c.link.url == "udpin://0.0.0.0:14540"
+    assert c.camera_feed.key == wire.camera_key("f450") and c.camera_feed.connect == ("tcp/127.0.0.1:7447",)
+    assert c.model.name == "M0" and c.model.setpoint == "mean" and c.model.weights == DEFAULT_WEIGHTS
+    assert c.gating.action == "slow" and not c.lockstep.enabled
+    assert c.logging.rrd == "runs/{mission}-{time}.rrd"
+
+
+def test_example_file_matches_the_defaults(tmp_path):
+    """The commented example documents every field with its default value."""
+    ex = load_config(EXAMPLE)
+    empty = load_config(mission(tmp_path, 'name = "companion_example"\n'))
+    for f in dataclasses.fields(ex):
+        if f.name != "path":
+            assert getattr(ex, f.name) == getattr(empty, f.name), f.name
+    assert set(COMPANION_TABLES) <= set(__import__("tomllib").loads(EXAMPLE.read_text()))
+
+
+def test_shared_fields_and_bridge_tables(tmp_path):
+    p = mission(tmp_path, '''
+name = "night-run"
+vehicle = "quad7"
+seed = 11
+[clock]
+mode = "lockstep"
+[camera]
+width = 64
+height = 64
+[zenoh]
+listen = ["tcp/127.0.0.1:7447"]
+[track]
+preset = "level2"
+[[track.gates]]
+x = 1
+''')
+    c = load_config(p)
+    assert c.mission == "night-run" and c.vehicle == "quad7" and c.model.seed == 11
+    assert c.camera_feed.key == "sim/quad7/camera/front" and c.lockstep.ack_key == "companion/quad7/ack"
+    assert c.lockstep.enabled, "follows the bridge's clock mode unless set"
+    assert c.rrd_path(0).name.startswith("night-run-")
+
+
+def test_default_and_example_missions_are_accepted_by_the_bridge_too():
+    bridge = pytest.importorskip("sim_bridge.mission")
+    for p in (ROOT / "missions" / "default.toml", EXAMPLE):
+        load_config(p)
+        bridge.load_bridge_mission(p)
+
+
+def test_overrides(tmp_path):
+    weights = tmp_path / "w"
+    weights.mkdir()
+    c = load_config(mission(tmp_path, '''
+[link]
+url = "udpin://127.0.0.1:15000"
+[camera_feed]
+connect = []
+listen = ["tcp/127.0.0.1:7500"]
+[model]
+name = "M3"
+weights = "w"
+setpoint = "mode"
+[gating]
+std = [0.5, 0.5, 0.5, 0.2]
+action = "hold"
+[limits]
+vx = [0.0, 3.0]
+altitude_m = [1.0, 4.0]
+[logging]
+rrd = ""
+[lockstep]
+enabled = true
+'''))
+    assert c.link.url == "udpin://127.0.0.1:15000"
+    assert c.camera_feed.connect == () and c.camera_feed.listen == ("tcp/127.0.0.1:7500",)
+    assert c.model.name == "M3" and c.model.weights == weights and c.model.setpoint == "mode"
+    assert c.gating.std == (0.5, 0.5, 0.5, 0.2) and c.gating.action == "hold"
+    assert c.limits.command.low[0] == 0.0 and c.limits.command.high[0] == 3.0
+    assert c.limits.command.altitude == (1.0, 4.0)
+    assert c.rrd_path() is None and c.lockstep.enabled
+
+
+@pytest.mark.parametrize("text, field, allowed", [
+    ("[model]\nname = 'M9'", "model.name", "M0, M1, M2, M3, M4"),
+    ("[model]\nsetpoint = 'median'", "model.setpoint", "mean, mode"),
+    ("[model]\nweights = 'nowhere'", "model.weights", "does not exist"),
+    ("[model]\nnmae = 'M1'", "model.nmae", "allowed: name, seed, setpoint, threads, weights"),
+    ("[gating]\naction = 'panic'", "gating.action", "slow, hold, log"),
+    ("[gating]\nstd = [1, 1, 1]", "gating.std", "4 finite numbers"),
+    ("[gating]\nstd = [1, 1, 0, 1]", "gating.std", "> 0"),
+    ("[gating]\nslow_factor = 0", "gating.slow_factor", "[0.01, 1.0]"),
+    ("[gating]\nlatent_dispersion = nan", "gating.latent_dispersion", "finite"),
+    ("[limits]\nvx = [1.0, 7.0]", "limits.vx", "contain 0"),
+    ("[limits]\nvy = [3.0, -3.0]", "limits.vy", "low < high"),
+    ("[limits]\nmax_gates = 0", "limits.max_gates", "integer in [1, 10000]"),
+    ("[failsafe]\ncamera_lost = 'pray'", "failsafe.camera_lost", "hold, land, return"),
+    ("[camera_feed]\nconnect = ['127.0.0.1:7447']", "camera_feed.connect", "tcp/127.0.0.1:7447"),
+    ("[camera_feed]\nconnect = []", "camera_feed.connect", "at least one endpoint"),
+    ("[camera_feed]\nkey = 'sim/**'", "camera_feed.key", "without wildcards"),
+    ("[camera_feed]\nstale_after_s = 1.0\nhold_after_s = 0.5", "camera_feed.hold_after_s", ">= stale_after_s"),
+    ("[link]\nurl = 'localhost:14540'", "link.url", "udpin://0.0.0.0:14540"),
+    ("[link]\nconnect_timeout_s = true", "link.connect_timeout_s", "finite number"),
+    ("[logging]\nrrd = 'runs/{date}.rrd'", "logging.rrd", "{mission}, {time}, {vehicle}, {model}"),
+    ("[logging]\nrrd = 'runs/flight.txt'", "logging.rrd", ".rrd"),
+    ("[logging]\nlive_url = 'localhost'", "logging.live_url", "rerun+http://"),
+    ("[lockstep]\nenabled = 'yes'", "lockstep.enabled", "true or false"),
+    ("vehicle = 'my quad'", "vehicle", "letters, digits"),
+    ("link = 3", "link", "must be a table"),
+])
+def test_bad_values_name_file_field_and_allowed(tmp_path, text, field, allowed):
+    p = mission(tmp_path, text + "\n")
+    with pytest.raises(MissionError) as e:
+        load_config(p)
+    assert e.value.field == field
+    assert str(p) in str(e.value) and allowed in str(e.value)
+
+
+def test_missing_and_broken_files(tmp_path):
+    with pytest.raises(MissionError, match="file not found"):
+        load_config(tmp_path / "absent.toml")
+    with pytest.raises(MissionError, match="not valid TOML"):
+        load_config(mission(tmp_path, "[model\n"))
+
+
+def test_describe_lists_every_resolved_field():
+    text = load_config(EXAMPLE).describe()
+    for line in ("vehicle = 'f450'", "model.name = 'M0'", "gating.std = [1.0, 1.0, 1.0, 0.5]",
+                 "limits.vx = [-1.0, 7.0]", "lockstep.enabled = false", "camera_feed.key = 'sim/f450/camera/front'"):
+        assert line in text.splitlines()
+
+
+def test_a_table_neither_side_reads_is_refused(tmp_path):
+    p = tmp_path / "typo.toml"
+    p.write_text("[failsafes]\ncamera_lost = 'land'\n")
+    with pytest.raises(MissionError, match=r"\[failsafes\] unknown table"):
+        load_config(p)

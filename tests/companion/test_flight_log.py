@@ -1,0 +1,321 @@
+"""FlightLog writes a complete .rrd that Rerun reads back: the 3D world, one plot per command, the verdict and
+phase lanes, text with meaningful levels, the default blueprint; a broken log never raises into the flight."""
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import wire
+from companion.flight_log import COMMANDS, ENTITIES, FlightLog
+from companion.flight_view import NO_SETPOINT
+from companion.gating import Decision
+from rrd_read import blueprint_views, frames_by_entity, read_rrd
+
+FRAMES = 12
+TAKEOFF = 4                          # frames 0-3: take-off (nothing sent), then offboard
+GATES = 5
+
+
+@dataclass
+class FakePrediction:          # the fields of models' Prediction that the log reads
+    latent: np.ndarray
+    mean: np.ndarray
+    variance: np.ndarray
+    aleatoric: np.ndarray
+    epistemic: np.ndarray
+    gate_pose: np.ndarray | None
+
+
+def prediction(rng) -> FakePrediction:
+    alea, epi = rng.uniform(0.01, 0.1, 4), rng.uniform(0.01, 0.1, 4)
+    return FakePrediction(rng.normal(size=(32, 10)), rng.normal(size=4), alea + epi, alea, epi,
+                          rng.normal(size=4))
+
+
+def circle_track() -> wire.TrackInfo:
+    gates = [((8 * math.cos(2 * math.pi * i / GATES), 8 * math.sin(2 * math.pi * i / GATES), -2.0),
+              2 * math.pi * i / GATES + math.pi / 2) for i in range(GATES)]
+    return wire.decode_track(wire.encode_track("circle", gates, 1.5, 1.9, {"width": 64, "height": 64,
+                                                                          "hfov_deg": 60.0}))
+
+
+def position(i: int) -> list[float]:
+    return [0.5 * i, 0.25 * i, -min(2.0, 0.5 * i)]
+
+
+VERDICTS = {4: "pass", 5: "pass", 6: "slow", 7: "pass", 8: "hold", 9: "hold", 10: "pass", 11: "pass"}
+
+
+def write_flight(path, live_url: str | None = None) -> list[FakePrediction]:
+    """A small flight: take-off, then pass / slow / hold; frame 9 holds without a prediction (model failed)."""
+    rng = np.random.default_rng(3)
+    preds = []
+    with FlightLog(path, "gatepilot-test", live_url=live_url) as fl:
+        for i in range(FRAMES):
+            fl.set_time(i, 0.05 * i)
+            if i == 1:
+                fl.log_track(circle_track())
+            fl.log_image(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))
+            p = prediction(rng)
+            preds.append(p)
+            if i != 9:
+                fl.log_prediction(p)
+            if i < TAKEOFF:
+                fl.log_decision(Decision(np.zeros(4), "hold", ("take-off phase: no setpoint sent",)), "takeoff")
+            else:
+                verdict = VERDICTS[i]
+                reasons = () if verdict == "pass" else ((f"vx std {i} > 1",) if i != 9 else ("model failed",))
+                fl.log_decision(Decision(np.array([1.0, 0, 0, 0.1]), verdict, reasons),
+                                "uncertain" if verdict == "hold" else "offboard")
+            fl.log_telemetry(position(i), [0.0, -5.0, 90.0], "OFFBOARD" if i >= TAKEOFF else "TAKEOFF", True)
+            fl.log_truth(position(i))
+            if i == 3:
+                fl.log_event({"stamp_ns": 150_000_000, "kind": "gate_passed", "gate": 0}, position_ned=[1, 2, -2])
+            if i == 10:
+                fl.log_event({"stamp_ns": 500_000_000, "kind": "crash", "gate": 1, "detail": "hit gate 1"})
+        assert fl.failed is None and fl.rejected == {}
+    return preds
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory) -> tuple[Path, list[FakePrediction]]:
+    path = tmp_path_factory.mktemp("log") / "runs" / "flight.rrd"          # the directory is created
+    return path, write_flight(path)
+
+
+def test_every_frame_has_every_per_frame_entity(flight):
+    seen = frames_by_entity(flight[0])
+    per_frame = ["image", "position", "attitude", "vehicle", "trajectory_tail", "truth", *(f"cmd_{c}" for c in COMMANDS)]
+    for key in per_frame:
+        assert seen[ENTITIES[key]] == set(range(FRAMES)), f"{ENTITIES[key]} missing frames"
+    for key in ("latent", "gate", "std"):
+        assert seen[ENTITIES[key]] == set(range(FRAMES)) - {9}, f"{ENTITIES[key]}: every frame with a prediction"
+    assert seen[ENTITIES["events"]] == {3, 10}
+    assert seen[ENTITIES["status"]] == {0, TAKEOFF}, "mode/armed text only on change"
+
+
+def test_image_and_one_plot_per_command(flight):
+    path, preds = flight
+    static, rows = read_rrd(path)
+    image = rows[ENTITIES["image"]][0]
+    media = [k for k in image if k.endswith("media_type")][0]
+    assert image[media] == ["image/jpeg"], "camera frames are stored as JPEG"
+    for j, c in enumerate(COMMANDS):
+        names = static[ENTITIES[f"cmd_{c}"]]["SeriesLines:names"]
+        assert [n.split(" (")[0] for n in names] == ["setpoint sent", "mean", "+2σ total", "-2σ total",
+                                                    "+2σ epistemic", "-2σ epistemic"]
+        series = rows[ENTITIES[f"cmd_{c}"]]
+        assert [r["frame"] for r in series] == list(range(FRAMES)) and all(len(r["Scalars:scalars"]) == 6
+                                                                             for r in series)
+        p, v = preds[5], series[5]["Scalars:scalars"]
+        sd, epi = math.sqrt(p.variance[j]), math.sqrt(p.epistemic[j])
+        assert v == pytest.approx([[1.0, 0, 0, 0.1][j], p.mean[j], p.mean[j] + 2 * sd, p.mean[j] - 2 * sd,
+                                   p.mean[j] + 2 * epi, p.mean[j] - 2 * epi])
+        assert math.isnan(series[0]["Scalars:scalars"][0]), "nothing is sent during take-off"
+        assert all(math.isnan(x) for x in series[9]["Scalars:scalars"][1:]), "no prediction: no mean, no band"
+    assert len(set(r["sim_time"] for r in rows[ENTITIES["cmd_vx"]])) == FRAMES, "sim_time is set per frame"
+
+
+def test_3d_world_gates_path_vehicle_camera_markers(flight):
+    static, rows = read_rrd(flight[0])
+    track = circle_track()
+    bars = np.array(static[ENTITIES["gates"]]["Boxes3D:centers"])
+    assert bars.shape == (4 * GATES, 3), "four frame bars per gate, static"
+    assert np.allclose(bars.reshape(GATES, 4, 3).mean(axis=1), track.centers_ned, atol=1e-5)
+    ids = static[ENTITIES["gate_ids"]]
+    assert np.allclose(ids["Points3D:positions"], track.centers_ned, atol=1e-5)
+    assert ids["Points3D:labels"] == [f"gate {i}" for i in range(GATES)]
+    assert ENTITIES["gates"] not in rows, "the track is static"
+
+    strips = [r["LineStrips3D:strips"][0] for r in rows[ENTITIES["trajectory"]]]
+    lengths = [len(s) for s in strips]
+    assert lengths == sorted(lengths) and len(strips) >= 2, f"the path grows: {lengths}"
+    assert lengths[-1] == FRAMES, "the last strip is the whole path"
+    assert np.allclose(strips[-1], [position(i) for i in range(FRAMES)])
+    tails = rows[ENTITIES["trajectory_tail"]]
+    assert np.allclose(tails[-1]["LineStrips3D:strips"][0][-1], position(FRAMES - 1)), "the tail reaches now"
+
+    vehicle = rows[ENTITIES["vehicle"]]
+    assert np.allclose(vehicle[-1]["Transform3D:translation"], position(FRAMES - 1))
+    x, y, z, w = vehicle[-1]["Transform3D:quaternion"][0]
+    nose = [1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)]     # body x in NED
+    assert nose[1] > 0.99, f"yaw 90 deg points the nose east: {nose}"
+    assert "Boxes3D:half_sizes" in static[ENTITIES["body"]] and "Arrows3D:vectors" in static[ENTITIES["heading"]]
+
+    pinhole = static[ENTITIES["pinhole"]]
+    assert pinhole["Pinhole:resolution"] == [[64.0, 64.0]]
+    f = 32.0 / math.tan(math.radians(30.0))
+    assert pinhole["Pinhole:image_from_camera"][0][0] == pytest.approx(f, rel=1e-5), "hfov from the track message"
+
+    markers = rows[ENTITIES["markers"]]
+    assert [r["frame"] for r in markers] == [3, 10]
+    assert markers[-1]["Points3D:labels"] == ["gate_passed 0", "crash 1"]
+    assert np.allclose(markers[-1]["Points3D:positions"], [[1, 2, -2], position(10)]), \
+        "the given position, else the last true one"
+
+
+def test_text_levels_mean_something(flight):
+    _, rows = read_rrd(flight[0])
+    gating = [(r["frame"], r["TextLog:level"][0], r["TextLog:text"][0]) for r in rows[ENTITIES["gating"]]]
+    levels = {f: lvl for f, lvl, _ in gating}
+    assert levels[0] == "DEBUG", f"the take-off hover is normal, not an error: {gating}"
+    assert [f for f, *_ in gating] == [0, 4, 6, 7, 8, 9, 10], "the verdict text only on change"
+    assert (levels[4], levels[6], levels[8], levels[9]) == ("INFO", "WARN", "WARN", "ERROR"), gating
+    assert "ERROR" not in [lvl for f, lvl, _ in gating if f < TAKEOFF]
+    events = {r["frame"]: r["TextLog:level"][0] for r in rows[ENTITIES["events"]]}
+    assert events == {3: "INFO", 10: "ERROR"}
+
+
+def test_verdict_and_phase_lanes(flight):
+    static, rows = read_rrd(flight[0])
+    lane = {k: [(r["frame"], r["StateChange:state"][0]) for r in rows[ENTITIES[k]]] for k in ("verdict", "phase")}
+    assert lane["verdict"] == [(0, NO_SETPOINT), (4, "pass"), (6, "slow"), (7, "pass"), (8, "hold"), (10, "pass")]
+    assert lane["phase"] == [(0, "takeoff"), (4, "offboard"), (8, "uncertain"), (10, "offboard")]
+    assert set(static[ENTITIES["verdict"]]["StateConfiguration:values"]) == {"pass", "slow", "hold", NO_SETPOINT}
+    assert len(static[ENTITIES["phase"]]["StateConfiguration:colors"]) == 5
+
+
+def test_default_blueprint_shows_world_camera_plots_lanes_telemetry_events(flight):
+    views = blueprint_views(flight[0])
+    kinds = {(cls, origin) for cls, origin, _ in views}
+    assert ("3D", "world") in kinds and ("2D", ENTITIES["pinhole"]) in kinds
+    assert {("TimeSeries", ENTITIES[f"cmd_{c}"]) for c in COMMANDS} <= kinds, "one plot per command"
+    assert ("StateTimeline", "timeline") in kinds and ("TextLog", "log") in kinds
+    assert ("TimeSeries", ENTITIES["position"]) in kinds and ("TimeSeries", ENTITIES["attitude"]) in kinds
+
+
+def test_path_storage_stays_linear_in_the_flight(tmp_path):
+    """Re-logging the whole path costs O(n) points in all, not O(n^2): a 2-minute flight stays small."""
+    path, n = tmp_path / "long.rrd", 600
+    with FlightLog(path, "gatepilot-test") as fl:
+        t0 = time.perf_counter()
+        for i in range(n):
+            fl.set_time(i, i / 15)
+            fl.log_telemetry([math.cos(i / 50), math.sin(i / 50), -2.0], [0, 0, 0], "OFFBOARD", True)
+        per_frame_s = (time.perf_counter() - t0) / n
+    _, rows = read_rrd(path)
+    lengths = [len(r["LineStrips3D:strips"][0]) for r in rows[ENTITIES["trajectory"]]]
+    assert lengths[-1] == n
+    assert sum(lengths) <= 40 * n, f"{sum(lengths)} path points logged for {n} frames"
+    assert per_frame_s < 0.01, f"telemetry logging takes {per_frame_s * 1e3:.2f} ms per frame"
+
+
+@pytest.mark.parametrize("bad", ["/dev/full", "/proc/gatepilot-no-such-dir/flight.rrd"])
+def test_bad_path_is_reported_once_and_never_raises(bad):
+    errors = []
+    fl = FlightLog(bad, "gatepilot-test", on_error=errors.append)
+    for i in range(3):
+        fl.set_time(i, 0.05 * i)
+        fl.log_image(np.zeros((8, 8, 3), np.uint8))
+        fl.log_decision(Decision(np.zeros(4), "hold", ("camera stale",)), "offboard")
+        fl.log_telemetry([0, 0, 0], [0, 0, 0], "HOLD", False)
+        fl.log_track(circle_track())
+        fl.log_event({"kind": "crash"})
+    fl.close()
+    assert len(errors) == 1 and fl.failed and not fl.enabled
+    assert bad.split("/")[1] in errors[0]
+
+
+def test_bad_input_is_counted_reported_once_and_the_log_goes_on(tmp_path):
+    errors = []
+    path = tmp_path / "f.rrd"
+    fl = FlightLog(path, "gatepilot-test", on_error=errors.append)
+    fl.set_time(0, 0.0)
+    fl.log_image(np.zeros((4,), np.float32))          # not an image
+    fl.set_time(1, 0.05)
+    fl.log_image(np.zeros((4,), np.float32))
+    fl.log_image(np.zeros((8, 8, 3), np.uint8))
+    fl.log_decision(Decision(np.zeros(3), "pass"), "offboard")          # 3 commands
+    fl.log_telemetry([0, 0], [0, 0, 0], "OFFBOARD", True)               # 2 coordinates
+    fl.log_telemetry([np.nan] * 3, [np.nan] * 3, "OFFBOARD", True)      # no position yet: not drawn
+    fl.log_prediction(object())
+    fl.log_track(object())
+    fl.log_event({"kind": "miss"}, position_ned="here")
+    fl.log_truth([1.0])
+    fl.close()
+    assert fl.rejected == {"image": 2, "decision": 1, "telemetry": 1, "prediction": 1, "track": 1,
+                           "event position": 1, "truth": 1}
+    assert len(errors) == 7 and "cannot log image" in errors[0]
+    assert fl.failed is None
+    seen = frames_by_entity(path)
+    assert seen[ENTITIES["image"]] == {1} and seen[ENTITIES["events"]] == {1}
+    assert ENTITIES["vehicle"] not in seen and ENTITIES["trajectory"] not in seen
+
+
+def test_absent_live_viewer_does_not_cut_the_file(tmp_path):
+    errors = []
+    path = tmp_path / "f.rrd"
+    port = free_port()                                 # nothing listens there
+    fl = FlightLog(path, "gatepilot-test", live_url=f"rerun+http://127.0.0.1:{port}/proxy", on_error=errors.append)
+    for i in range(FRAMES):
+        fl.set_time(i, 0.05 * i)
+        fl.log_decision(Decision(np.zeros(4), "pass"), "offboard")
+    fl.close()
+    assert fl.failed is None
+    assert frames_by_entity(path)[ENTITIES["cmd_vx"]] == set(range(FRAMES))
+    assert all("live viewer" in e for e in errors)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")         # what `rerun --save` writes
+def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
+    """`[logging] live_url` beside the file: a viewer (here `rerun --save`, a headless one) sees the same frames
+    and the static world, which it gets even when it connects after the track was logged."""
+    port, live = free_port(), tmp_path / "live.rrd"
+    viewer = subprocess.Popen([_rerun(), "--port", str(port), "--save", str(live)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        _wait_listening(port)
+        path = tmp_path / "file.rrd"
+        write_flight(path, live_url=f"rerun+http://127.0.0.1:{port}/proxy")
+        time.sleep(3.0)                                  # the live stream is let go in the background
+    finally:
+        viewer.send_signal(signal.SIGINT)
+        viewer.wait(10)
+    assert [r["frame"] for r in read_rrd(path)[1][ENTITIES["cmd_vx"]]] == list(range(FRAMES))
+    for rrd in (path, live):
+        static, rows = read_rrd(rrd)
+        frames = [r["frame"] for r in rows[ENTITIES["cmd_vx"]]]
+        assert frames and frames == list(range(frames[0], FRAMES)), f"{rrd}: from when it connected to the end"
+        assert len(static[ENTITIES["gates"]]["Boxes3D:centers"]) == 4 * GATES, rrd
+        assert static[ENTITIES["pinhole"]]["Pinhole:resolution"] == [[64.0, 64.0]], rrd
+        assert len(rows[ENTITIES["trajectory"]][-1]["LineStrips3D:strips"][0]) == FRAMES, rrd
+
+
+def _rerun() -> str:
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else "rerun"
+
+
+def _wait_listening(port: int, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise RuntimeError(f"no viewer on port {port}")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_no_sink_is_a_quiet_no_op():
+    fl = FlightLog(None, "gatepilot-test")
+    fl.set_time(0, 0.0)
+    fl.log_image(np.zeros((8, 8, 3), np.uint8))
+    fl.log_track(circle_track())
+    fl.log_event({"kind": "crash"})
+    fl.close()
+    assert fl.failed is None and not fl.enabled and fl.rejected == {}
+

@@ -1,0 +1,142 @@
+"""The mission pilot's phases, frame by frame, with a scripted decider (no model, no I/O)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.gating import HOVER, Decision
+from companion.pilot import (
+    ALTITUDE_TOLERANCE_M,
+    OFFBOARD_AFTER_S,
+    TAKEOFF_TIMEOUT_S,
+    Command,
+    MissionPilot,
+    Phase,
+    PilotError,
+    PilotRules,
+    quantise,
+)
+
+IMAGE = np.zeros((64, 64, 3), np.uint8)
+FORWARD = Decision(np.array([1.5, 0.0, 0.0, 0.1]), "pass")
+HOLD = Decision(HOVER.copy(), "hold", ("vx std 2 > 1",))
+
+
+class Script:
+    """A decider that returns the next scripted decision and records what it was asked."""
+
+    def __init__(self, decision: Decision = FORWARD):
+        self.decision = decision
+        self.calls: list[float | None] = []
+
+    def __call__(self, image, altitude_m):
+        self.calls.append(altitude_m)
+        return self.decision, "prediction"
+
+
+def airborne(pilot: MissionPilot, t0: float = 0.0) -> float:
+    """Frames through the take-off until the offboard switch; returns the switch time."""
+    t = t0
+    while pilot.phase is Phase.TAKEOFF:
+        pilot.frame(IMAGE, t, 2.5)
+        t += 1 / 15
+    return t - 1 / 15
+
+
+def test_takeoff_waits_for_time_and_altitude_then_starts_offboard():
+    script = Script()
+    p = MissionPilot(PilotRules(takeoff_altitude_m=2.5), script)
+    first = p.frame(IMAGE, 0.004, 0.0)
+    assert first.phase is Phase.TAKEOFF and first.command is Command.NONE and first.setpoint is None
+    assert first.decision.verdict == "hold" and first.prediction == "prediction"   # decided, not sent
+    # at the switch time but below the altitude band: still waiting
+    low = p.frame(IMAGE, 0.004 + OFFBOARD_AFTER_S, 2.5 - ALTITUDE_TOLERANCE_M - 0.01)
+    assert low.command is Command.NONE
+    go = p.frame(IMAGE, 0.004 + OFFBOARD_AFTER_S + 0.07, 2.4)
+    assert go.command is Command.START_OFFBOARD and go.phase is Phase.OFFBOARD
+    assert go.setpoint == quantise(FORWARD.setpoint) and ("take-off done: offboard", "INFO") in go.events
+    nxt = p.frame(IMAGE, 6.2, 2.5)
+    assert nxt.command is Command.SETPOINT and nxt.setpoint == go.setpoint
+    assert len(script.calls) == 4 and p.verdicts["pass"] == 2     # every frame decided, flown ones counted
+
+
+def test_takeoff_that_never_climbs_fails_with_the_altitude():
+    p = MissionPilot(PilotRules(takeoff_altitude_m=2.5), Script())
+    p.frame(IMAGE, 0.0, 0.0)
+    with pytest.raises(PilotError, match=r"did not reach 2.5 m .*at 0.30 m"):
+        p.frame(IMAGE, TAKEOFF_TIMEOUT_S, 0.3)
+
+
+def test_uncertain_for_long_enough_ends_the_mission_with_its_action():
+    script = Script()
+    p = MissionPilot(PilotRules(uncertain_action="land", uncertain_for_s=1.0), script)
+    t = airborne(p)
+    script.decision = HOLD
+    s = p.frame(IMAGE, t + 0.1, 2.5)
+    assert s.phase is Phase.UNCERTAIN and s.command is Command.SETPOINT and s.setpoint == [0.0] * 4
+    assert p.frame(IMAGE, t + 1.0, 2.5).end is None
+    end = p.frame(IMAGE, t + 1.1, 2.5)
+    assert end.end is not None and end.end.reason == "uncertain" and end.end.action == "land"
+    assert end.phase is Phase.ENDED and end.events[-1][1] == "ERROR"
+    # a pass in between restarts the timer; "hold" as the action never ends the mission
+    p2 = MissionPilot(PilotRules(uncertain_action="hold", uncertain_for_s=0.1), script)
+    t = airborne(p2)
+    assert all(p2.frame(IMAGE, t + k, 2.5).end is None for k in range(1, 10))
+
+
+def test_camera_stale_hovers_once_then_lost_holds_and_the_next_frame_resumes():
+    p = MissionPilot(PilotRules(camera_stale_s=0.5, camera_lost_s=2.0, camera_lost_action="hold"), Script())
+    assert p.no_frame(10.0) is None                                   # not offboard yet: nothing to do
+    t = airborne(p)
+    assert p.no_frame(0.2) is None
+    stale = p.no_frame(0.6)
+    assert stale.command is Command.SETPOINT and stale.setpoint == [0.0] * 4 and stale.events[0][1] == "WARN"
+    assert p.no_frame(0.7) is None                                    # one hover per stale spell
+    lost = p.no_frame(2.1)
+    assert lost.command is Command.STOP_OFFBOARD and lost.phase is Phase.HELD and lost.end is None
+    assert p.no_frame(5.0) is None
+    back = p.frame(IMAGE, t + 3.0, 2.5)
+    assert back.command is Command.START_OFFBOARD and back.events[0][0] == "camera back: offboard"
+    # with "land" as the camera-lost failsafe the mission ends instead
+    p = MissionPilot(PilotRules(camera_lost_action="land"), Script())
+    airborne(p)
+    lost = p.no_frame(2.5)
+    assert lost.end.reason == "camera_lost" and lost.end.action == "land" and p.phase is Phase.ENDED
+
+
+def test_limits_referee_and_link_loss():
+    p = MissionPilot(PilotRules(max_duration_s=10.0, max_gates=2), Script())
+    t = airborne(p)
+    assert p.referee_event("gate_passed") is None
+    p.referee_event("gate_passed")
+    end = p.frame(IMAGE, t + 0.1, 2.5)
+    assert end.end.reason == "max_gates" and end.end.text == "max_gates 2 reached"
+    p = MissionPilot(PilotRules(max_duration_s=10.0), Script())
+    t = airborne(p)
+    assert p.frame(IMAGE, 9.9, 2.5).end is None and p.frame(IMAGE, 10.0, 2.5).end.reason == "max_duration"
+    p = MissionPilot(PilotRules(mission_end_action="return"), Script())
+    airborne(p)
+    assert p.referee_event("summary").action == "return" and p.referee_event("summary") is None
+    # the link drops and comes back with the vehicle in its failsafe mode: offboard restarts at once
+    p = MissionPilot(PilotRules(), Script())
+    t = airborne(p)
+    p.frame(IMAGE, t + 0.1, 2.5, connected=False)
+    back = p.frame(IMAGE, t + 0.2, 2.5, connected=True, flight_mode="HOLD")
+    assert back.command is Command.START_OFFBOARD and back.events[0][1] == "WARN"
+
+
+def test_resumed_in_the_air_goes_straight_to_offboard_and_setpoints_are_finite_float32():
+    p = MissionPilot(PilotRules(), Script(Decision(np.array([1e39, 0.1, math.nan, 0.0]), "pass")), resumed=True)
+    s = p.frame(IMAGE, 50.0, math.nan)
+    assert s.command is Command.START_OFFBOARD and s.events[0][0] == "resumed in the air: offboard"
+    assert s.setpoint == [0.0] * 4                                   # never a non-finite number to the vehicle
+    assert quantise([0.1, 0.2, 0.3, 0.4]) == [float(np.float32(x)) for x in (0.1, 0.2, 0.3, 0.4)]
+
+
+def test_rules_are_validated():
+    with pytest.raises(ValueError, match="uncertain_action"):
+        PilotRules(uncertain_action="rtl")
+    with pytest.raises(ValueError, match="max_duration_s"):
+        PilotRules(max_duration_s=math.inf)

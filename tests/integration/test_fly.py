@@ -1,0 +1,108 @@
+"""`sim-bridge fly`: the bridge and the companion as two real processes in lockstep, end to end.
+
+Each test writes the default mission with free ports (so tests never collide with a running `make fly`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, free_port, write_mission
+from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames_by_entity, rrd_path,
+                         save_random_weights)
+
+from companion.config import DEFAULT_WEIGHTS
+from companion.flight_log import ENTITIES
+from rrd_read import read_rrd
+from models.catalog import missing_weights
+
+
+def default_mission_with_free_ports(tmp_path: Path, **tables) -> Path:
+    doc = tomllib.loads((ROOT / "missions" / "default.toml").read_text())
+    mav, zen = free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    over = {"mavlink": {"target": f"127.0.0.1:{mav}"}, "zenoh": {"listen": [zen]},
+            "link": {"url": f"udpin://127.0.0.1:{mav}"}, "camera_feed": {"connect": [zen]},
+            "logging": {"rrd": str(tmp_path / "runs" / "{mission}-{model}.rrd")}}
+    for k, v in tables.items():
+        over[k] = {**over.get(k, {}), **v}
+    for k, v in over.items():
+        doc[k] = {**doc.get(k, {}), **v}
+    return write_mission(tmp_path / "fly.toml", doc)
+
+
+def run_fly(mission: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, "-m", "experiments.cli", "fly", "--mission", str(mission), *extra],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def summary(out: str) -> dict:
+    m = re.search(r"^fly: referee summary: (\{.*\})$", out, re.M)
+    assert m, out[-4000:]
+    return json.loads(m.group(1))
+
+
+def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
+    (tmp_path / "none").mkdir()
+    mission = default_mission_with_free_ports(tmp_path, model={"weights": str(tmp_path / "none")})
+    r = run_fly(mission)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-4000:]
+    assert "fly: no weights for M0" in out and "cmvae.pt" in out and "scripted demo" in out, out[-4000:]
+    for step in ("offboard square: 4 x", "turn", "landing", "landed"):
+        assert step in out, f"{step!r} missing:\n{out[-4000:]}"
+    assert "[bridge] [" in out and "mode OFFBOARD" in out and "mode AUTO_LAND" in out, out[-4000:]
+    assert "fly: companion exit 0, sim-bridge exit 0" in out
+    assert "lockstep: timeout" not in out, "the demo acks every frame after its setpoint went out"
+
+
+@pytest.mark.timeout(300)
+def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
+    weights = save_random_weights(tmp_path / "weights")
+    mission = default_mission_with_free_ports(
+        tmp_path, model={"weights": str(weights)}, link={"takeoff_altitude_m": 2.0},
+        gating={"std": [100.0, 100.0, 100.0, 100.0], "latent_dispersion": 1e6},
+        limits={"vx": [-0.3, 0.3], "vy": [-0.3, 0.3], "vz": [-0.1, 0.1], "yaw_rate": [-0.1, 0.1]})
+    r = run_fly(mission, "--model", "M4")
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-4000:]
+    assert "fly: companion flies M4" in out
+    assert summary(out)["kind"] == "summary"
+    assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
+    m = re.search(r"^fly: companion: flight log: (\S+\.rrd)$", out, re.M)
+    assert m and Path(m.group(1)).name == "default-M4.rrd", out[-3000:]
+    check_world_and_levels(Path(m.group(1)), mission)
+
+
+# The one-command flight through the real processes with the shipped M0 (MC-dropout CMVAE, 5-member ensemble).
+FLYING_MODEL = "M0"
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(bool(missing_weights(FLYING_MODEL, DEFAULT_WEIGHTS)),
+                    reason=f"no shipped {FLYING_MODEL} weights in {DEFAULT_WEIGHTS.name}/")
+def test_shipped_model_flies_8_gates_of_the_noise_free_track_in_lockstep(tmp_path):
+    mission = default_mission_with_free_ports(tmp_path, referee={"max_gates": 8}, model={"name": FLYING_MODEL})
+    r = run_fly(mission, timeout=580)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-4000:]
+    s = summary(out)
+    assert s["gates_passed"] >= 8, s
+    assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
+    seen = frames_by_entity(rrd_path(out))
+    flown = flown_frames(seen)
+    for key in PER_FRAME:
+        assert flown <= seen[ENTITIES[key]], ENTITIES[key]
+    # frames with referee events: one per gate; the 8th gate and the summary fall on the same frame
+    assert len(seen[ENTITIES["events"]]) >= 8, "every gate and the summary are in the log"
+    check_world_and_levels(rrd_path(out), mission)
+    _, rows = read_rrd(rrd_path(out))
+    labels = rows[ENTITIES["markers"]][-1]["Points3D:labels"]
+    assert sum(lbl.startswith("gate_passed") for lbl in labels) >= 8, "a marker where each gate was passed"

@@ -1,0 +1,122 @@
+"""Training on small synthetic data: the loss goes down, checkpoints resume, cards are written, evaluate runs."""
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from experiments.models_cli import main
+from models import networks as nw
+from models import train
+from models.weights import load_network
+
+A = nw.GATE_HIGH[1]
+
+
+def synthetic(n, seed):
+    """Images whose bright square encodes the gate pose; commands that follow the pose, with noise."""
+    rng = np.random.default_rng(seed)
+    gates = np.stack([rng.uniform(1, 20, n), rng.uniform(-A, A, n), rng.uniform(math.pi / 2 - A, math.pi / 2 + A, n),
+                      rng.uniform(-math.pi, 0, n)], 1).astype(np.float32)
+    images = np.full((n, 64, 64, 3), 90, np.uint8)
+    for i, (r, th, ps, _) in enumerate(gates):
+        s = int(np.clip(24 / r, 1, 20))
+        cx, cy = int(32 + th / A * 22), int(32 + (ps - math.pi / 2) / A * 22)
+        images[i, max(cy - s, 0):cy + s, max(cx - s, 0):cx + s] = (240, 120, 20)
+    commands = np.stack([gates[:, 0] / 4, gates[:, 1] * 3, np.zeros(n), gates[:, 1]], 1)
+    commands += rng.normal(0, 0.1, commands.shape)
+    return images, gates, commands.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    images, gates, commands = synthetic(320, 0)
+    cfg = train.PerceptionConfig(epochs=1, batch=16)
+    laps = np.arange(len(images)) // 16
+    with pytest.MonkeyPatch.context() as mp:         # keep the checkpoints, as if cut off after the last epoch
+        mp.setattr(train._Checkpoint, "finish", lambda self: None)
+        pcard = train.train_perception(images, gates, root / "w", root / "ck", cfg, seed=1, progress=False)
+        cmvae, _ = load_network(root / "w" / "cmvae.pt")
+        ccfg = train.ControlConfig(epochs=2, batch=16, pool=0)
+        ccards = train.train_control(images, commands, laps, cmvae, root / "w", root / "ck", ccfg, seed=1,
+                                     progress=False)
+    return root, (images, gates, commands, laps), pcard, ccards
+
+
+def test_one_epoch_lowers_the_losses(trained):
+    _, _, pcard, ccards = trained
+    h = pcard["history"]
+    assert h[0]["epoch"] == 0 and h[-1]["epoch"] == 1
+    assert h[-1]["val"]["loss"] < h[0]["val"]["loss"]
+    assert ccards["ensemble"]["split"]["val"] == 32     # laps 9 and 19 of 20 are validation (2 x 16 frames)
+
+
+def test_control_nll_goes_down_and_cards_are_complete(trained):
+    root, _, pcard, ccards = trained
+    import json
+    card = json.loads((root / "w" / "ensemble.json").read_text())
+    assert card["kind"] == "ensemble" and card["config"]["members"] == 5 and card["seed"] == 1
+    for key in ("sha256", "hardware", "training_time_s", "epochs", "validation", "data", "split"):
+        assert key in card and key in pcard
+    ck = train._Checkpoint(root / "ck" / "control.ckpt", None)
+    import torch
+    hist = torch.load(ck.path, weights_only=False)["history"]
+    assert np.mean(hist[-1]["val"]["nll_members"]) < np.mean(hist[0]["val"]["nll_members"])
+    assert hist[-1]["val"]["det_mse"] < hist[0]["val"]["det_mse"]
+
+
+def test_checkpoint_resumes_and_refuses_another_run(trained, tmp_path):
+    root, (images, gates, _, _), pcard, _ = trained
+    import shutil
+    shutil.copytree(root / "ck", tmp_path / "ck")
+    with pytest.raises(ValueError, match="checkpoint of a different run"):
+        train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
+                               train.PerceptionConfig(epochs=3, batch=32), seed=1, progress=False)
+    card2 = train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
+                                   train.PerceptionConfig(epochs=2, batch=16), seed=1, progress=False)
+    assert [h["epoch"] for h in card2["history"]] == [0, 1, 2]
+    assert card2["history"][1] == pcard["history"][1]               # epoch 1 came from the checkpoint
+    assert not (tmp_path / "ck" / "cmvae.ckpt").exists()
+
+
+def test_a_finished_run_leaves_no_checkpoint_so_the_next_round_trains(trained, tmp_path):
+    root, (images, _, commands, laps), _, _ = trained
+    cmvae, _ = load_network(root / "w" / "cmvae.pt")
+    ccfg = train.ControlConfig(epochs=1, batch=16, pool=0)
+    train.train_control(images, commands, laps, cmvae, tmp_path / "w", tmp_path / "ck", ccfg, seed=1, progress=False)
+    assert not (tmp_path / "ck" / "control.ckpt").exists()
+    more = np.concatenate([commands, commands + 0.1])            # a DAgger round: more data, the same ckpt dir
+    cards = train.train_control(np.concatenate([images, images]), more, np.concatenate([laps, laps + 20]), cmvae,
+                                tmp_path / "w", tmp_path / "ck", ccfg, seed=1, progress=False)
+    assert cards["ensemble"]["split"]["train"] == 2 * 288
+
+
+def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
+    root, (images, gates, commands, laps), _, _ = trained
+    data = tmp_path / "data"
+    (data / "control").mkdir(parents=True)
+    np.savez(data / "control" / "chunk_00000.npz", images=images, commands=commands, lap=laps)
+    (data / "perception").mkdir()
+    np.savez(data / "perception" / "chunk_00000.npz", images=images, gate=gates)
+    (data / "subsets").mkdir()
+    for name in ("one", "none", "several"):
+        np.savez(data / "subsets" / f"{name}.npz", images=images[:8], commands=commands[:8])
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--data-dir", str(data), "--weights-dir", str(root / "w"), "--out", str(out),
+               "--dump-predictions", str(tmp_path / "pred.npz")])
+    assert rc == 0
+    rows = list(csv.DictReader(open(out / "ece.csv")))
+    assert {r["model"] for r in rows} == {"M0", "M1", "M2", "M3", "M4"}
+    assert all(0 <= float(r["ece"]) <= 1 for r in rows)
+    assert "| M0 |" in (out / "ece.md").read_text()
+    for png in ("reliability.png", "m0_density_one.png", "m0_density_none.png"):
+        assert (out / png).stat().st_size > 1000
+    dump = np.load(tmp_path / "pred.npz")
+    assert dump["M0/val/means"].shape == (32, 160, 4)
+
+
+def test_training_refuses_bad_data(tmp_path):
+    with pytest.raises(ValueError, match="matching images"):
+        train.train_perception(np.zeros((4, 64, 64, 3), np.uint8), np.zeros((3, 4), np.float32), tmp_path,
+                               tmp_path, progress=False)

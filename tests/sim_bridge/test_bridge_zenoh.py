@@ -1,0 +1,119 @@
+"""The bridge process over real Zenoh sessions: camera frames, referee events, lockstep determinism."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from pymavlink import mavutil
+
+from companion import wire
+from sim_bridge.world import make_track
+
+mav = mavutil.mavlink
+
+
+def test_frames_arrive_in_order_with_headers(start_bridge):
+    bridge = start_bridge({"camera": {"width": 64, "height": 48, "rate_hz": 15.0}})
+    with wire.open_session([bridge.zenoh_endpoint]) as session:
+        sub = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(256))
+        frames = []
+        deadline = time.monotonic() + 10
+        while len(frames) < 20 and time.monotonic() < deadline:
+            s = sub.try_recv()
+            if s is None:
+                time.sleep(0.005)
+                continue
+            frames.append(wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes()))
+    assert len(frames) == 20, bridge.output()
+    seqs = [h.seq for h, _ in frames]
+    assert seqs == list(range(seqs[0], seqs[0] + 20))
+    stamps = np.diff([h.stamp_ns for h, _ in frames]) / 1e9
+    assert np.allclose(stamps, 1 / 15, atol=0.005)
+    for h, img in frames:
+        assert (h.width, h.height, h.encoding) == (64, 48, "rgb8")
+        assert img.shape == (48, 64, 3)
+    assert bridge.stop() == 0
+
+
+def _command(m, cmd: int, *params: float) -> int:
+    p = list(params) + [math.nan] * (7 - len(params))
+    m.mav.command_long_send(1, 1, cmd, 0, *p)
+    ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+    assert ack is not None and ack.command == cmd
+    return ack.result
+
+
+def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> list[dict]:
+    """A scripted lockstep companion: arm, take off, then fly straight at gate 0; returns the referee events."""
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        with wire.open_session([bridge.zenoh_endpoint]) as session:
+            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
+            referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
+            acks = session.declare_publisher(wire.ack_key("f450"))
+            time.sleep(0.3)  # let the subscriptions reach the bridge before the first ack
+            assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED
+            assert _command(m, 22) == mav.MAV_RESULT_ACCEPTED    # to MIS_TAKEOFF_ALT, the gate's height
+            events, offboard = [], False
+            last_seq = None
+            while True:
+                s = frames.recv()
+                header, _ = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
+                if header.seq == last_seq:
+                    continue  # the bridge re-sends the frame it waits on until the first ack
+                assert last_seq is None or header.seq == last_seq + 1
+                last_seq = header.seq
+                t = header.stamp_ns / 1e9
+                while m.recv_msg() is not None:  # keep reading telemetry, as a companion does
+                    pass
+                setpoint = None
+                if t >= 7.0:
+                    setpoint = [speed, 0.0, 0.0, 0.0]
+                    m.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_BODY_NED, 1479,
+                                                             0, 0, 0, *setpoint[:3], 0, 0, 0, 0, 0)
+                if t >= 7.5 and not offboard:
+                    assert _command(m, 176, 1 | 128, 6, 0) == mav.MAV_RESULT_ACCEPTED
+                    offboard = True
+                acks.put(wire.encode_ack(header.seq, header.stamp_ns, setpoint))
+                while (r := referee.try_recv()) is not None:
+                    events.append(wire.decode_json(r.payload.to_bytes()))
+                if t > until_s or any(e["kind"] == "gate_passed" for e in events):
+                    return events
+    finally:
+        m.close()
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_flight_through_gate_0_is_deterministic(start_bridge):
+    runs = []
+    for _ in range(2):
+        gate_alt = -make_track("circle").gates[0].center_ned[2]
+        bridge = start_bridge({"clock": {"mode": "lockstep", "lockstep_timeout_s": 2.0},
+                               "params": {"MIS_TAKEOFF_ALT": gate_alt}})
+        runs.append(fly_through_gate_0(bridge))
+        assert bridge.stop() == 0
+        assert "lockstep: timeout" not in bridge.output()
+    assert any(e["kind"] == "gate_passed" and e["gate"] == 0 for e in runs[0]), runs[0]
+    assert runs[0] == runs[1]
+
+
+def test_lockstep_waiting_for_companion_keeps_telemetry_flowing(start_bridge):
+    """Before the companion's first ack the sim stands still, yet MAVSDK needs position and health to connect."""
+    bridge = start_bridge({"clock": {"mode": "lockstep"}})
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        t0, n = time.monotonic(), 0
+        while time.monotonic() - t0 < 1.0:
+            if m.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.2) is not None:
+                n += 1
+        assert n >= 30, f"{n} GLOBAL_POSITION_INT in 1 s of waiting"
+    finally:
+        m.close()
+    assert "stopped at sim time 0.00 s" in (bridge.stop(), bridge.output())[1]
