@@ -442,7 +442,14 @@ class Daemon:
                 self.flog.set_time(0, 0.0)       # every entry on the frame timeline, even without a frame
             self._flush_events()
             self.flog.close()
+        log_line = ""
+        if self.flog is not None and self.flog.path is not None:
+            state = f" (incomplete: {self.flog.failed})" if self.flog.failed else ""
+            log_line = f"flight log: {self.flog.path}{state}"
         if self.bus is not None:
+            if log_line:
+                self.bus.status(self._stamp_ns, "flight_log", log_line, path=str(self.flog.path),
+                                complete=not self.flog.failed)
             feed = self.bus.feed
             self.out(f"frames: processed {self.stats.processed}, dropped {self.stats.dropped}, "
                      f"skipped {feed.frames_skipped}, lost on the wire {feed.frames_dropped}, "
@@ -450,9 +457,8 @@ class Daemon:
             self.bus.close()
         if self.link is not None:
             self.link.close()
-        if self.flog is not None and self.flog.path is not None:
-            state = f" (incomplete: {self.flog.failed})" if self.flog.failed else ""
-            self.out(f"flight log: {self.flog.path}{state}")
+        if log_line:
+            self.out(log_line)
         notify.stopping()
 
 

@@ -74,7 +74,8 @@ def static_styles() -> list[tuple[str, list]]:
     out.append((ENTITIES["position"], [rr.SeriesLines(names=["north", "east", "down"])]))
     out.append((ENTITIES["attitude"], [rr.SeriesLines(names=["roll", "pitch", "yaw"])]))
     for key, colors in (("verdict", VERDICT_COLORS), ("phase", PHASE_COLORS)):
-        out.append((ENTITIES[key], [rr.StateConfiguration(values=list(colors), colors=np.array(list(colors.values()), dtype=np.uint32))]))
+        rgba = np.array(list(colors.values()), dtype=np.uint32)       # 0xRRGGBBAA, unambiguous as uint32
+        out.append((ENTITIES[key], [rr.StateConfiguration(values=list(colors), colors=rgba)]))
     # per-frame shapes take their style from here, so each frame sends only what changes (a third of the cost)
     for key in ("trajectory", "trajectory_tail"):
         out.append((ENTITIES[key], [rr.LineStrips3D.from_fields(radii=[0.04], colors=[PATH_RGB])]))

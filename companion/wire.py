@@ -9,7 +9,8 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
 - ``sim/<vehicle>/status``: JSON bridge status ``{"stamp_ns", "kind", "text"}``: kind ``"ready"`` once the links are
   open (stamp 0), ``"vehicle"`` for the autopilot's events (text e.g. ``"armed"``, ``"mode OFFBOARD"``).
 - ``companion/<vehicle>/status``: JSON daemon status ``{"stamp_ns", "kind", "text", ...}``: kind ``"phase"`` with
-  ``"phase"`` (the mission pilot's phase), ``"mission_end"`` with ``"reason"`` and ``"action"``.
+  ``"phase"`` (the mission pilot's phase), ``"mission_end"`` with ``"reason"`` and ``"action"``, ``"flight_log"``
+  with ``"path"`` and ``"complete"`` once the .rrd is closed.
   Processes report to each other on these topics, never through parsed console output.
 - ``sim/<vehicle>/track``: JSON ground truth ``{"name", "gates": [{"center_ned", "yaw_rad", "inner_m", "outer_m"}],
   "camera": {"width", "height", "hfov_deg"}}``, the track and camera as the bridge renders them, published at start

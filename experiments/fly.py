@@ -4,7 +4,7 @@ The companion is `companion run` (the mission's model, or --model) when its weig
 `companion demo` (a scripted offboard square) with a message saying which files are missing. Both processes'
 output is echoed with a prefix for the person watching; what fly decides comes over Zenoh (a
 ``FlightRecorder``, to which the bridge connects): the bridge is ready when it says so, and the summary printed
-is the referee's. The .rrd path printed is the one the companion reports having written.
+is the referee's. The .rrd path printed is the one the companion reports on its status topic.
 """
 from __future__ import annotations
 
@@ -73,11 +73,11 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
         comp_rc = companion.stop() if companion is not None else 1
         bridge_rc = bridge.stop()
         summary = recorder.summary()
+        logs = [d for d in recorder.companion_status() if d.get("kind") == "flight_log"]
         recorder.close()
     print(f"fly: mission {mission.name} ({'realtime' if realtime else mission.clock.mode})")
     print("fly: referee summary: " + (json.dumps(summary) if summary else "none (no trial ended)"))
-    for line in companion.output().splitlines():
-        if ".rrd" in line:
-            print(f"fly: {line}")
+    for d in logs:
+        print(f"fly: companion: {d.get('text', '')}")
     print(f"fly: companion exit {comp_rc}, sim-bridge exit {bridge_rc}")
     return 0 if comp_rc == 0 and bridge_rc == 0 else 1

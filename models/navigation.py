@@ -52,6 +52,7 @@ from models.catalog import CONFIGS, MODEL_NAMES, ModelConfig  # noqa: F401  (the
 DETERMINISTIC_VARIANCE = 1e-6  # (m/s)^2 and (rad/s)^2
 BACKENDS = ("auto", "onnx", "torch")
 FIELDS = ("latent", "means", "variances", "mean", "variance", "aleatoric", "epistemic", "gate_pose")
+_FRAME = (nw.IMAGE_SIZE, nw.IMAGE_SIZE, 3)
 
 
 @dataclass
@@ -69,6 +70,8 @@ class Prediction:
 
 def check_images(image: np.ndarray) -> np.ndarray:
     """-> [B, 64, 64, 3] uint8. Other sizes are resized with cv2.INTER_AREA (the camera should send 64x64)."""
+    if type(image) is np.ndarray and image.dtype == np.uint8 and image.shape == _FRAME:    # a camera frame
+        return image[None]
     if not isinstance(image, np.ndarray):
         raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim not in (3, 4) or image.shape[-1] != 3 or 0 in image.shape:
@@ -199,7 +202,7 @@ def _fold_bn(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d) -> torch.nn.Conv2d
     return out.eval().requires_grad_(False)
 
 
-class _Trunk(torch.nn.Module):
+class FoldedTrunk(torch.nn.Module):
     """Encoder stage 0 for inference: the pre-activation blocks' second batch norm folded into conv1."""
 
     def __init__(self, enc: nw.Encoder):
@@ -268,7 +271,7 @@ class _TorchRunner:
         self.enc = copy.deepcopy(cmvae.encoder).eval().requires_grad_(False)
         self.gate = copy.deepcopy(cmvae.gate).eval().requires_grad_(False)
         self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
-        self.trunk = _Trunk(self.enc).eval().to(memory_format=torch.channels_last)
+        self.trunk = FoldedTrunk(self.enc).eval().to(memory_format=torch.channels_last)
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
         with torch.inference_mode():
@@ -424,7 +427,7 @@ class _Layers:
                     g.const(lo))
 
 
-def _onnx_encoder(cmvae: nw.CMVAE) -> bytes:
+def onnx_encoder(cmvae: nw.CMVAE) -> bytes:
     """One dropout-free encoder pass as ONNX (x [B, 3, 64, 64] in [-1, 1] -> [B, 20]): the benchmarks' floor."""
     g = _Graph()
     layers, enc = _Layers(g), cmvae.encoder
@@ -443,7 +446,7 @@ def _command_affine() -> tuple[np.ndarray, np.ndarray]:
     return (hi - lo) / 2, (hi + lo) / 2
 
 
-def _onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> bytes:
+def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> bytes:
     """The model as one ONNX graph: inputs image [B, 64, 64, 3] uint8 and the noise as drawn (bits_trunk
     [B, M, 512], bits_head [B, M, 32] int32, eps [B, M, 10]); outputs FIELDS, then "finite" [B] (finite iff every
     field is). Node names start with their stage: input, trunk, heads, sampling, policy, mixture, gate, outputs.
@@ -542,8 +545,11 @@ def _onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, site
         variances = g.op("Expand", g.const(np.full((1, 1, 1), DETERMINISTIC_VARIANCE)), g.op("Shape", means))
     else:
         means, raw = g.op("Split", out, g.ints([cmd, cmd]), axis=-1, n_out=2)
-        soft = g.op("Add", g.op("Relu", raw), g.op("Log", g.op("Add", g.op("Exp", g.op("Neg", g.op("Abs", raw))),
-                                                            g.const(1.0))))
+        if cfg.control_samples >= 32:    # Softplus is a slow scalar loop: relu(x) + log(1 + exp(-|x|)), 7 nodes
+            soft = g.op("Add", g.op("Relu", raw),
+                        g.op("Log", g.op("Add", g.op("Exp", g.op("Neg", g.op("Abs", raw))), g.const(1.0))))
+        else:
+            soft = g.op("Softplus", raw)
         var = g.op("Add", soft, g.const(nw.VARIANCE_FLOOR))
         variances = g.op("Mul", var, g.const(_np(nw.command_scale() ** 2)))
     centre = g.op("ReduceMean", means, axes=[1], keepdims=1)                               # [B, 1, 4]
@@ -585,12 +591,27 @@ def _layout(cfg: ModelConfig) -> list[tuple[str, tuple[int, ...]]]:
     return list(zip(FIELDS, ((m, lat), (k, cmd), (k, cmd), (cmd,), (cmd,), (cmd,), (cmd,), (4,))))
 
 
+def ort_session(graph: bytes, threads: int, profile: str | None = None):
+    """An ONNX Runtime CPU session as the "onnx" backend makes it: `threads` intra-op threads without spinning
+    (processes that share the cores must not spin), sequential, all graph optimisations (NCHWc layouts)."""
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    if profile:
+        so.enable_profiling, so.profile_file_prefix = True, profile
+    return ort.InferenceSession(graph, so, providers=["CPUExecutionProvider"])
+
+
 class _OnnxRunner:
     """One ONNX Runtime session per model, on torch's thread count (rebuilt when it changes), no spinning."""
 
     def __init__(self, cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]):
         with torch.no_grad():
-            self.graph = _onnx_graph(cfg, cmvae, policy, sites)
+            self.graph = onnx_graph(cfg, cmvae, policy, sites)
         self.feeds = ["image", *(f"bits_{s}" for s in sites)] + (["eps"] if cfg.sample_latent else [])
         self.threads = 0
         self.session = None
@@ -599,21 +620,13 @@ class _OnnxRunner:
     def _session(self):
         threads = torch.get_num_threads()
         if threads != self.threads:
-            import onnxruntime as ort
-            so = ort.SessionOptions()
-            so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-            so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-            so.log_severity_level = 3
-            self.session = ort.InferenceSession(self.graph, so, providers=["CPUExecutionProvider"])
-            self.threads = threads
+            self.session, self.threads = ort_session(self.graph, threads), threads
         return self.session
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
         feeds = dict(zip(self.feeds, (np.ascontiguousarray(batch), *noise)))
         *arrays, finite = self._session().run(None, feeds)
-        return arrays, float(finite.sum())
+        return arrays, sum(finite.tolist())
 
 
 def build_model(name: str, cmvae: nw.CMVAE, ensemble: nw.EnsemblePolicy, probabilistic: nw.ProbabilisticPolicy,

@@ -92,7 +92,8 @@ def flight(tmp_path_factory) -> tuple[Path, list[FakePrediction]]:
 
 def test_every_frame_has_every_per_frame_entity(flight):
     seen = frames_by_entity(flight[0])
-    per_frame = ["image", "position", "attitude", "vehicle", "trajectory_tail", "truth", *(f"cmd_{c}" for c in COMMANDS)]
+    per_frame = ["image", "position", "attitude", "vehicle", "trajectory_tail", "truth",
+                 *(f"cmd_{c}" for c in COMMANDS)]
     for key in per_frame:
         assert seen[ENTITIES[key]] == set(range(FRAMES)), f"{ENTITIES[key]} missing frames"
     for key in ("latent", "gate", "std"):
