@@ -91,7 +91,7 @@ def main() -> int:
         floor = measure({"floor": lambda: enc.run(None, {"x": x})}, args.frames)["floor"][0]
         print(f"floor: one ONNX Runtime encoder pass p50 {floor:.3f} ms")
     print(f"{'model':6} {'ours p50':>9} {'p99':>7} {'torch p50':>10} {'naive p50':>10} {'p99':>7} {'speed-up':>9}"
-          f" {'/ floor':>8}")
+          f" {'/ floor':>8}   (speed-up: naive / ours)")
     ok = True
     for name in nav.MODEL_NAMES:
         m = nav.build_model(name, cm, ens, prob, det)
@@ -101,20 +101,20 @@ def main() -> int:
         g = torch.Generator().manual_seed(0)
         fns = {"ours": lambda: m.predict(image), "torch": lambda: mt.predict(image),
                "naive": lambda: naive_predict(m, pol, image, g)}
-        if floor is not None and name == "M0":
-            fns["floor"] = lambda: enc.run(None, {"x": x})
         r = measure(fns, args.frames)
         ratio = r["naive"][0] / r["ours"][0]
-        rel = r["ours"][0] / r["floor"][0] if "floor" in r else (r["ours"][0] / floor if floor else float("nan"))
+        rel = r["ours"][0] / floor if floor else float("nan")
         print(f"{name:6} {r['ours'][0]:8.3f}ms {r['ours'][1]:6.2f}ms {r['torch'][0]:9.3f}ms {r['naive'][0]:9.3f}ms "
               f"{r['naive'][1]:6.2f}ms {ratio:8.1f}x {rel:7.2f}x")
         ok &= ratio > 1.0
         if name == "M0":
-            m0_rel = rel
+            m0 = m
     print(f"target every model faster than naive: {'met' if ok else 'NOT met'}")
-    if floor is not None:
-        print(f"target M0 p50 <= 2x one ONNX Runtime encoder pass (same run): {m0_rel:.2f}x, "
-              f"{'met' if m0_rel <= 2.0 else 'NOT met'}")
+    if floor is not None:                    # timed alone, alternating with the floor
+        r = measure({"M0": lambda: m0.predict(image), "floor": lambda: enc.run(None, {"x": x})}, args.frames)
+        rel = r["M0"][0] / r["floor"][0]
+        print(f"target M0 p50 <= 2x one ONNX Runtime encoder pass: {r['M0'][0]:.3f} / {r['floor'][0]:.3f} ms = "
+              f"{rel:.2f}x, {'met' if rel <= 2.0 else 'NOT met'}")
     return 0
 
 

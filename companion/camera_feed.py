@@ -22,14 +22,24 @@ log = logging.getLogger(__name__)
 class CameraFeed:
     """Latest-frame subscriber. `latest()` hands out each accepted frame once.
 
-    Rejected reasons: "wire" (bad header, size or encoding), "size" (not the expected width x height),
-    "seq" (sequence not going forward: duplicate or old frame), "stamp" (sim time not going forward).
+    Rejected reasons: "wire" (bad header, size or encoding: ``wire_rejects`` counts them by the WireError's
+    reason), "size" (not the expected width x height), "seq" (sequence not going forward: duplicate or old
+    frame), "stamp" (sim time not going forward). Each reason is logged at most once per ``log_period_s``.
+
+    ``expect_size`` (width, height) fixes the frame size; with ``lock_size`` and no expect_size the first
+    accepted frame's size becomes the expected one (until ``reset()``), so a stream never changes size mid-flight.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None):
+    def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None,
+                 lock_size: bool = False, log_period_s: float = 5.0):
         self.key = key
         self.expect_size = expect_size        # (width, height) or None for any
+        self.lock_size = lock_size
+        self._locked_size = expect_size is None and lock_size
         self.rejects: Counter[str] = Counter()
+        self.wire_rejects = wire.Rejects("camera frame", log.warning, log_period_s)
+        self._log_period_s = log_period_s
+        self._next_log: dict[str, float] = {}
         self.frames_received = 0              # accepted frames
         self.frames_dropped = 0               # sequence gaps: frames the bridge sent that never arrived
         self.frames_skipped = 0               # accepted frames overwritten before latest() took them
@@ -40,17 +50,31 @@ class CameraFeed:
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _reject(self, reason: str, detail: str) -> None:
-        if self.rejects[reason] == 0:
-            log.warning("camera frame rejected (%s): %s", reason, detail)   # once per reason, then counted
         self.rejects[reason] += 1
+        now = time.monotonic()
+        if now >= self._next_log.get(reason, 0.0):              # at most one line per reason per period
+            self._next_log[reason] = now + self._log_period_s
+            log.warning("camera frame rejected (%s, %d so far): %s", reason, self.rejects[reason], detail[:300])
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._take(sample)
+        except Exception as e:      # noqa: BLE001 - never raise in Zenoh's callback; a reject, not a crash
+            self._reject("error", f"{type(e).__name__}: {e}")
+
+    def _take(self, sample) -> None:
         try:
             att = sample.attachment
             header, image = wire.decode_frame(sample.payload.to_bytes(), None if att is None else att.to_bytes())
         except wire.WireError as e:
-            self._reject("wire", str(e))
+            self.rejects["wire"] += 1
+            self.wire_rejects.error(e)
             return
+        if self.expect_size is None and self._locked_size:
+            with self._cond:
+                if self.expect_size is None:
+                    self.expect_size = (header.width, header.height)
+                    log.info("camera frames are %dx%d", header.width, header.height)
         if self.expect_size is not None and (header.width, header.height) != tuple(self.expect_size):
             self._reject("size", f"{header.width}x{header.height}, expected {self.expect_size[0]}x{self.expect_size[1]}")
             return
@@ -100,6 +124,8 @@ class CameraFeed:
         """Forget the sequence history, e.g. after the bridge restarted and counts from 0 again."""
         with self._cond:
             self._last, self._frame = None, None
+            if self._locked_size:
+                self.expect_size = None
 
     def close(self) -> None:
         self._sub.undeclare()

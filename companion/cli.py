@@ -19,11 +19,22 @@ def _config(args: argparse.Namespace):
     from companion.config import load_config, with_model
 
     config = load_config(args.mission or DEFAULT_MISSION)
+    for w in config.exposure_warnings():
+        print(f"companion: warning: {w}", file=sys.stderr, flush=True)
     return with_model(config, getattr(args, "model", None))
 
 
 def _check(args: argparse.Namespace) -> int:
-    print(_config(args).describe())
+    """Resolve what run resolves (the tables, the log path, the endpoints, the model's weights and their cards)."""
+    from companion.daemon import DaemonError, load_navigation_model
+
+    config = _config(args)
+    try:
+        load_navigation_model(config)       # as run loads it: cards read, sha256 and shapes checked, networks built
+    except DaemonError as e:
+        raise MissionError(config.path, "model.weights", str(e)) from None
+    print(config.describe())
+    print(f"# model {config.model.name}: weights in {config.model.weights} loaded and verified against their cards")
     return 0
 
 

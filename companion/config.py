@@ -14,7 +14,7 @@ from pathlib import Path
 
 from companion import wire
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
-from companion.missionfile import Section, check_tables, load_toml
+from companion.missionfile import Section, check_tables, endpoint_host, exposure_warning, load_toml
 from companion.pilot import END_ACTIONS, PilotRules
 from models.catalog import MODEL_NAMES
 
@@ -24,7 +24,7 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "models" / "weights"
 
 @dataclass(frozen=True)
 class LinkConfig:
-    url: str = "udpin://0.0.0.0:14540"
+    url: str = "udpin://127.0.0.1:14540"
     connect_timeout_s: float = 30.0
     health_timeout_s: float = 30.0
     takeoff_altitude_m: float = 2.5
@@ -99,6 +99,19 @@ class CompanionConfig:
         return Path(self.logging.rrd.format(mission=self.mission, time=stamp, vehicle=self.vehicle,
                                             model=self.model.name))
 
+    def exposure_warnings(self) -> list[str]:
+        """A warning for each address this mission listens on that is not loopback ([link] url, camera_feed.listen)."""
+        out = []
+        scheme, _, rest = self.link.url.partition("://")
+        if scheme in ("udpin", "tcpin"):
+            host = rest.rpartition(":")[0] if ":" in rest else rest
+            out.append(exposure_warning(self.path, "link.url", self.link.url, host))
+        for e in self.camera_feed.listen:
+            host = endpoint_host(e)
+            if host is not None:
+                out.append(exposure_warning(self.path, "camera_feed.listen", e, host))
+        return [w for w in out if w]
+
     def pilot_rules(self) -> PilotRules:
         """What the mission pilot (companion/pilot.py) decides by, from this mission's tables."""
         f, c, lim = self.failsafe, self.camera_feed, self.limits
@@ -157,6 +170,19 @@ def _rrd_pattern(sec: Section, key: str, default: str) -> str:
     return v
 
 
+def _bad_placeholder(pattern: str) -> str:
+    """'{time:x}: ' for the first placeholder of pattern that cannot be formatted with a string ('' if none)."""
+    for _, name, spec, conv in string.Formatter().parse(pattern):
+        if name is None:
+            continue
+        one = "{" + name + ("!" + conv if conv else "") + (":" + spec if spec else "") + "}"
+        try:
+            one.format(**{f: "x" for f in PATH_FIELDS})
+        except (ValueError, KeyError, IndexError, AttributeError, TypeError):
+            return f"placeholder {one}: "
+    return ""
+
+
 def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> CompanionConfig:
     """Read and validate the companion's tables; raises MissionError naming file, field and what is allowed."""
     path = Path(path)
@@ -174,7 +200,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     url = s.string("url", LinkConfig.url)
     scheme, sep, rest = url.partition("://")
     if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial") or not rest:
-        raise s.error("url", f"must be a MAVSDK connection URL like 'udpin://0.0.0.0:14540', got {url!r}")
+        raise s.error("url", f"must be a MAVSDK connection URL like 'udpin://127.0.0.1:14540', got {url!r}")
     link = LinkConfig(url, s.number("connect_timeout_s", 30.0, 0.1, 3600.0),
                       s.number("health_timeout_s", 30.0, 0.1, 3600.0),
                       s.number("takeoff_altitude_m", 2.5, 0.5, 50.0))
@@ -244,7 +270,14 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     bridge_lockstep = isinstance(clock, dict) and clock.get("mode") == "lockstep"
     lockstep = LockstepConfig(s.boolean("enabled", bridge_lockstep), s.string("ack_key", wire.ack_key(vehicle)))
 
-    return CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep)
+    config = CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep)
+    try:                    # format the pattern as run does, with every field: '{time:x}' fails here, not in flight
+        config.rrd_path(0.0)
+    except (ValueError, KeyError, IndexError, AttributeError, TypeError) as e:
+        raise root.sub("logging").error("rrd", f"bad path pattern {logging_.rrd!r}: {_bad_placeholder(logging_.rrd)}"
+                                               f"{e} (each of {', '.join('{' + f + '}' for f in PATH_FIELDS)} "
+                                               "is a string)") from None
+    return config
 
 
 # -- writers: the tables load_config reads back into the same values (missions made by programs) ---------

@@ -8,7 +8,8 @@ same frames. Phase changes and the mission's end are published on the companion'
 
 Start-up: connect, wait for health, then arm and take off BEFORE the first ack (the lockstep bridge keeps sim
 time at 0 until then and serves commands while it waits). A daemon restarted while the vehicle is flying
-neither arms nor takes off: it goes straight to offboard. SIGTERM / SIGINT: offboard stop (Hold), log
+neither arms nor takes off: it goes straight to offboard, unless the vehicle is landing or returning (LAND, RTL:
+a failsafe or a mission end in progress), when it acks frames until the vehicle has landed and exits 0. SIGTERM / SIGINT: offboard stop (Hold), log
 flushed, exit 0.
 """
 from __future__ import annotations
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 
 LANDING_TIMEOUT_S = 20.0      # sim time to wait for "landed" at the end (frames keep being acked)
 NO_FRAME_WALL_S = 30.0        # wall time without any frame at the end before giving up waiting
+LANDING_MODES = ("LAND", "RETURN_TO_LAUNCH")   # MAVSDK flight modes in which a restarted daemon leaves the vehicle be
 
 Out = Callable[[str], None]
 
@@ -89,38 +91,42 @@ class Bus:
 
         c = config.camera_feed
         self.session = wire.open_session(c.connect, c.listen)
-        self.feed = CameraFeed(self.session, c.key)
+        # The companion's config has no camera size: the first frame's size is the flight's, a change is a reject.
+        self.feed = CameraFeed(self.session, c.key, lock_size=True)
         self._lock = threading.Lock()
         self._events: list[dict] = []
         self.pose: dict | None = None
         self.track: wire.TrackInfo | None = None
+        self.rejects = {k: wire.Rejects(f"{k} message", log.warning) for k in ("referee", "pose", "track")}
         self._subs = [self.session.declare_subscriber(wire.referee_key(config.vehicle), self._on_referee),
                       self.session.declare_subscriber(wire.pose_key(config.vehicle), self._on_pose),
                       self.session.declare_subscriber(wire.track_key(config.vehicle), self._on_track)]
         self._acks = (self.session.declare_publisher(config.lockstep.ack_key) if config.lockstep.enabled else None)
         self._status = self.session.declare_publisher(wire.companion_status_key(config.vehicle))
 
+    # Zenoh's threads call these: each decodes with a total decoder, counts a reject, and never raises.
     def _on_referee(self, sample) -> None:
         try:
-            ev = wire.decode_json(sample.payload.to_bytes())
+            ev = wire.decode_referee(sample.payload.to_bytes())
         except wire.WireError as e:
-            log.warning("referee message ignored: %s", e)
+            self.rejects["referee"].error(e)
             return
         with self._lock:
-            self._events.append(ev)
+            if len(self._events) < 10000:          # bounded between two frames, whatever a peer sends
+                self._events.append(ev)
 
     def _on_pose(self, sample) -> None:
         try:
-            self.pose = wire.decode_json(sample.payload.to_bytes())
-        except wire.WireError:
-            pass
+            self.pose = wire.decode_pose(sample.payload.to_bytes())
+        except wire.WireError as e:
+            self.rejects["pose"].error(e)
 
     def _on_track(self, sample) -> None:
         if self.track is None:
             try:
                 self.track = wire.decode_track(sample.payload.to_bytes())
             except wire.WireError as e:
-                log.warning("track message ignored: %s", e)
+                self.rejects["track"].error(e)
 
     def events(self) -> list[dict]:
         with self._lock:
@@ -244,6 +250,9 @@ class Daemon:
             self._pet_watchdog()
             self._commanded = True
             if in_air:
+                mode = self._landing_mode()
+                if mode:
+                    return self._resume_landing(mode)
                 self.event("vehicle already in the air: not arming, not taking off")
             else:
                 if not self.link.telemetry().armed:
@@ -255,6 +264,25 @@ class Daemon:
         self.pilot = MissionPilot(cfg.pilot_rules(), model_decider(self.model, cfg.pilot_rules()), resumed=in_air)
         self._fly()
         self._end()
+        return 0
+
+    def _landing_mode(self) -> str:
+        """The vehicle's flight mode when it is landing or returning (a failsafe or a mission end), else ''."""
+        wait_for = getattr(self.link, "wait_for", None)
+        if wait_for is not None:
+            wait_for("flight_mode", 3.0)
+        mode = self.link.telemetry().flight_mode
+        return mode if mode in LANDING_MODES else ""
+
+    def _resume_landing(self, mode: str) -> int:
+        """Restarted while the vehicle lands or returns: never take it back into offboard; ack frames until landed."""
+        text = (f"vehicle already in the air in {mode} (a failsafe or a mission end in progress): "
+                "not resuming offboard, waiting until it has landed")
+        self.end_reason = "resumed_landing"
+        notify.status(text)
+        self.event(text, "WARN")
+        self.bus.status(self._stamp_ns, "mission_end", text, reason=self.end_reason, action="none")
+        self._wait_landed()
         return 0
 
     def _fly(self) -> None:

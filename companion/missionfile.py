@@ -5,6 +5,7 @@ how to say "file, field, what is allowed". It imports nothing from either side's
 """
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
 import os
@@ -42,8 +43,43 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(f)
     except FileNotFoundError:
         raise MissionError(path, "-", "file not found") from None
+    except IsADirectoryError:
+        raise MissionError(path, "-", "is a directory, not a mission file") from None
+    except UnicodeDecodeError as e:
+        raise MissionError(path, "-", f"not UTF-8 text (byte {e.start}): a mission file is UTF-8 TOML") from None
     except tomllib.TOMLDecodeError as e:
         raise MissionError(path, "-", f"not valid TOML: {e}") from None
+    except OSError as e:
+        raise MissionError(path, "-", f"cannot read: {e.strerror or e}") from None
+
+
+def is_loopback_host(host: str) -> bool:
+    """True for 'localhost', 127.0.0.0/8 and ::1 (brackets allowed); anything else is reachable from outside."""
+    host = host.strip().strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a Zenoh endpoint such as 'tcp/127.0.0.1:7447' (None: no network address, e.g. unixsock)."""
+    proto, _, addr = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return None
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    host, sep, _port = addr.rpartition(":")
+    return host if sep else addr
+
+
+def exposure_warning(path: str | Path, field: str, address: str, host: str) -> str:
+    """'' when host is loopback, else a warning naming the field and the address it opens to the network."""
+    if is_loopback_host(host):
+        return ""
+    return (f"{path}: [{field}] binds {address!r}, which is not loopback: it can be reached from other hosts "
+            f"(use 127.0.0.1 unless that is intended)")
 
 
 class Section:

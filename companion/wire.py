@@ -18,13 +18,25 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
 - ``companion/<vehicle>/ack``: JSON ``{"seq", "stamp_ns", "setpoint"}``, sent in lockstep after the setpoint
   for frame seq went out over MAVLink; ``setpoint`` is that body-velocity command [vx, vy, vz, yaw_rate] or null,
   so the bridge can wait until it has arrived.
+
+Every decoder is total: any payload gives a value within the bounds below or a WireError whose ``reason``
+("size", "json", "depth", "type", "range", "field", "encoding") the receivers count in a ``Rejects``, which logs
+at most one line per reason per few seconds. JSON messages are at most MAX_JSON_BYTES (64 kB), the track
+MAX_TRACK_BYTES, frame headers MAX_HEADER_BYTES; nesting at most MAX_JSON_DEPTH levels; NaN / Infinity and
+numbers beyond float range are rejected; seq and stamp_ns are integers in [0, 2**63); vectors have their length
+of finite numbers; frames are 1..4096 px a side with exactly width * height * 3 payload bytes. No callback
+raises on a message. The companion has no camera size in its config: its CameraFeed takes the first accepted
+frame's size as the flight's and rejects frames of another size (reason "size").
 """
 from __future__ import annotations
 
 import json
+import math
 import re
+import time
 from dataclasses import dataclass
-from typing import Iterable
+from collections import Counter
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -102,7 +114,122 @@ def open_session(connect: Iterable[str] = (), listen: Iterable[str] = ()):
 
 
 class WireError(ValueError):
-    """A message that does not follow its format; the message says which part is wrong."""
+    """A message that does not follow its format; the message says which part is wrong, ``reason`` which kind
+    of fault it is (a counter key): "size", "json", "depth", "type", "range", "field", "encoding"."""
+
+    def __init__(self, message: str, reason: str = "format"):
+        super().__init__(message)
+        self.reason = reason
+
+
+# -- bounds every decoder checks before it trusts a message -------------------------------------------------
+MAX_JSON_BYTES = 64 * 1024          # a JSON message (ack, status, pose, referee)
+MAX_TRACK_BYTES = 1024 * 1024       # the track message (up to MAX_GATES gates)
+MAX_HEADER_BYTES = 4096             # a frame's attachment header
+MAX_JSON_DEPTH = 16                 # nesting of arrays / objects in any JSON message
+MAX_FRAME_SIDE = 4096               # px, width and height of a frame
+MAX_STRING = 4096                   # characters of a status text or a referee detail
+MAX_GATES = 10000                   # gates in a track message
+INT_RANGE = (0, 2**63)              # seq and stamp_ns: [0, 2**63)
+
+
+def _reject_constant(name: str):
+    raise WireError(f"non-finite number {name} in JSON", "range")
+
+
+def _finite_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):
+        raise WireError(f"number {text[:32]} out of float range", "range")
+    return x
+
+
+def _int_literal(text: str) -> int:
+    if len(text) > 40:             # far beyond 2**63; also never reaches Python's 4300-digit guard
+        raise WireError(f"integer of {len(text)} digits", "range")
+    return int(text)
+
+
+def _depth_ok(obj, limit: int) -> bool:
+    stack = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, (list, dict)):
+            if d > limit:
+                return False
+            stack.extend((v, d + 1) for v in (o.values() if isinstance(o, dict) else o))
+    return True
+
+
+def _loads(data, max_bytes: int, what: str):
+    """JSON text of at most ``max_bytes`` bytes and MAX_JSON_DEPTH levels, finite numbers only."""
+    try:
+        data = bytes(data)
+    except (TypeError, ValueError) as e:
+        raise WireError(f"{what}: payload is not bytes: {e}", "type") from None
+    if len(data) > max_bytes:
+        raise WireError(f"{what} of {len(data)} bytes, at most {max_bytes}", "size")
+    try:
+        obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant, parse_float=_finite_float,
+                         parse_int=_int_literal)
+    except WireError as e:
+        raise WireError(f"{what}: {e}", e.reason) from None
+    except RecursionError:
+        raise WireError(f"{what}: nested deeper than {MAX_JSON_DEPTH}", "depth") from None
+    except (ValueError, TypeError, OverflowError, MemoryError) as e:      # UnicodeDecodeError is a ValueError
+        raise WireError(f"{what}: not JSON: {str(e)[:200]}", "json") from None
+    if not _depth_ok(obj, MAX_JSON_DEPTH):
+        raise WireError(f"{what}: nested deeper than {MAX_JSON_DEPTH}", "depth")
+    return obj
+
+
+def _field(d: dict, key: str, what: str):
+    if key not in d:
+        raise WireError(f"{what}: missing {key!r}", "field")
+    return d[key]
+
+
+def _int(d: dict, key: str, what: str, lo: int = INT_RANGE[0], hi: int = INT_RANGE[1]) -> int:
+    """An integer field in [lo, hi) (an integral float such as 3.0 counts)."""
+    v = _field(d, key, what)
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise WireError(f"{what}: {key} must be an integer, got {type(v).__name__}", "type")
+    if not lo <= v < hi:
+        raise WireError(f"{what}: {key} {v} out of [{lo}, {hi})", "range")
+    return v
+
+
+def _str(d: dict, key: str, what: str, default: str | None = None, max_len: int = MAX_STRING) -> str:
+    v = d.get(key, default) if default is not None else _field(d, key, what)
+    if not isinstance(v, str):
+        raise WireError(f"{what}: {key} must be a string, got {type(v).__name__}", "type")
+    if len(v) > max_len:
+        raise WireError(f"{what}: {key} of {len(v)} characters, at most {max_len}", "size")
+    return v
+
+
+def _floats(v, n: int, what: str, key: str) -> list[float]:
+    """Exactly n finite numbers."""
+    if not isinstance(v, list) or len(v) != n:
+        raise WireError(f"{what}: {key} must be a list of {n} numbers", "type")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise WireError(f"{what}: {key} must hold numbers, got {type(x).__name__}", "type")
+        try:
+            f = float(x)
+        except OverflowError:
+            raise WireError(f"{what}: {key} value out of float range", "range") from None
+        if not math.isfinite(f):
+            raise WireError(f"{what}: {key} values must be finite", "range")
+        out.append(f)
+    return out
+
+
+def _number(d: dict, key: str, what: str) -> float:
+    return _floats([_field(d, key, what)], 1, what, key)[0]
 
 
 @dataclass(frozen=True)
@@ -127,22 +254,28 @@ def encode_frame(seq: int, stamp_ns: int, image: np.ndarray) -> tuple[bytes, byt
 
 
 def decode_frame(payload: bytes, attachment: bytes | None) -> tuple[FrameHeader, np.ndarray]:
-    """Validate header and size; the image is a read-only view of the payload."""
+    """Validate header and size; the image is a read-only view of the payload.
+
+    Bounds: header at most MAX_HEADER_BYTES of JSON; seq and stamp_ns integers in [0, 2**63); width and height
+    in [1, MAX_FRAME_SIDE]; encoding "rgb8"; payload exactly width * height * 3 bytes."""
     if attachment is None:
-        raise WireError("frame has no attachment header")
-    try:
-        d = json.loads(bytes(attachment).decode())
-        header = FrameHeader(int(d["seq"]), int(d["stamp_ns"]), int(d["width"]), int(d["height"]),
-                             str(d["encoding"]))
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
-        raise WireError(f"bad frame header: {e}") from None
+        raise WireError("frame has no attachment header", "field")
+    d = _loads(attachment, MAX_HEADER_BYTES, "frame header")
+    if not isinstance(d, dict):
+        raise WireError("frame header must be a JSON object", "type")
+    what = "frame header"
+    header = FrameHeader(_int(d, "seq", what), _int(d, "stamp_ns", what),
+                         _int(d, "width", what, 1, MAX_FRAME_SIDE + 1), _int(d, "height", what, 1, MAX_FRAME_SIDE + 1),
+                         _str(d, "encoding", what, max_len=32))
     if header.encoding != ENCODING_RGB8:
-        raise WireError(f"unsupported encoding {header.encoding!r}, expected {ENCODING_RGB8!r}")
-    if not (0 < header.width <= 4096 and 0 < header.height <= 4096):
-        raise WireError(f"bad frame size {header.width}x{header.height}")
+        raise WireError(f"unsupported encoding {header.encoding!r}, expected {ENCODING_RGB8!r}", "encoding")
     expected = header.width * header.height * 3
+    try:
+        payload = bytes(payload)
+    except (TypeError, ValueError) as e:
+        raise WireError(f"frame payload is not bytes: {e}", "type") from None
     if len(payload) != expected:
-        raise WireError(f"payload is {len(payload)} bytes, header says {expected}")
+        raise WireError(f"payload is {len(payload)} bytes, header says {expected}", "size")
     image = np.frombuffer(payload, np.uint8).reshape(header.height, header.width, 3)
     return header, image
 
@@ -151,13 +284,11 @@ def encode_json(obj: dict) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
 
-def decode_json(payload: bytes) -> dict:
-    try:
-        d = json.loads(bytes(payload).decode())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise WireError(f"not a JSON message: {e}") from None
+def decode_json(payload: bytes, max_bytes: int = MAX_JSON_BYTES) -> dict:
+    """A JSON object of at most ``max_bytes`` bytes, MAX_JSON_DEPTH levels and finite numbers, or WireError."""
+    d = _loads(payload, max_bytes, "JSON message")
     if not isinstance(d, dict):
-        raise WireError("message must be a JSON object")
+        raise WireError("message must be a JSON object", "type")
     return d
 
 
@@ -166,19 +297,88 @@ def encode_ack(seq: int, stamp_ns: int, setpoint: list[float] | None = None) -> 
                         "setpoint": None if setpoint is None else [float(x) for x in setpoint]})
 
 
-def decode_ack(payload: bytes) -> tuple[int, list[float] | None]:
-    """(seq, setpoint or None) of a lockstep ack."""
+@dataclass(frozen=True)
+class Ack:
+    seq: int
+    stamp_ns: int
+    setpoint: list[float] | None      # [vx, vy, vz, yaw_rate], finite
+
+
+def decode_ack_message(payload: bytes) -> Ack:
+    """A lockstep ack: seq and stamp_ns in [0, 2**63), setpoint null or 4 finite numbers."""
     d = decode_json(payload)
-    try:
-        seq = int(d["seq"])
-        sp = d.get("setpoint")
-        if sp is not None:
-            sp = [float(x) for x in sp]
-            if len(sp) != 4:
-                raise ValueError("setpoint must have 4 values")
-    except (KeyError, TypeError, ValueError) as e:
-        raise WireError(f"bad ack: {e}") from None
-    return seq, sp
+    sp = d.get("setpoint")
+    return Ack(_int(d, "seq", "ack"), _int(d, "stamp_ns", "ack"),
+               None if sp is None else _floats(sp, 4, "ack", "setpoint"))
+
+
+def decode_ack(payload: bytes) -> tuple[int, list[float] | None]:
+    """(seq, setpoint or None) of a lockstep ack (see decode_ack_message)."""
+    a = decode_ack_message(payload)
+    return a.seq, a.setpoint
+
+
+def decode_status(payload: bytes) -> dict:
+    """A bridge or companion status: stamp_ns in [0, 2**63), kind and text strings (text may be absent);
+    other fields are passed on as decoded (bounded by decode_json)."""
+    d = decode_json(payload)
+    d["stamp_ns"] = _int(d, "stamp_ns", "status")
+    d["kind"] = _str(d, "kind", "status", max_len=64)
+    d["text"] = _str(d, "text", "status", default="")
+    return d
+
+
+def decode_pose(payload: bytes) -> dict:
+    """A ground-truth pose: stamp_ns in [0, 2**63), pos_ned and vel_ned 3, quat_wxyz 4 finite numbers."""
+    d = decode_json(payload)
+    return {"stamp_ns": _int(d, "stamp_ns", "pose"),
+            "pos_ned": _floats(_field(d, "pos_ned", "pose"), 3, "pose", "pos_ned"),
+            "quat_wxyz": _floats(_field(d, "quat_wxyz", "pose"), 4, "pose", "quat_wxyz"),
+            "vel_ned": _floats(_field(d, "vel_ned", "pose"), 3, "pose", "vel_ned")}
+
+
+def decode_referee(payload: bytes) -> dict:
+    """A referee event: stamp_ns in [0, 2**63), kind a string, detail (if any) a string; other fields as decoded."""
+    d = decode_json(payload)
+    d["stamp_ns"] = _int(d, "stamp_ns", "referee event")
+    d["kind"] = _str(d, "kind", "referee event", max_len=64)
+    if "detail" in d:
+        d["detail"] = "" if d["detail"] is None else _str(d, "detail", "referee event")
+    return d
+
+
+class Rejects:
+    """Counts rejected messages by reason and logs at most one line per reason per ``period_s``: a flood of
+    malformed messages costs a counter, never the log or the process. Safe to call from Zenoh's threads."""
+
+    def __init__(self, what: str, log: Callable[[str], None], period_s: float = 5.0):
+        import threading
+
+        self.what, self.log, self.period_s = what, log, period_s
+        self.counts: Counter[str] = Counter()
+        self._next_log: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, reason: str, detail: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts[reason] += 1
+            n = self.counts[reason]
+            if now < self._next_log.get(reason, 0.0):
+                return
+            self._next_log[reason] = now + self.period_s
+        try:
+            self.log(f"{self.what} rejected ({reason}, {n} so far): {detail[:300]}")
+        except Exception:                  # noqa: BLE001 - a log sink must not turn a reject into a crash
+            pass
+
+    def error(self, e: WireError) -> None:
+        self(e.reason, str(e))
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
 
 
 TRACK_REPUBLISH_S = 2.0     # wall time between the bridge's track messages
@@ -207,27 +407,29 @@ def encode_track(name: str, gates: Iterable[tuple[Iterable[float], float]], inne
 
 
 def decode_track(payload: bytes) -> TrackInfo:
-    """Validate a track message: finite numbers, 3-vector centres, 0 < inner < outer."""
-    d = decode_json(payload)
-    try:
-        gates = d["gates"]
-        if not isinstance(gates, list):
-            raise TypeError("gates must be a list")
-        centers = np.array([g["center_ned"] for g in gates], dtype=float).reshape(len(gates), 3)
-        yaws = np.array([g["yaw_rad"] for g in gates], dtype=float).reshape(len(gates))
-        inner = np.array([g["inner_m"] for g in gates], dtype=float).reshape(len(gates))
-        outer = np.array([g["outer_m"] for g in gates], dtype=float).reshape(len(gates))
-        camera = d.get("camera")
-        hfov = size = None
-        if camera is not None:
-            hfov = float(camera["hfov_deg"])
-            size = (int(camera["width"]), int(camera["height"]))
-            if not (0.0 < hfov < 180.0 and size[0] > 0 and size[1] > 0):
-                raise ValueError(f"bad camera {camera}")
-    except (KeyError, TypeError, ValueError) as e:
-        raise WireError(f"bad track: {e}") from None
-    if not all(np.all(np.isfinite(a)) for a in (centers, yaws, inner, outer)):
-        raise WireError("bad track: gate values must be finite")
+    """Validate a track message: at most MAX_GATES gates, each a 3-vector centre and finite yaw, 0 < inner < outer;
+    camera (if any) with 0 < hfov_deg < 180 and width, height in [1, MAX_FRAME_SIDE]; at most MAX_TRACK_BYTES."""
+    d = decode_json(payload, MAX_TRACK_BYTES)
+    gates = _field(d, "gates", "bad track")
+    if not isinstance(gates, list) or len(gates) > MAX_GATES:
+        raise WireError(f"bad track: gates must be a list of at most {MAX_GATES}", "type")
+    if not all(isinstance(g, dict) for g in gates):
+        raise WireError("bad track: each gate must be an object", "type")
+    what = "bad track"
+    centers = np.array([_floats(_field(g, "center_ned", what), 3, what, "center_ned") for g in gates],
+                       dtype=float).reshape(len(gates), 3)
+    yaws = np.array([_number(g, "yaw_rad", what) for g in gates], dtype=float).reshape(len(gates))
+    inner = np.array([_number(g, "inner_m", what) for g in gates], dtype=float).reshape(len(gates))
+    outer = np.array([_number(g, "outer_m", what) for g in gates], dtype=float).reshape(len(gates))
+    camera = d.get("camera")
+    hfov = size = None
+    if camera is not None:
+        if not isinstance(camera, dict):
+            raise WireError("bad track: camera must be an object", "type")
+        hfov = _number(camera, "hfov_deg", what)
+        size = (_int(camera, "width", what, 1, MAX_FRAME_SIDE + 1), _int(camera, "height", what, 1, MAX_FRAME_SIDE + 1))
+        if not 0.0 < hfov < 180.0:
+            raise WireError(f"bad track: bad camera hfov_deg {hfov}", "range")
     if np.any(inner <= 0) or np.any(outer <= inner):
-        raise WireError("bad track: need 0 < inner_m < outer_m")
-    return TrackInfo(str(d.get("name", "")), centers, yaws, inner, outer, hfov, size)
+        raise WireError("bad track: need 0 < inner_m < outer_m", "range")
+    return TrackInfo(_str(d, "name", what, default="", max_len=256), centers, yaws, inner, outer, hfov, size)

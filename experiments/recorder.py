@@ -38,11 +38,15 @@ class FlightRecorder:
         self._poses: dict[int, dict] = {}
         self._setpoints: dict[int, list[float]] = {}
         self.session = wire.open_session((), (listen,))
-        topics = [(wire.bridge_status_key(vehicle), self._on_bridge), (wire.referee_key(vehicle), self._on_referee),
-                  (wire.companion_status_key(vehicle), self._on_companion)]
+        self.rejects = wire.Rejects("recorder: message", lambda line: print(line, flush=True))
+        topics = [(wire.bridge_status_key(vehicle), wire.decode_status, self._on_bridge),
+                  (wire.referee_key(vehicle), wire.decode_referee, self._on_referee),
+                  (wire.companion_status_key(vehicle), wire.decode_status, self._on_companion)]
         if trajectory:
-            topics += [(wire.pose_key(vehicle), self._on_pose), (wire.ack_key(vehicle), self._on_ack)]
-        self._subs = [self.session.declare_subscriber(key, _decoded(fn)) for key, fn in topics]
+            topics += [(wire.pose_key(vehicle), wire.decode_pose, self._on_pose),
+                       (wire.ack_key(vehicle), _ack_dict, self._on_ack)]
+        self._subs = [self.session.declare_subscriber(key, _decoded(decode, fn, self.rejects))
+                      for key, decode, fn in topics]
 
     # -- what arrives (Zenoh's threads) ---------------------------------------------------------------
     def _on_bridge(self, d: dict) -> None:
@@ -125,11 +129,22 @@ class FlightRecorder:
         self.session.close()
 
 
-def _decoded(fn: Callable[[dict], None]):
-    """A subscriber callback that hands ``fn`` the JSON message; a malformed one is not part of the flight."""
+def _ack_dict(payload: bytes) -> dict:
+    a = wire.decode_ack_message(payload)
+    return {"seq": a.seq, "stamp_ns": a.stamp_ns, "setpoint": a.setpoint}
+
+
+def _decoded(decode: Callable[[bytes], dict], fn: Callable[[dict], None], rejects: wire.Rejects):
+    """A subscriber callback that hands ``fn`` the decoded message; a malformed one is not part of the flight:
+    counted by reason in ``rejects`` (rate-limited log), never raised in Zenoh's thread."""
     def callback(sample) -> None:
         try:
-            fn(wire.decode_json(sample.payload.to_bytes()))
-        except (wire.WireError, KeyError, TypeError, ValueError):
+            d = decode(sample.payload.to_bytes())
+        except wire.WireError as e:
+            rejects.error(e)
             return
+        try:
+            fn(d)
+        except (KeyError, TypeError, ValueError, OverflowError) as e:
+            rejects("content", f"{type(e).__name__}: {e}")
     return callback

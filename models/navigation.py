@@ -189,6 +189,63 @@ class NavigationModel:
         return Prediction(*arrays)
 
 
+# ---------------------------------------------------------------- the fast paths' layers
+
+
+@dataclass
+class _Folded:
+    """The layers after the trunk as both fast paths run them (float64 numpy, [in, out] weights). Exact
+    rewrites: fc3's log-variance half scaled by 0.5 (a power of two) gives log(sigma); ReLU moves before the
+    trunk dropout. Within float32 rounding: dropout's 1 / (1 - rate) folded into the next layer; the command and
+    gate denormalisations folded into the last layers; the gate head's four 1-64-32-1 MLPs as block-diagonal
+    layers 10-256-128-4."""
+    heads: list[tuple[np.ndarray, np.ndarray]]      # fc1, fc2, fc3 -> [mu, log sigma]
+    policy: list[tuple[np.ndarray, np.ndarray]]     # ensemble: w [N, in, out], b [N, 1, out]; else w [in, out]
+    gate: list[tuple[np.ndarray, np.ndarray]]
+    scale2: np.ndarray                              # variance units per normalised unit
+
+
+def _fold(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> _Folded:
+    enc, lat, cmd = cmvae.encoder, nw.LATENT_DIM, nw.COMMAND_DIM
+
+    def wb(lin):
+        return _np(lin.weight).T.astype(np.float64), _np(lin.bias).astype(np.float64)
+
+    keep = 1.0 - enc.config.dropout_rate
+    (w1, b1), fc2, (w3, b3) = wb(enc.fc1), wb(enc.fc2), wb(enc.fc3)
+    w3[:, lat:] *= 0.5
+    b3[lat:] *= 0.5
+    if "trunk" in sites:
+        w1 /= keep
+    if "head" in sites:
+        w3 /= keep
+    lo, hi = np.asarray(nw.COMMAND_LOW, np.float64), np.asarray(nw.COMMAND_HIGH, np.float64)
+    a, c = (hi - lo) / 2, (hi + lo) / 2                              # denormalise_commands(u) = u * a + c
+    if cfg.policy == "ensemble":
+        layers = [(_np(getattr(policy, f"w{k}")).astype(np.float64), _np(getattr(policy, f"b{k}")).astype(np.float64))
+                  for k in range(3)]
+    else:
+        layers = [wb(layer) for layer in policy.net if isinstance(layer, torch.nn.Linear)]
+    w, b = layers[-1]
+    w[..., :cmd] *= a
+    b[..., :cmd] = b[..., :cmd] * a + c
+    mlps = cmvae.gate.mlps
+    g0, g1, g2 = np.zeros((lat, 4 * 64)), np.zeros((4 * 64, 4 * 32)), np.zeros((4 * 32, 4))
+    for i, mlp in enumerate(mlps):
+        g0[i, i * 64:(i + 1) * 64] = _np(mlp[0].weight)[:, 0]
+        g1[i * 64:(i + 1) * 64, i * 32:(i + 1) * 32] = _np(mlp[2].weight).T
+        g2[i * 32:(i + 1) * 32, i] = _np(mlp[4].weight)[0]
+    gb0, gb1, gb2 = (np.concatenate([_np(mlp[k].bias) for mlp in mlps]).astype(np.float64) for k in (0, 2, 4))
+    lo, hi = np.asarray(nw.GATE_LOW, np.float64), np.asarray(nw.GATE_HIGH, np.float64)
+    ga, gc = (hi - lo) / 2, (hi + lo) / 2
+    return _Folded([(w1, b1), fc2, (w3, b3)], layers, [(g0, gb0), (g1, gb1), (g2 * ga, gb2 * ga + gc)],
+                   _np(nw.command_scale() ** 2).astype(np.float64))
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().float().numpy()
+
+
 # ---------------------------------------------------------------- the torch backend
 
 
@@ -264,21 +321,76 @@ def _torch_forward(cfg: ModelConfig, sites: tuple[str, ...], trunk, enc: nw.Enco
 
 
 class _TorchRunner:
-    """_torch_forward on copies of the networks, the trunk's batch norms folded, channels-last memory."""
+    """The folded layers in eager torch: the trunk's batch norms folded, channels-last memory (the fastest
+    torch variant measured), dense layers as addmm / baddbmm on float32 copies of the folded weights."""
 
     def __init__(self, cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]):
         self.cfg, self.sites = cfg, sites
-        self.enc = copy.deepcopy(cmvae.encoder).eval().requires_grad_(False)
-        self.gate = copy.deepcopy(cmvae.gate).eval().requires_grad_(False)
-        self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
-        self.trunk = FoldedTrunk(self.enc).eval().to(memory_format=torch.channels_last)
+        enc = copy.deepcopy(cmvae.encoder).eval().requires_grad_(False)
+        self.trunk = FoldedTrunk(enc).eval().to(memory_format=torch.channels_last)
+        f = _fold(cfg, cmvae, policy, sites)
+
+        def t(a):
+            return torch.from_numpy(np.asarray(a, np.float32))
+
+        self.heads = [(t(w), t(b)) for w, b in f.heads]
+        self.gate = [(t(w), t(b)) for w, b in f.gate]
+        if cfg.policy == "ensemble":      # first layer shared by the members: one [10, N*256] product
+            (w0, b0), *rest = f.policy
+            self.policy = [(t(w0.transpose(1, 0, 2).reshape(w0.shape[1], -1)), t(b0.reshape(-1)))]
+            self.policy += [(t(w), t(b)) for w, b in rest]
+        else:
+            self.policy = [(t(w), t(b)) for w, b in f.policy]
+        self.scale2 = t(f.scale2)
+        self.keep_at = keep_threshold(cmvae.encoder.config.dropout_rate)
+        self.n = cfg.members
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
+        cfg, m, lat, cmd = self.cfg, self.cfg.latent_samples, nw.LATENT_DIM, nw.COMMAND_DIM
+        b = batch.shape[0]
+        masks = {s: torch.from_numpy(a) >= self.keep_at for s, a in zip(self.sites, noise)}
         with torch.inference_mode():
-            x = images_to_tensor(batch).contiguous(memory_format=torch.channels_last)
-            out = _torch_forward(self.cfg, self.sites, self.trunk, self.enc, self.gate, self.policy, x, noise)
-            finite = float(sum(out[k].sum() for k in ("latent", "mean", "variance", "gate_pose")))
-            return [out[k].contiguous().numpy() for k in FIELDS], finite
+            h = self.trunk(images_to_tensor(batch).contiguous(memory_format=torch.channels_last)).relu_()
+            if "trunk" in masks:
+                h = (h.view(b, 1, -1) * masks["trunk"]).view(b * m, -1)
+            (w1, b1), (w2, b2), (w3, b3) = self.heads
+            h = torch.addmm(b2, torch.addmm(b1, h, w1).relu_(), w2).relu_()
+            if "head" in masks:
+                h = (h.view(b, -1, h.shape[1]) * masks["head"]).view(b * m, -1)
+            out = torch.addmm(b3, h, w3)
+            if out.shape[0] == b:                                          # no dropout: one pass per frame
+                mu_mean = out[:, :lat]
+                out = out.unsqueeze(1).expand(-1, m, -1)
+            else:
+                out = out.view(b, m, -1)
+                mu_mean = out[..., :lat].mean(1)
+            mu = out[..., :lat]
+            z = torch.addcmul(mu, out[..., lat:].exp(), torch.from_numpy(noise[-1])) if cfg.sample_latent else mu
+            h = z.reshape(b * m, lat)
+            if cfg.policy == "ensemble":
+                (w0, b0), (w1, b1), (w2, b2) = self.policy
+                h = torch.addmm(b0, h, w0).relu_().view(b * m, self.n, -1).transpose(0, 1)     # [N, B*M, 256]
+                h = torch.baddbmm(b2, torch.baddbmm(b1, h, w1).relu_(), w2)                     # [N, B*M, 8]
+                out = h.view(self.n, b, m, -1).permute(1, 2, 0, 3).reshape(b, m * self.n, -1)
+            else:
+                for k, (w, bias) in enumerate(self.policy):
+                    h = torch.addmm(bias, h, w)
+                    h = h.relu_() if k < len(self.policy) - 1 else h
+                out = h.view(b, m, -1)
+            means = out[..., :cmd]
+            if cfg.policy == "deterministic":
+                variances = torch.full_like(means, DETERMINISTIC_VARIANCE)
+            else:
+                variances = (F.softplus(out[..., cmd:]) + nw.VARIANCE_FLOOR) * self.scale2
+            mixture = means.mean(1)
+            aleatoric = variances.mean(1)
+            epistemic = means.var(1, unbiased=False)
+            total = aleatoric + epistemic
+            (g0, c0), (g1, c1), (g2, c2) = self.gate
+            gate = torch.addmm(c2, torch.addmm(c1, torch.addmm(c0, mu_mean, g0).relu_(), g1).relu_(), g2)
+            outs = (z, means, variances, mixture, total, aleatoric, epistemic, gate)
+            finite = float(z.sum() + mixture.sum() + total.sum() + gate.sum())
+            return [o.contiguous().numpy() for o in outs], finite
 
 
 # ---------------------------------------------------------------- the ONNX Runtime backend
@@ -382,10 +494,6 @@ class _Graph:
         return _pb_int(1, self.IR_VERSION) + _pb_bytes(2, "gatepilot") + _pb_bytes(7, graph) + _pb_bytes(8, opset)
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    return t.detach().cpu().float().numpy()
-
-
 class _Layers:
     """The networks' layers as ONNX nodes of graph g."""
 
@@ -421,11 +529,6 @@ class _Layers:
     def cols(self, x: str, start: int, stop: int) -> str:
         return self.g.op("Slice", x, self.g.ints([start]), self.g.ints([stop]), self.g.ints([-1]))
 
-    def from_unit(self, u: str, low, high) -> str:          # nw._from_unit, the same operations in float32
-        g, lo, hi = self.g, np.float32(low), np.float32(high)
-        return g.op("Add", g.op("Mul", g.op("Mul", g.op("Add", u, g.const(1.0)), g.const(0.5)), g.const(hi - lo)),
-                    g.const(lo))
-
 
 def onnx_encoder(cmvae: nw.CMVAE) -> bytes:
     """One dropout-free encoder pass as ONNX (x [B, 3, 64, 64] in [-1, 1] -> [B, 20]): the benchmarks' floor."""
@@ -440,21 +543,13 @@ def onnx_encoder(cmvae: nw.CMVAE) -> bytes:
     return g.model_bytes()
 
 
-def _command_affine() -> tuple[np.ndarray, np.ndarray]:
-    """nw.denormalise_commands as u * a + c (folded into the policies' last layers)."""
-    lo, hi = np.asarray(nw.COMMAND_LOW, np.float64), np.asarray(nw.COMMAND_HIGH, np.float64)
-    return (hi - lo) / 2, (hi + lo) / 2
-
-
 def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> bytes:
     """The model as one ONNX graph: inputs image [B, 64, 64, 3] uint8 and the noise as drawn (bits_trunk
     [B, M, 512], bits_head [B, M, 32] int32, eps [B, M, 10]); outputs FIELDS, then "finite" [B] (finite iff every
     field is). Node names start with their stage: input, trunk, heads, sampling, policy, mixture, gate, outputs.
 
-    Exact rewrites: ReLU before the dropout; 0.5 * logvar folded into fc3 (a power of two). Rewrites within
-    float32 rounding: dropout's 1 / (1 - rate) folded into the next layer; the command and gate denormalisations
-    folded into the last layers; the ensemble as 1x1 convolutions (grouped by member); the gate head's four
-    1-64-32-1 MLPs as three block-diagonal dense layers; softplus as relu(x) + log(1 + exp(-|x|))."""
+    The layers after the trunk are _fold's; besides, the ensemble runs as 1x1 convolutions (grouped by member)
+    and softplus as relu(x) + log(1 + exp(-|x|)) for many components (ONNX Runtime's Softplus is slow)."""
     g = _Graph()
     layers, enc, m = _Layers(g), cmvae.encoder, cfg.latent_samples
     size, rate, lat, cmd = nw.IMAGE_SIZE, enc.config.dropout_rate, nw.LATENT_DIM, nw.COMMAND_DIM
@@ -479,15 +574,8 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
     g.stage = "trunk"
     h = layers.trunk(x, enc)                                                               # [B, 512]
     g.stage = "heads"
-    w1, b1 = _np(enc.fc1.weight).T.astype(np.float64), _np(enc.fc1.bias)
-    w2, b2 = _np(enc.fc2.weight).T, _np(enc.fc2.bias)
-    w3, b3 = _np(enc.fc3.weight).T.astype(np.float64), _np(enc.fc3.bias).copy()
-    w3[:, lat:] *= 0.5
-    b3[lat:] *= 0.5                                                                        # -> mu, logvar / 2
-    if "trunk" in sites:
-        w1 /= 1.0 - rate
-    if "head" in sites:
-        w3 /= 1.0 - rate
+    f = _fold(cfg, cmvae, policy, sites)
+    (w1, b1), (w2, b2), (w3, b3) = f.heads
     if not sites:
         out = dense(dense(dense(g.op("Relu", h), w1, b1, True), w2, b2, True), w3, b3, False)  # [B, 20]
         mu_mean = layers.cols(out, 0, lat)
@@ -514,15 +602,10 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
     flat = g.op("Reshape", z, g.ints([-1, lat]))                                           # [B*M, 10]
 
     g.stage = "policy"
-    a, c = _command_affine()
     if cfg.policy == "ensemble":         # members as 1x1 convolutions over the B*M samples: [1, channels, B*M]
         n = cfg.members
         h = g.op("Reshape", g.op("Transpose", flat, perm=[1, 0]), g.ints([1, lat, -1]))   # [1, 10, B*M]
-        for k in range(3):
-            w, b = _np(getattr(policy, f"w{k}")).astype(np.float64), _np(getattr(policy, f"b{k}")).astype(np.float64)
-            if k == 2:
-                w[..., :cmd] *= a
-                b[..., :cmd] = b[..., :cmd] * a + c
+        for k, (w, b) in enumerate(f.policy):
             width = w.shape[2]
             w = w.transpose(0, 2, 1).reshape(n * width, w.shape[1], 1)      # member i: output channels i*width...
             h = g.op("Conv", h, g.const(w), g.const(b.reshape(-1)), kernel_shape=[1], group=1 if k == 0 else n)
@@ -530,15 +613,10 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
         h = g.op("Transpose", g.op("Reshape", h, g.ints([n, 2 * cmd, -1, m])), perm=[2, 3, 0, 1])  # [B, M, N, 8]
         out = g.op("Reshape", h, g.ints([-1, m * n, 2 * cmd]))                             # [B, M*N, 8]
     else:
-        lins = [layer for layer in policy.net if isinstance(layer, torch.nn.Linear)]
         h = flat
-        for k, lin in enumerate(lins):
-            w, b = _np(lin.weight).T.astype(np.float64), _np(lin.bias).astype(np.float64)
-            if k == len(lins) - 1:
-                w[:, :cmd] *= a
-                b[:cmd] = b[:cmd] * a + c
-            h = dense(h, w, b, k < len(lins) - 1)
-        out = g.op("Reshape", h, g.ints([-1, m, int(lins[-1].out_features)]))
+        for k, (w, b) in enumerate(f.policy):
+            h = dense(h, w, b, k < len(f.policy) - 1)
+        out = g.op("Reshape", h, g.ints([-1, m, f.policy[-1][0].shape[1]]))
     g.stage = "mixture"
     if cfg.policy == "deterministic":
         means = out
@@ -551,7 +629,7 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
         else:
             soft = g.op("Softplus", raw)
         var = g.op("Add", soft, g.const(nw.VARIANCE_FLOOR))
-        variances = g.op("Mul", var, g.const(_np(nw.command_scale() ** 2)))
+        variances = g.op("Mul", var, g.const(f.scale2))
     centre = g.op("ReduceMean", means, axes=[1], keepdims=1)                               # [B, 1, 4]
     dev = g.op("Sub", means, centre)
     epistemic = g.op("ReduceMean", g.op("Mul", dev, dev), axes=[1], keepdims=0)
@@ -559,18 +637,9 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
     mixture = g.op("Squeeze", centre, g.ints([1]))
     total = g.op("Add", aleatoric, epistemic)
 
-    g.stage = "gate"                     # GateHead: latent i -> MLP i, as block-diagonal layers 10-256-128-4
-    mlps = cmvae.gate.mlps
-    w0 = np.zeros((lat, 4 * 64))
-    w1, w2 = np.zeros((4 * 64, 4 * 32)), np.zeros((4 * 32, 4))
-    for i, mlp in enumerate(mlps):
-        w0[i, i * 64:(i + 1) * 64] = _np(mlp[0].weight)[:, 0]
-        w1[i * 64:(i + 1) * 64, i * 32:(i + 1) * 32] = _np(mlp[2].weight).T
-        w2[i * 32:(i + 1) * 32, i] = _np(mlp[4].weight)[0]
-    b0, b1, b2 = (np.concatenate([_np(mlp[k].bias) for mlp in mlps]).astype(np.float64) for k in (0, 2, 4))
-    lo, hi = np.asarray(nw.GATE_LOW, np.float64), np.asarray(nw.GATE_HIGH, np.float64)
-    ga, gc = (hi - lo) / 2, (hi + lo) / 2
-    gate = dense(dense(dense(mu_mean, w0, b0, True), w1, b1, True), w2 * ga, b2 * ga + gc, False)
+    g.stage = "gate"
+    (g0, c0), (g1, c1), (g2, c2) = f.gate
+    gate = dense(dense(dense(mu_mean, g0, c0, True), g1, c1, True), g2, c2, False)
 
     g.stage = "outputs"
     # "finite" [B] is finite iff every field is: a non-finite component mean or variance reaches the mixture
@@ -616,6 +685,9 @@ class _OnnxRunner:
         self.threads = 0
         self.session = None
         self._session()
+
+    def __getstate__(self):                # picklable: the session is made again where it is used
+        return {**self.__dict__, "session": None, "threads": 0}
 
     def _session(self):
         threads = torch.get_num_threads()

@@ -62,14 +62,33 @@ def save_weights(state: dict[str, torch.Tensor], path: str | Path, card: dict) -
 def read_card(path: str | Path) -> dict:
     cp = card_path(path)
     try:
-        card = json.loads(cp.read_text())
+        card = json.loads(cp.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise WeightsError(f"{cp}: model card missing (every weights file needs its card)") from None
+    except IsADirectoryError:
+        raise WeightsError(f"{cp}: model card is a directory, not a JSON file") from None
+    except UnicodeDecodeError as e:
+        raise WeightsError(f"{cp}: model card is not UTF-8 text (byte {e.start})") from None
     except json.JSONDecodeError as e:
         raise WeightsError(f"{cp}: model card is not valid JSON: {e}") from None
+    except OSError as e:
+        raise WeightsError(f"{cp}: cannot read the model card: {e.strerror or e}") from None
+    if not isinstance(card, dict):
+        raise WeightsError(f"{cp}: model card must be a JSON object, got {type(card).__name__}")
     for key in ("kind", "sha256", "tensors"):
         if key not in card:
             raise WeightsError(f"{cp}: model card lacks '{key}'")
+    if not isinstance(card["kind"], str):
+        raise WeightsError(f"{cp}: model card 'kind' must be a string, got {card['kind']!r}")
+    if not isinstance(card["sha256"], str) or len(card["sha256"]) != 64:
+        raise WeightsError(f"{cp}: model card 'sha256' must be a string of 64 hex digits, got {card['sha256']!r}")
+    tensors = card["tensors"]
+    if not isinstance(tensors, dict) or not all(
+            isinstance(v, list) and all(isinstance(n, int) and not isinstance(n, bool) for n in v)
+            for v in tensors.values()):
+        raise WeightsError(f"{cp}: model card 'tensors' must map each tensor name to its shape (a list of integers)")
+    if "config" in card and not isinstance(card["config"], dict):
+        raise WeightsError(f"{cp}: model card 'config' must be a JSON object, got {card['config']!r}")
     return card
 
 

@@ -37,12 +37,14 @@ class Bridge:
         self.autopilot = Autopilot(self.vehicle, Params(mission.params), on_event=self._vehicle_event)
         self.endpoint = MavlinkEndpoint(self.autopilot, mission.mavlink.target, mission.mavlink.bind, log=log)
         self.renderer = Renderer(track, mission.camera, seed=mission.seed)
-        self.referee = Referee(track, max_gates=mission.referee.max_gates)
+        self.referee = Referee(track, max_gates=mission.referee.max_gates,
+                               gate_timeout_s=mission.referee.gate_timeout_s)
         self.lockstep = mission.clock.mode == "lockstep"
         self.frame_period = 1.0 / mission.camera.rate_hz
         self.next_frame_t = 0.0
         self.seq = 0
         self.lockstep_timeouts = 0
+        self.ack_rejects = wire.Rejects("lockstep: ack", lambda line: self.log(line))
         self._acked_once = False
         self._crash_reported = False
         self._summary_sent = False
@@ -140,7 +142,7 @@ class Bridge:
                 try:
                     ack_seq, setpoint = wire.decode_ack(sample.payload.to_bytes())
                 except wire.WireError as e:
-                    self.log(f"lockstep: ignored: {e}")
+                    self.ack_rejects.error(e)      # counted; one line per reason per few seconds
                     continue
                 if ack_seq == seq:
                     acked, want_setpoint = True, setpoint
@@ -196,6 +198,8 @@ class Bridge:
                 self._wait_for_ack(seq, should_stop)
 
     def close(self) -> None:
+        if self.ack_rejects.counts:
+            self.log(f"lockstep: rejected acks by reason: {dict(sorted(self.ack_rejects.counts.items()))}")
         self.endpoint.close()
         if self.zenoh is not None:
             self.zenoh.close()

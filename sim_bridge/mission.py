@@ -5,12 +5,14 @@ companion's (``[link]``, ``[model]``, ...), which the companion validates itself
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from companion import wire
-from companion.missionfile import MissionError, Section, check_tables, load_toml
+from companion.missionfile import (MissionError, Section, check_tables, endpoint_host, exposure_warning,
+                                   load_toml)
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
@@ -40,6 +42,7 @@ class ZenohConfig:
 @dataclass(frozen=True)
 class RefereeConfig:
     max_gates: int = 32
+    gate_timeout_s: float = 15.0       # sim time to pass the next gate before a miss
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,17 @@ class BridgeMission:
     track: Any = None                # sim_bridge.world.Track
     camera: Any = None               # sim_bridge.camera.CameraConfig
     referee: RefereeConfig = RefereeConfig()
+
+    def exposure_warnings(self) -> list[str]:
+        """A warning for each address the bridge binds that is not loopback ([mavlink] bind, [zenoh] listen)."""
+        host, port = self.mavlink.bind
+        out = [exposure_warning(self.path, "mavlink.bind", f"{host}:{port}", host)]
+        if self.zenoh.enabled:
+            for e in self.zenoh.listen:
+                h = endpoint_host(e)
+                if h is not None:
+                    out.append(exposure_warning(self.path, "zenoh.listen", e, h))
+        return [w for w in out if w]
 
 
 def _host_port(sec: Section, key: str, default: tuple[str, int]) -> tuple[str, int]:
@@ -111,8 +125,8 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     z = top.sub("zenoh", ["enabled", "listen", "connect"])
     zen = ZenohConfig(z.boolean("enabled", True), z.endpoints("listen", ZenohConfig.listen),
                       z.endpoints("connect", ()))
-    r = top.sub("referee", ["max_gates"])
-    referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000))
+    r = top.sub("referee", ["max_gates", "gate_timeout_s"])
+    referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000), r.number("gate_timeout_s", 15.0, 1.0, 3600.0))
     tables = {}
     for name, reader in (("track", track_from_mission), ("camera", camera_from_mission)):
         try:
@@ -130,8 +144,13 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
         track=tables["track"], camera=tables["camera"], referee=referee)
 
 
-def load_bridge_mission(path: str | Path | None = None) -> BridgeMission:
+def load_bridge_mission(path: str | Path | None = None, warn: bool = True) -> BridgeMission:
+    """The bridge's mission; with `warn`, each non-loopback bind is printed to stderr (not an error)."""
     path = Path(path) if path else DEFAULT_MISSION
     doc = load_toml(path)
     check_tables(path, doc)
-    return parse_bridge_mission(path, doc)
+    mission = parse_bridge_mission(path, doc)
+    if warn:
+        for w in mission.exposure_warnings():
+            print(f"sim-bridge: warning: {w}", file=sys.stderr, flush=True)
+    return mission

@@ -22,7 +22,7 @@ def mission(tmp_path, text: str, name: str = "m.toml") -> Path:
 def test_empty_file_gives_documented_defaults(tmp_path):
     c = load_config(mission(tmp_path, ""))
     assert c.vehicle == "f450" and c.mission == "m"
-    assert c.link.url == "udpin://0.0.0.0:14540"
+    assert c.link.url == "udpin://127.0.0.1:14540"
     assert c.camera_feed.key == wire.camera_key("f450") and c.camera_feed.connect == ("tcp/127.0.0.1:7447",)
     assert c.model.name == "M0" and c.model.setpoint == "mean" and c.model.weights == DEFAULT_WEIGHTS
     assert c.gating.action == "slow" and not c.lockstep.enabled
@@ -121,7 +121,7 @@ enabled = true
     ("[camera_feed]\nconnect = []", "camera_feed.connect", "at least one endpoint"),
     ("[camera_feed]\nkey = 'sim/**'", "camera_feed.key", "without wildcards"),
     ("[camera_feed]\nstale_after_s = 1.0\nhold_after_s = 0.5", "camera_feed.hold_after_s", ">= stale_after_s"),
-    ("[link]\nurl = 'localhost:14540'", "link.url", "udpin://0.0.0.0:14540"),
+    ("[link]\nurl = 'localhost:14540'", "link.url", "udpin://127.0.0.1:14540"),
     ("[link]\nconnect_timeout_s = true", "link.connect_timeout_s", "finite number"),
     ("[logging]\nrrd = 'runs/{date}.rrd'", "logging.rrd", "{mission}, {time}, {vehicle}, {model}"),
     ("[logging]\nrrd = 'runs/flight.txt'", "logging.rrd", ".rrd"),
@@ -157,3 +157,72 @@ def test_a_table_neither_side_reads_is_refused(tmp_path):
     p.write_text("[failsafes]\ncamera_lost = 'land'\n")
     with pytest.raises(MissionError, match=r"\[failsafes\] unknown table"):
         load_config(p)
+
+
+def test_non_loopback_listen_addresses_are_warned_about_not_refused(tmp_path, capsys):
+    from companion import cli
+
+    assert load_config(ROOT / "missions" / "default.toml").exposure_warnings() == []
+    assert load_config(EXAMPLE).exposure_warnings() == []
+    p = mission(tmp_path, "[link]\nurl = 'udpin://0.0.0.0:14540'\n[camera_feed]\n"
+                          "listen = ['tcp/192.168.1.5:7447', 'tcp/127.0.0.1:7448']\n")
+    c = load_config(p)
+    assert [w.split("]")[0].split("[")[1] for w in c.exposure_warnings()] == ["link.url", "camera_feed.listen"]
+    assert load_config(mission(tmp_path, "[link]\nurl = 'udpout://192.168.1.9:14540'\n", "o.toml")
+                       ).exposure_warnings() == [], "udpout names the peer, it binds nothing"
+    assert cli.main(["check", "--mission", str(p)]) == 0
+    err = capsys.readouterr().err
+    assert "companion: warning:" in err and "udpin://0.0.0.0:14540" in err and "tcp/192.168.1.5:7447" in err, err
+    assert "7448" not in err
+
+
+def test_a_directory_or_non_utf8_mission_is_a_clear_error(tmp_path):
+    from companion.missionfile import load_toml
+
+    with pytest.raises(MissionError, match="is a directory") as e:
+        load_toml(tmp_path)
+    assert str(tmp_path) in str(e.value)
+    p = tmp_path / "latin1.toml"
+    p.write_bytes('name = "café"\n'.encode("latin-1"))
+    with pytest.raises(MissionError, match="not UTF-8") as e:
+        load_config(p)
+    assert str(p) in str(e.value)
+
+
+@pytest.mark.parametrize("rrd, placeholder", [("{time:x}.rrd", "{time:x}"), ("runs/{mission!z}.rrd", "{mission!z}"),
+                                              ("runs/{model:%Y}.rrd", "{model:%Y}")])
+def test_a_log_pattern_that_run_cannot_format_fails_at_load(tmp_path, rrd, placeholder):
+    p = mission(tmp_path, f"[logging]\nrrd = {rrd!r}\n")
+    with pytest.raises(MissionError) as e:
+        load_config(p)
+    assert e.value.field == "logging.rrd" and placeholder in str(e.value) and str(p) in str(e.value)
+
+
+def test_check_refuses_what_run_would_refuse(tmp_path, capsys):
+    """check loads the weights and their cards as run does; endpoints follow wire.endpoint_problem."""
+    import json
+    import shutil
+
+    from companion import cli
+
+    p = mission(tmp_path, "[camera_feed]\nconnect = ['tcp/127.0.0.1:7447\"']\n")
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    assert "[camera_feed.connect]" in capsys.readouterr().err
+    w = tmp_path / "w"
+    shutil.copytree(DEFAULT_WEIGHTS, w)
+    p = mission(tmp_path, f"[model]\nname = 'M3'\nweights = {str(w)!r}\n", "w.toml")
+    assert cli.main(["check", "--mission", str(p)]) == 0, capsys.readouterr().err
+    assert "verified" in capsys.readouterr().out
+    card = json.loads((w / "deterministic.json").read_text())
+    for bad, words in (({**card, "sha256": 5}, "'sha256' must be a string"), ({**card, "sha256": "0" * 64}, "sha256"),
+                       ({k: v for k, v in card.items() if k != "tensors"}, "lacks 'tensors'"),
+                       ([1, 2], "JSON object")):
+        (w / "deterministic.json").write_text(json.dumps(bad))
+        assert cli.main(["check", "--mission", str(p)]) == 2
+        err = capsys.readouterr().err
+        assert "[model.weights]" in err and str(w / "deterministic") in err and words in err, err
+        assert "Traceback" not in err
+    (w / "deterministic.json").write_bytes(b"\xff\xfe{}")
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "deterministic.json" in err and "not UTF-8" in err, err

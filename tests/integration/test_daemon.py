@@ -216,8 +216,10 @@ def test_sigterm_mid_flight_holds_and_writes_a_complete_log(tmp_path, start_brid
 @pytest.mark.timeout(240)
 def test_killed_companion_triggers_the_failsafe_and_a_restart_does_not_take_off_again(
         tmp_path, start_bridge, companions):
+    # real time: a restart on a loaded machine may take longer than the referee's usual 15 s gate timeout
     bridge, mission, comp = start_pair(tmp_path, start_bridge, companions,
-                                       bridge_over={"params": {"MIS_TAKEOFF_ALT": 2.0, "COM_OBL_RC_ACT": 5}})
+                                       bridge_over={"params": {"MIS_TAKEOFF_ALT": 2.0, "COM_OBL_RC_ACT": 5},
+                                                    "referee": {"gate_timeout_s": 120.0}})
     assert comp.wait_for("take-off done: offboard", 60), comp.output()[-3000:]
     time.sleep(1.0)
     comp.proc.kill()

@@ -120,3 +120,40 @@ def test_watchdog_interval(monkeypatch):
     monkeypatch.delenv("WATCHDOG_PID")
     monkeypatch.setenv("WATCHDOG_USEC", "soon")
     assert notify.watchdog_interval_s() is None
+
+
+@pytest.mark.parametrize("name", ["companion.service", "sim-bridge.service"])
+def test_units_are_hardened_and_keep_bad_missions_from_a_restart_loop(name):
+    svc = unit(name)["Service"]
+    for k, v in {"IPAddressAllow": "localhost", "IPAddressDeny": "any", "ProtectProc": "invisible",
+                 "ProcSubset": "pid", "UMask": "0077", "PrivateUsers": "yes", "DevicePolicy": "closed",
+                 "CapabilityBoundingSet": "", "RestartPreventExitStatus": "2"}.items():
+        assert svc.get(k) == v, f"{name}: {k} should be {v!r}"
+    text = (UNITS / name).read_text()
+    assert "SystemCallFilter=@system-service" in text and "SystemCallFilter=~@privileged @resources" in text
+
+
+def test_restart_prevent_status_is_the_exit_code_for_a_bad_mission(tmp_path):
+    """Both CLIs exit 2 for a mission they refuse, the status the units do not restart on."""
+    import sys
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[gatting]\n")
+    for argv in (["-m", "companion", "check"], ["-m", "sim_bridge", "run"]):
+        r = subprocess.run([sys.executable, *argv, "--mission", str(bad)], capture_output=True, text=True,
+                           timeout=60, cwd=UNITS.parent)
+        assert r.returncode == 2 and str(bad) in r.stderr, (argv, r.stdout + r.stderr)
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed (apt-get install systemd)")
+@pytest.mark.parametrize("name", ["companion.service", "sim-bridge.service"])
+def test_exposure_level_at_most_1_3(name):
+    import re
+
+    r = subprocess.run(["systemd-analyze", "security", "--offline=true", str(UNITS / name)],
+                       capture_output=True, text=True, timeout=60)
+    m = re.search(r"Overall exposure level for \S+: (\d+(?:\.\d+)?)", r.stdout + r.stderr)
+    if m is None and "offline" in r.stderr:
+        pytest.skip(f"this systemd-analyze cannot analyse unit files offline: {r.stderr.strip()[:200]}")
+    assert m, r.stdout + r.stderr
+    assert float(m.group(1)) <= 1.3, r.stdout

@@ -198,3 +198,13 @@ def test_weights_are_taken_when_the_model_is_built(backend, frames):
     fresh = nav.build_model("M4", *nets, seed=1, backend=backend)
     assert not np.allclose(fresh.predict(frames[0]).mean, before)
     assert math.isfinite(float(before.sum()))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_model_survives_pickling(backend, nets, frames):
+    import pickle
+    m = nav.build_model("M0", *nets, seed=2, backend=backend)
+    m.predict(frames[0])
+    copy = pickle.loads(pickle.dumps(m))                              # e.g. sent to a worker process
+    for k in nav.FIELDS:
+        np.testing.assert_array_equal(getattr(copy.predict(frames[1]), k), getattr(m.predict(frames[1]), k))

@@ -80,3 +80,19 @@ def test_shipped_weights_load_and_are_small():
     for name in nav.MODEL_NAMES:
         p = nav.load_model(name).predict(img)
         assert np.isfinite(p.mean).all()
+
+
+def test_load_model_backends_agree_on_the_round_trip(tmp_path):
+    save_all(tmp_path)
+    img = np.random.default_rng(1).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    backends = ["torch"] + (["onnx"] if nav.onnxruntime_available() else [])
+    preds = {b: nav.load_model("M0", tmp_path, seed=2, backend=b) for b in backends}
+    assert nav.load_model("M4", tmp_path).backend == nav.resolve_backend("auto")
+    ref = nav.load_model("M0", tmp_path, seed=2, backend="torch")
+    want = ref.predict_tensors(nav.images_to_tensor(img))
+    for b, m in preds.items():
+        p = m.predict(img)
+        for k in nav.FIELDS:
+            np.testing.assert_allclose(getattr(p, k), want[k].numpy(), atol=1e-5, rtol=1e-5, err_msg=f"{b} {k}")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        nav.load_model("M0", tmp_path, backend="gpu")

@@ -94,3 +94,20 @@ def test_a_zenoh_port_in_use_is_a_clear_error(tmp_path, start_bridge):
     r = run_bridge(mission)
     assert r.returncode == 1 and "cannot open the mission's links" in r.stderr, r.stdout + r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_defaults_bind_loopback_and_other_binds_are_warned_about(tmp_path, capsys):
+    from sim_bridge.mission import MavlinkConfig, ZenohConfig, load_bridge_mission
+
+    assert MavlinkConfig.bind[0] == "127.0.0.1" and MavlinkConfig.target[0] == "127.0.0.1"
+    assert all("127.0.0.1" in e for e in ZenohConfig.listen)
+    m = load_bridge_mission(ROOT / "missions" / "default.toml")
+    assert m.exposure_warnings() == [] and capsys.readouterr().err == ""
+    mission = write_mission(tmp_path / "open.toml", {"mavlink": {"bind": "0.0.0.0:0"},
+                                                     "zenoh": {"listen": ["tcp/0.0.0.0:7447", "tcp/[::1]:7448",
+                                                                          "tcp/localhost:7449"]}})
+    m = load_bridge_mission(mission)
+    err = capsys.readouterr().err
+    assert "sim-bridge: warning:" in err and "[mavlink.bind]" in err and "0.0.0.0:0" in err, err
+    assert "[zenoh.listen]" in err and "tcp/0.0.0.0:7447" in err and "7448" not in err and "7449" not in err, err
+    assert len(m.exposure_warnings()) == 2

@@ -1,0 +1,81 @@
+"""A daemon restarted while the vehicle lands or returns (a failsafe or a mission end) must leave it be."""
+from __future__ import annotations
+
+import dataclasses
+import socket
+
+import pytest
+
+from companion import daemon
+from companion.config import load_config
+from companion.vehicle_link import TelemetrySnapshot
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class FakeLink:
+    """In the air in `mode`; on the ground after `landed_after` telemetry reads."""
+
+    def __init__(self, mode: str, landed_after: int = 5):
+        self.mode, self.reads, self.landed_after, self.calls = mode, 0, landed_after, []
+
+    def __call__(self, url, on_event=None):           # the link_factory
+        return self
+
+    def connect(self, timeout_s):
+        self.calls.append("connect")
+
+    def wait_healthy(self, timeout_s):
+        self.calls.append("wait_healthy")
+
+    def vehicle_in_air(self, timeout_s=3.0):
+        return True
+
+    def wait_for(self, what, timeout_s):
+        return True
+
+    def telemetry(self):
+        self.reads += 1
+        return TelemetrySnapshot(flight_mode=self.mode, armed=True, in_air=self.reads <= self.landed_after,
+                                 connected=True)
+
+    def __getattr__(self, name):                     # arm, takeoff, start_offboard, land, ...: recorded
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return lambda *a, **k: self.calls.append(name)
+
+    def close(self):
+        self.calls.append("close")
+
+
+@pytest.fixture
+def config(tmp_path):
+    p = tmp_path / "m.toml"
+    p.write_text(f"[camera_feed]\nconnect = []\nlisten = ['tcp/127.0.0.1:{free_port()}']\n"
+                 "[logging]\nrrd = ''\n")
+    return load_config(p)
+
+
+@pytest.mark.parametrize("mode", ["LAND", "RETURN_TO_LAUNCH"])
+def test_restart_while_landing_does_not_resume_offboard(config, mode):
+    link, out = FakeLink(mode), []
+    d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
+    assert d.run() == 0, out
+    assert not {"arm", "takeoff", "start_offboard", "send_setpoint", "land", "return_to_launch"} & set(link.calls), \
+        link.calls
+    text = "\n".join(out)
+    assert f"in {mode}" in text and "not resuming offboard" in text and "landed" in text, text
+
+
+def test_restart_in_the_air_otherwise_still_resumes(config):
+    """Not landing (e.g. HOLD after the offboard failsafe): the resumed pilot is built as before."""
+    link, out = FakeLink("HOLD"), []
+    d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
+    d._fly = lambda: setattr(d, "end_reason", "signal")       # no frames here: stop at once
+    assert d.run() == 0, out
+    assert "vehicle already in the air: not arming, not taking off" in "\n".join(out)
+    assert d.pilot is not None and "arm" not in link.calls and "takeoff" not in link.calls

@@ -1,0 +1,271 @@
+"""Property-based fuzzing of every wire decoder and of the callbacks that use them.
+
+The contract: a decoder returns a value that satisfies its documented bounds, or raises WireError; nothing
+else (no OverflowError, RecursionError, MemoryError, TypeError, KeyError). A callback never raises.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from companion import wire
+from companion.camera_feed import CameraFeed
+from sim_bridge.bridge import Bridge
+
+FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+INT_LO, INT_HI = wire.INT_RANGE
+
+# -- strategies ------------------------------------------------------------------------------------------------
+huge_ints = st.one_of(st.integers(), st.integers(min_value=2**62, max_value=2**70),
+                      st.integers(min_value=-2**70, max_value=-1), st.just(2**63), st.just(2**63 - 1))
+numbers = st.one_of(huge_ints, st.floats(allow_nan=True, allow_infinity=True), st.just(1e308), st.just(-0.0))
+scalars = st.one_of(st.none(), st.booleans(), numbers, st.text(max_size=20))
+jsonish = st.recursive(scalars, lambda inner: st.one_of(st.lists(inner, max_size=5),
+                                                        st.dictionaries(st.text(max_size=10), inner, max_size=5)),
+                       max_leaves=8)
+FIELDS = ["seq", "stamp_ns", "setpoint", "width", "height", "encoding", "kind", "text", "detail", "pos_ned",
+          "quat_wxyz", "vel_ned", "gates", "camera", "name", "center_ned", "yaw_rad", "inner_m", "outer_m",
+          "hfov_deg"]
+# Objects that have the right keys but any values, so that decoders get past the "missing field" checks.
+keyed = st.dictionaries(st.sampled_from(FIELDS), st.one_of(scalars, st.lists(numbers, min_size=3, max_size=4),
+                                                          st.lists(st.dictionaries(st.sampled_from(FIELDS), scalars,
+                                                                                   max_size=6), max_size=2)),
+                        max_size=8)
+# Text that is JSON-like but hostile: huge literals, non-finite constants, deep nesting, junk.
+hostile_text = st.one_of(
+    st.sampled_from(['{"seq": 1e999, "stamp_ns": 0}', '{"seq": -1e999}', '{"seq": NaN}', '{"seq": Infinity}',
+                     '{"seq": 1' + "0" * 5000 + ', "stamp_ns": 0}', '{"seq": 9223372036854775808, "stamp_ns": 0}',
+                     '{"seq": 3, "stamp_ns": 1, "setpoint": [1e999, 0, 0, 0]}', '{"seq": true, "stamp_ns": 0}',
+                     '{"seq": 3, "stamp_ns": 1, "setpoint": "abcd"}', '{"seq": 3.5, "stamp_ns": 1}',
+                     '{"gates": [{"center_ned": [1e308, 1e308, 1e308], "yaw_rad": 1e999}]}', "\ud800", "{}{}"]),
+    st.integers(min_value=1, max_value=300_000).map(lambda n: "[" * n),
+    st.integers(min_value=1, max_value=5000).map(lambda n: '{"a":' * n + "1" + "}" * n),
+    st.integers(min_value=1, max_value=3000).map(lambda n: '{"seq": ' + "[" * n + "]" * n + ', "stamp_ns": 0}'),
+)
+
+
+def dumps(obj) -> bytes:
+    return json.dumps(obj).encode()       # writes NaN / Infinity for non-finite floats, as a hostile peer may
+
+
+payloads = st.one_of(st.binary(max_size=300), jsonish.map(dumps), keyed.map(dumps),
+                     hostile_text.map(lambda t: t.encode("utf-8", "surrogatepass")))
+
+
+# -- contracts -------------------------------------------------------------------------------------------------
+def in_range(v) -> bool:
+    return type(v) is int and INT_LO <= v < INT_HI
+
+
+def finite_list(v, n: int) -> bool:
+    return isinstance(v, list) and len(v) == n and all(type(x) is float and math.isfinite(x) for x in v)
+
+
+def check_ack(out) -> None:
+    seq, sp = out
+    assert in_range(seq) and (sp is None or finite_list(sp, 4))
+
+
+def check_ack_message(a) -> None:
+    assert in_range(a.seq) and in_range(a.stamp_ns) and (a.setpoint is None or finite_list(a.setpoint, 4))
+
+
+def check_status(d) -> None:
+    assert isinstance(d, dict) and in_range(d["stamp_ns"]) and isinstance(d["kind"], str)
+    assert isinstance(d["text"], str) and len(d["text"]) <= wire.MAX_STRING
+
+
+def check_referee(d) -> None:
+    assert isinstance(d, dict) and in_range(d["stamp_ns"]) and isinstance(d["kind"], str)
+    assert isinstance(d.get("detail", ""), str)
+
+
+def check_pose(d) -> None:
+    assert in_range(d["stamp_ns"]) and finite_list(d["pos_ned"], 3) and finite_list(d["vel_ned"], 3)
+    assert finite_list(d["quat_wxyz"], 4)
+
+
+def check_track(t) -> None:
+    assert isinstance(t, wire.TrackInfo) and isinstance(t.name, str)
+    g = len(t.yaws_rad)
+    assert t.centers_ned.shape == (g, 3) and t.inner_m.shape == t.outer_m.shape == (g,)
+    for a in (t.centers_ned, t.yaws_rad, t.inner_m, t.outer_m):
+        assert np.all(np.isfinite(a))
+    assert np.all(t.inner_m > 0) and np.all(t.outer_m > t.inner_m)
+    if t.camera_size is not None:
+        assert all(in_range(x) and 1 <= x <= wire.MAX_FRAME_SIDE for x in t.camera_size)
+        assert 0 < t.camera_hfov_deg < 180
+
+
+def check_json(d) -> None:
+    assert isinstance(d, dict)
+
+
+DECODERS = [(wire.decode_json, check_json), (wire.decode_ack, check_ack),
+            (wire.decode_ack_message, check_ack_message), (wire.decode_status, check_status),
+            (wire.decode_referee, check_referee), (wire.decode_pose, check_pose), (wire.decode_track, check_track)]
+
+
+def total(decode, check, payload) -> None:
+    try:
+        out = decode(payload)
+    except wire.WireError as e:
+        assert isinstance(e.reason, str) and e.reason
+        return
+    check(out)
+
+
+@pytest.mark.parametrize("decode,check", DECODERS, ids=[d.__name__ for d, _ in DECODERS])
+@FUZZ
+@given(payload=payloads)
+def test_json_decoders_are_total(decode, check, payload):
+    total(decode, check, payload)
+
+
+@FUZZ
+@given(attachment=st.one_of(st.none(), payloads,
+                            st.fixed_dictionaries({"seq": huge_ints, "stamp_ns": huge_ints,
+                                                   "width": st.one_of(huge_ints, jsonish),
+                                                   "height": st.one_of(st.integers(-2, 5000), jsonish),
+                                                   "encoding": st.one_of(st.just("rgb8"), jsonish)}).map(dumps)),
+       payload=st.one_of(st.binary(max_size=64), st.integers(0, 200).map(lambda n: bytes(n * 3))))
+def test_decode_frame_is_total(attachment, payload):
+    try:
+        header, image = wire.decode_frame(payload, attachment)
+    except wire.WireError:
+        return
+    assert in_range(header.seq) and in_range(header.stamp_ns) and header.encoding == wire.ENCODING_RGB8
+    assert 1 <= header.width <= wire.MAX_FRAME_SIDE and 1 <= header.height <= wire.MAX_FRAME_SIDE
+    assert image.shape == (header.height, header.width, 3) and image.dtype == np.uint8
+
+
+def test_known_holes_are_wire_errors():
+    """The payloads found from outside: each is a WireError with a reason, never a crash."""
+    for payload, reason in [(b'{"seq": 1e999, "stamp_ns": 0, "setpoint": null}', "range"),
+                            (b"[" * 200_000, "size"), (b"[" * 60_000, "depth"),
+                            (b'{"seq": 9223372036854775808, "stamp_ns": 0}', "range"),
+                            (b'{"seq": -1, "stamp_ns": 0}', "range"), (b'{"seq": "1", "stamp_ns": 0}', "type")]:
+        with pytest.raises(wire.WireError) as e:
+            wire.decode_ack(payload)
+        assert e.value.reason == reason, payload[:40]
+    att = b'{"seq": 1e999, "stamp_ns": 0, "width": 2, "height": 2, "encoding": "rgb8"}'
+    with pytest.raises(wire.WireError):
+        wire.decode_frame(bytes(12), att)
+    with pytest.raises(wire.WireError, match="depth|nested"):
+        wire.decode_frame(bytes(12), b"[" * 4000)
+
+
+def test_valid_messages_still_decode():
+    assert wire.decode_ack(wire.encode_ack(7, 9, [1, 2, 3, 4])) == (7, [1.0, 2.0, 3.0, 4.0])
+    assert wire.decode_ack(wire.encode_ack(2**63 - 1, 0)) == (2**63 - 1, None)
+    assert wire.decode_status(wire.encode_status(5, "ready"))["kind"] == "ready"
+    pose = {"stamp_ns": 1, "pos_ned": [0, 1, 2], "quat_wxyz": [1, 0, 0, 0], "vel_ned": [0.0, 0.0, 0.5]}
+    assert wire.decode_pose(wire.encode_json(pose))["pos_ned"] == [0.0, 1.0, 2.0]
+    ev = {"stamp_s": 1.0, "stamp_ns": 10**9, "kind": "pass", "gate": 0, "lap": 0, "detail": ""}
+    assert wire.decode_referee(wire.encode_json(ev))["kind"] == "pass"
+    header, image = wire.decode_frame(*wire.encode_frame(3, 4, np.zeros((6, 8, 3), np.uint8)))
+    assert (header.seq, header.width, header.height) == (3, 8, 6)
+
+
+def test_rejects_are_counted_and_rate_limited():
+    lines = []
+    r = wire.Rejects("thing", lines.append, period_s=60.0)
+    for _ in range(1000):
+        r("range", "seq out of range")
+        r("json", "not json")
+    assert r.counts == {"range": 1000, "json": 1000} and r.total == 2000 and len(lines) == 2
+
+
+# -- the callbacks, with fake samples --------------------------------------------------------------------------
+class FakeBytes:
+    def __init__(self, b: bytes):
+        self._b = b
+
+    def to_bytes(self) -> bytes:
+        return self._b
+
+
+def sample(payload: bytes, attachment: bytes | None = None):
+    return SimpleNamespace(payload=FakeBytes(payload), attachment=None if attachment is None else FakeBytes(attachment))
+
+
+class FakeSession:
+    def declare_subscriber(self, key, callback):
+        return SimpleNamespace(undeclare=lambda: None, callback=callback)
+
+
+@FUZZ
+@given(payload=st.one_of(st.binary(max_size=64), st.integers(0, 40).map(lambda n: bytes(n * 3))),
+       attachment=st.one_of(st.none(), payloads))
+def test_camera_feed_callback_never_raises(payload, attachment):
+    feed = CameraFeed(FakeSession(), "k", lock_size=True)
+    feed._on_sample(sample(payload, attachment))
+    accepted = feed.frames_received
+    assert accepted + sum(feed.rejects.values()) == 1
+    # a valid frame is still accepted afterwards (a fresh sequence when the fuzz frame was accepted)
+    feed.reset()
+    feed._on_sample(sample(*wire.encode_frame(1, 1, np.zeros((2, 2, 3), np.uint8))))
+    assert feed.frames_received == accepted + 1 or feed.rejects["size"] == 1
+
+
+def test_camera_feed_locks_on_the_first_size_and_counts_holes():
+    feed = CameraFeed(FakeSession(), "k", lock_size=True)
+    feed._on_sample(sample(*wire.encode_frame(1, 1, np.zeros((6, 8, 3), np.uint8))))
+    feed._on_sample(sample(*wire.encode_frame(2, 2, np.zeros((16, 32, 3), np.uint8))))
+    feed._on_sample(sample(bytes(12), b'{"seq": 1e999, "stamp_ns": 0, "width": 2, "height": 2, "encoding": "rgb8"}'))
+    feed._on_sample(sample(bytes(12), b"[" * 200_000))
+    feed._on_sample(sample(bytes(12), b"[" * 3000))
+    assert feed.frames_received == 1 and feed.expect_size == (8, 6)
+    assert feed.rejects == {"size": 1, "wire": 3}
+    assert feed.wire_rejects.counts == {"range": 1, "size": 1, "depth": 1}
+
+
+class FakeAcks:
+    def __init__(self, samples):
+        self.samples = list(samples)
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+def fake_bridge(samples) -> Bridge:
+    """Just what Bridge._wait_for_ack reads: no physics, no sockets."""
+    b = Bridge.__new__(Bridge)
+    lines: list[str] = []
+    b.log = lines.append
+    b.lines = lines
+    b.mission = SimpleNamespace(clock=SimpleNamespace(lockstep_timeout_s=5.0))
+    b._acks = FakeAcks(samples)
+    b._acked_once = True
+    b.lockstep_timeouts = 0
+    b.ack_rejects = wire.Rejects("lockstep: ack", b.log)
+    b.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0])
+    b._serve_mavlink = lambda timeout_s: None
+    return b
+
+
+@FUZZ
+@given(bad=st.lists(payloads, min_size=1, max_size=5))
+def test_bridge_ack_handling_never_raises(bad):
+    b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(4, 0, [0, 0, 0, 0]))])
+    calls = iter(range(10**6))
+    t0 = time.monotonic()
+    b._wait_for_ack(4, lambda: next(calls) > 3)
+    assert b.lockstep_timeouts == 0 and time.monotonic() - t0 < 5.0
+    assert not b._acks.samples              # everything drained: the good ack after the bad ones was seen
+    assert b.ack_rejects.total <= len(bad)
+
+
+def test_bridge_ack_flood_logs_one_line_per_reason():
+    bad = [b'{"seq": 1e999, "stamp_ns": 0}', b"[" * 200_000, b"[" * 3000, b"\xff\xfe"] * 500
+    b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(9, 0))])
+    b._wait_for_ack(9, lambda: False)
+    assert b.ack_rejects.counts == {"range": 500, "size": 500, "depth": 500, "json": 500}
+    assert len(b.lines) == 4
