@@ -39,6 +39,7 @@ CONFIGS: dict[str, ModelConfig] = {
     "M4": ModelConfig("M4", 1, False, "probabilistic", 1),
 }
 MODEL_NAMES = tuple(CONFIGS)
+SAMPLER_VERSION = 2   # predict()'s random stream (2: numpy PCG64, int32 dropout masks then eps; 1: torch's)
 
 
 def weights_files(name: str) -> tuple[str, ...]:

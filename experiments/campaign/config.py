@@ -16,7 +16,7 @@ from companion.config import load_config as load_companion
 from companion.gating import Limits, Thresholds
 from companion.missionfile import MissionError, Section, load_toml
 from experiments.inprocess import FlightConfig
-from models.catalog import MODEL_NAMES
+from models.catalog import MODEL_NAMES, SAMPLER_VERSION
 from sim_bridge.camera import camera_from_mission
 from sim_bridge.mission import home_from_mission, params_from_mission
 
@@ -57,7 +57,7 @@ class CampaignConfig:
         """The settings that change a trial's result (not which trials run, nor where or how fast)."""
         f = self.flight
         return {"mode": self.mode, "weights": self.weights or "shipped", "weights_sha256": weights_digest(self.weights),
-                "threads": self.threads,
+                "threads": self.threads, "sampler": SAMPLER_VERSION,
                 "flight": {"physics_hz": f.physics_hz, "camera": asdict(f.camera),
                            "takeoff_altitude_m": f.takeoff_altitude_m, "offboard_after_s": f.offboard_after_s,
                            "max_gates": f.max_gates, "time_limit_s": f.time_limit_s, "params": dict(f.params),

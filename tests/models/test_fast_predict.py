@@ -208,3 +208,22 @@ def test_a_model_survives_pickling(backend, nets, frames):
     copy = pickle.loads(pickle.dumps(m))                              # e.g. sent to a worker process
     for k in nav.FIELDS:
         np.testing.assert_array_equal(getattr(copy.predict(frames[1]), k), getattr(m.predict(frames[1]), k))
+
+
+def test_without_onnxruntime_auto_falls_back_to_torch():
+    import subprocess
+    import sys
+    code = ("import sys, importlib.abc\n"
+            "class Block(importlib.abc.MetaPathFinder):\n"
+            "    def find_spec(self, name, path, target=None):\n"
+            "        if name.split('.')[0] == 'onnxruntime':\n"
+            "            raise ModuleNotFoundError(name)\n"
+            "sys.meta_path.insert(0, Block())\n"
+            "import numpy as np, torch\n"
+            "from models import navigation as nav, networks as nw\n"
+            "torch.manual_seed(0)\n"
+            "m = nav.build_model('M0', nw.CMVAE(decoder=None), nw.EnsemblePolicy(5), None, None)\n"
+            "assert m.backend == 'torch' and not nav.onnxruntime_available()\n"
+            "assert m.predict(np.zeros((64, 64, 3), np.uint8)).means.shape == (160, 4)\n"
+            "assert 'onnxruntime' not in sys.modules\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
