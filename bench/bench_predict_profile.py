@@ -32,8 +32,10 @@ from models import navigation as nav  # noqa: E402
 from models import networks as nw  # noqa: E402
 from models import weights as wt  # noqa: E402
 
-WARMUP = 5
-ROUNDS = 5
+import bench_models  # noqa: E402  (its measure(): this folder is on sys.path when run as a script)
+
+WARMUP = bench_models.WARMUP
+ROUNDS = bench_models.ROUNDS
 STEPS_BEFORE = ("image conversion", "encoder trunk", "dropout heads", "sampling", "policies", "mixture summary",
                 "gate head", "numpy conversion")
 
@@ -49,18 +51,8 @@ def networks():
 
 
 def measure(fns: dict, frames: int, rounds: int = ROUNDS) -> dict[str, float]:
-    """{name: p50 ms}: each function runs frames / rounds times in a row, round after round."""
-    ts = {k: [] for k in fns}
-    per = max(1, frames // rounds)
-    for _ in range(rounds):
-        for k, fn in fns.items():
-            for _ in range(WARMUP):
-                fn()
-            for _ in range(per):
-                t = time.perf_counter()
-                fn()
-                ts[k].append(time.perf_counter() - t)
-    return {k: float(np.median(v) * 1e3) for k, v in ts.items()}
+    """{name: p50 ms}: bench_models.measure's rounds, p50 only."""
+    return {k: p50 for k, (p50, _) in bench_models.measure(fns, frames, rounds).items()}
 
 
 class Before:
