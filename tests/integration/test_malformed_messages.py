@@ -92,7 +92,7 @@ def test_a_flood_of_malformed_messages_kills_nothing(tmp_path, start_bridge):
             return (sum(bus.feed.rejects.values()) - feed_rejects_before >= N + 1
                     and bus.rejects["referee"].total >= N and bus.rejects["pose"].total >= N
                     and recorder.rejects.total >= 5 * N)
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 90       # 7 x 10^4 callbacks: a loaded machine needs more than 20 s
         while not counted() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert bus.feed.rejects["size"] >= 1, bus.feed.rejects
