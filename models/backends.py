@@ -126,26 +126,16 @@ class FoldedTrunk(torch.nn.Module):
 
 def _torch_forward(cfg: ModelConfig, sites: tuple[str, ...], trunk, enc: nw.Encoder, gate: nw.GateHead,
                    policy: torch.nn.Module, x: torch.Tensor, noise: list[np.ndarray]) -> dict[str, torch.Tensor]:
-    """The model in torch with the noise given, as Encoder.encode runs it: the stages before the first active
-    dropout once per frame (stage 0 by `trunk`), the rest once per latent sample, batched."""
+    """The model in torch with the noise given: Encoder.encode with stage 0 by `trunk` and the drawn masks, then
+    sampling, the policy and the mixture moments."""
     b, m, lat = x.shape[0], cfg.latent_samples, nw.LATENT_DIM
     rate, keep_at = enc.config.dropout_rate, keep_threshold(enc.config.dropout_rate)
-    first = {"trunk": 1, "head": 2}[sites[0]] if sites else 3
-    h = trunk(x)
-    for i in range(1, first):
-        h = enc._stage(i, h)
-    if first == 3:
-        out = h.unsqueeze(1).expand(-1, m, -1)
-    else:
-        h = h.repeat_interleave(m, dim=0)
-        for i in range(first, 3):
-            site = ("trunk", "head")[i - 1]
-            if site in sites:                                       # nw.dropout with this mask
-                keep = torch.from_numpy(noise[sites.index(site)]).view(h.shape) >= keep_at
-                h = h * keep / (1.0 - rate)
-            h = enc._stage(i, h)
-        out = h.view(b, m, -1)
-    mu, logvar = out[..., :lat], out[..., lat:]
+
+    def drop(site: str, h: torch.Tensor) -> torch.Tensor:                # nw.dropout with the drawn mask
+        keep = torch.from_numpy(noise[sites.index(site)]).view(h.shape) >= keep_at
+        return h * keep / (1.0 - rate)
+
+    mu, logvar = enc.encode(x, m, mc_dropout=bool(sites), stage0=trunk, drop=drop)
     z = mu + torch.exp(0.5 * logvar) * torch.from_numpy(noise[-1]) if cfg.sample_latent else mu   # [B, M, 10]
     flat = z.reshape(b * m, lat)
     if cfg.policy == "ensemble":

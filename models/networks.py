@@ -126,11 +126,13 @@ class Encoder(nn.Module):
 
     def encode(
         self, x: torch.Tensor, samples: int = 1, mc_dropout: bool | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | None = None, stage0=None, drop=None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """x [B, 3, 64, 64] -> mean, logvar [B, samples, 10].
 
         mc_dropout None follows self.training; with dropout off all samples are the same pass, expanded.
+        Inference backends pass ``stage0`` (a faster conv trunk, h -> features) and ``drop(place, h)`` (their own
+        masks for "trunk" / "head"); by default the trunk is this module's and masks come from ``generator``.
         """
         if mc_dropout is None:
             mc_dropout = self.training
@@ -138,8 +140,11 @@ class Encoder(nn.Module):
         active = [i for i, p in places.items() if mc_dropout and p in self.config.dropout_at
                   and self.config.dropout_rate > 0]
         first = active[0] if active else 3
-        h = x
-        for i in range(first):
+        if drop is None:
+            def drop(place: str, h: torch.Tensor) -> torch.Tensor:
+                return dropout(h, self.config.dropout_rate, generator)
+        h = stage0(x) if stage0 is not None else self._stage(0, x)
+        for i in range(1, first):
             h = self._stage(i, h)
         if first == 3:
             out = h.unsqueeze(1).expand(-1, samples, -1)
@@ -147,7 +152,7 @@ class Encoder(nn.Module):
             h = h.repeat_interleave(samples, dim=0)
             for i in range(first, 3):
                 if i in active:
-                    h = dropout(h, self.config.dropout_rate, generator)
+                    h = drop(places[i], h)
                 h = self._stage(i, h)
             out = h.view(x.shape[0], samples, -1)
         return out[..., :LATENT_DIM], out[..., LATENT_DIM:]
