@@ -166,6 +166,7 @@ class Daemon:
         self.link = None
         self.bus: Bus | None = None
         self.offboard = False               # what the vehicle was told (the pilot says what it should be)
+        self._phase: Phase | None = None    # the last phase published
         self.end_reason = ""                # why the mission ends: a pilot End's reason, or "signal"
         self._end_by: End | None = None
         self._stamp_ns = 0
@@ -261,7 +262,8 @@ class Daemon:
                 self.link.takeoff(cfg.link.takeoff_altitude_m)
         except LinkError as e:
             raise DaemonError(str(e)) from None
-        self.pilot = MissionPilot(cfg.pilot_rules(), model_decider(self.model, cfg.pilot_rules()), resumed=in_air)
+        rules = cfg.pilot_rules()
+        self.pilot = MissionPilot(rules, model_decider(self.model, rules), resumed=in_air)
         self._fly()
         self._end()
         return 0
@@ -317,8 +319,7 @@ class Daemon:
         self._log_frame(header, image, t, step, tel)
 
     def _apply(self, step: Step) -> None:
-        """Tell the vehicle what the pilot decided, then report it."""
-        phase_before = Phase.OFFBOARD if self.offboard else None
+        """Tell the vehicle what the pilot decided, then report it (the phase on the status topic when it changes)."""
         if step.command is Command.START_OFFBOARD:
             self._start_offboard(step.setpoint)
         elif step.command is Command.SETPOINT and self.offboard:
@@ -329,7 +330,8 @@ class Daemon:
             self.event(text, level)
         if step.end is not None:
             self._ending(step.end)
-        if (phase_before is Phase.OFFBOARD) != self.offboard or step.end is not None:
+        if step.phase is not self._phase:
+            self._phase = step.phase
             self.bus.status(self._stamp_ns, "phase", step.phase.value, phase=step.phase.value)
 
     def _start_offboard(self, setpoint: list[float]) -> None:

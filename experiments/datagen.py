@@ -97,14 +97,6 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-_IN_WORKER = False
-
-
-def _init_worker() -> None:
-    global _IN_WORKER               # torch and OpenCV threads are set by the pool (experiments/pool.py)
-    _IN_WORKER = True
-
-
 def _write_chunk(job: tuple) -> int:
     make_chunk, cfg, seed, i, n, path = job
     _save_npz(path, **make_chunk(cfg, seed, i, n))
@@ -120,7 +112,7 @@ def _generate(folder: Path, make_chunk, cfg, seed: int, desc: str, progress: boo
     workers = max(1, min(default_workers() if workers is None else workers, len(jobs)))
     with tqdm(total=cfg.count, initial=cfg.count - sum(j[4] for j in jobs), desc=f"{desc} {folder.name}",
               unit="img", disable=not progress, dynamic_ncols=True) as bar:
-        for n in map_unordered(_write_chunk, jobs, workers, threads=1, initializer=_init_worker):
+        for n in map_unordered(_write_chunk, jobs, workers, threads=1):
             bar.update(n)
 
 
@@ -344,9 +336,6 @@ def _driver(cfg: ControlData):
     """DAgger's driver: image -> the model's mixture-mean body command, or None without one."""
     if not cfg.driver or cfg.driver_p <= 0:
         return None
-    if _IN_WORKER:
-        import torch
-        torch.set_num_threads(1)
     model = load_model(cfg.driver)
     return lambda image: np.clip(model.predict(image).mean, LABEL_LOW, LABEL_HIGH)
 

@@ -31,9 +31,10 @@ def check_settings(path: str | Path, settings: dict) -> list[str]:
 def set_threads(threads: int) -> None:
     """Torch's and OpenCV's thread pools in this process (processes that share the cores must not spin)."""
     import cv2
-    import torch
 
-    torch.set_num_threads(threads)
+    from models.navigation import set_threads as set_torch_threads
+
+    set_torch_threads(threads)
     cv2.setNumThreads(threads)
 
 
