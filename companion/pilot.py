@@ -166,7 +166,7 @@ class MissionPilot:
         if self.phase is Phase.ENDED:
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, tuple(events))
         if self.phase in (Phase.TAKEOFF, Phase.HELD):
-            if not self._takeoff_done(t, altitude_m):
+            if not self._takeoff_done(t, alt):
                 decision = Decision(HOVER.copy(), "hold", ("take-off phase: no setpoint sent",))
                 return Step(self.phase, decision, Command.NONE, None, prediction, tuple(events))
             command = Command.START_OFFBOARD
@@ -181,13 +181,13 @@ class MissionPilot:
         return Step(self.phase, decision, command, quantise(decision.setpoint), prediction, tuple(events), end)
 
     def _takeoff_done(self, t: float, altitude_m: float | None) -> bool:
+        """altitude_m: finite, or None when unknown."""
         if self.phase is Phase.HELD:
             return True
         r = self.rules
         if t < self.t_first + r.offboard_after_s:
             return False
-        if altitude_m is not None and math.isfinite(altitude_m) and \
-                altitude_m >= r.takeoff_altitude_m - ALTITUDE_TOLERANCE_M:
+        if altitude_m is not None and altitude_m >= r.takeoff_altitude_m - ALTITUDE_TOLERANCE_M:
             return True
         if t >= self.t_first + TAKEOFF_TIMEOUT_S:
             raise PilotError(f"take-off did not reach {r.takeoff_altitude_m:.1f} m within {TAKEOFF_TIMEOUT_S:.0f} s "
