@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from companion import wire
+from companion.dependability import DependabilityConfig, DependabilityError, framework_files
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
 from companion.missionfile import Section, check_tables, endpoint_host, exposure_warning, load_toml
 from companion.pilot import END_ACTIONS, PilotRules
@@ -90,6 +91,8 @@ class CompanionConfig:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     lockstep: LockstepConfig = field(default_factory=LockstepConfig)
+    dependability: DependabilityConfig = field(default_factory=DependabilityConfig)
+    frame_period_s: float = 1.0 / 15.0       # from the bridge's [camera] rate_hz: what the system monitor expects
 
     def rrd_path(self, now: float | None = None) -> Path | None:
         """The .rrd file for a flight starting now (relative paths are relative to the working directory)."""
@@ -120,13 +123,20 @@ class CompanionConfig:
                           camera_stale_s=c.stale_after_s, camera_lost_s=c.hold_after_s, camera_lost_action=f.camera_lost,
                           mission_end_action=f.mission_end, max_duration_s=lim.max_duration_s, max_gates=lim.max_gates)
 
+    def framework(self):
+        """The dependability framework for one flight (companion/dependability/), or None when it is off."""
+        if not self.dependability.enabled:
+            return None
+        from companion.dependability import load_framework
+        return load_framework(self.dependability, self.model.name, self.frame_period_s, self.limits.command.altitude)
+
     def describe(self) -> str:
         """The resolved configuration, one `section.field = value` per line, for `companion check`."""
         lines = [f"# companion configuration from {self.path}", f"name = {self.mission!r}",
                  f"vehicle = {self.vehicle!r}"]
         sections = [("link", self.link), ("camera_feed", self.camera_feed), ("model", self.model),
                     ("gating", self.gating), ("failsafe", self.failsafe), ("logging", self.logging),
-                    ("lockstep", self.lockstep)]
+                    ("lockstep", self.lockstep), ("dependability", self.dependability)]
         for name, obj in sections:
             for k, v in vars(obj).items():
                 lines.append(f"{name}.{k} = {_show(v)}")
@@ -270,13 +280,47 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     bridge_lockstep = isinstance(clock, dict) and clock.get("mode") == "lockstep"
     lockstep = LockstepConfig(s.boolean("enabled", bridge_lockstep), s.string("ack_key", wire.ack_key(vehicle)))
 
-    config = CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep)
+    dependability = dependability_from(root.sub("dependability", DEPENDABILITY_FIELDS), path, model.name)
+
+    cam = doc.get("camera", {})
+    rate = cam.get("rate_hz", 15.0) if isinstance(cam, dict) else 15.0
+    period = 1.0 / rate if isinstance(rate, (int, float)) and not isinstance(rate, bool) and rate > 0 else 1.0 / 15
+    config = CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep,
+                             dependability, period)
     try:                    # format the pattern as run does, with every field: '{time:x}' fails here, not in flight
         config.rrd_path(0.0)
     except (ValueError, KeyError, IndexError, AttributeError, TypeError) as e:
         raise root.sub("logging").error("rrd", f"bad path pattern {logging_.rrd!r}: {_bad_placeholder(logging_.rrd)}"
                                                f"{e} (each of {', '.join('{' + f + '}' for f in PATH_FIELDS)} "
                                                "is a string)") from None
+    return config
+
+
+DEPENDABILITY_FIELDS = ("enabled", "params_dir", "cautious_risk", "cautious_factor", "hover_risk", "search_p",
+                        "search_yaw_rate", "failsafe_after_s", "failsafe_action", "unresponsive_p")
+
+
+def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfig:
+    """The [dependability] table; when enabled, the fitted files for the mission's model must exist."""
+    d = DependabilityConfig()
+    params_dir = s.string("params_dir", "")
+    if params_dir and not Path(params_dir).is_absolute():
+        params_dir = str((path.parent / params_dir).resolve())
+    kw = {"enabled": s.boolean("enabled", False), "params_dir": params_dir,
+          "failsafe_action": s.string("failsafe_action", d.failsafe_action)}
+    for k in DEPENDABILITY_FIELDS:
+        if k not in kw:
+            kw[k] = s.number(k, getattr(d, k))
+    try:
+        config = DependabilityConfig(**kw)
+    except DependabilityError as e:
+        field_name = str(e).split(" ", 1)[0]
+        raise s.error(field_name if field_name in DEPENDABILITY_FIELDS else "enabled", str(e)) from None
+    if config.enabled:
+        for f in framework_files(config, model):
+            if not f.is_file():
+                raise s.error("params_dir", f"no fitted {f.name} for model {model} in {f.parent} (fit it with "
+                                            f"`python -m models dependability fit --model {model}`)")
     return config
 
 
@@ -300,6 +344,11 @@ def failsafe_table(f: FailsafeConfig) -> dict:
     """The [failsafe] table of ``f``."""
     return {"camera_lost": f.camera_lost, "uncertain": f.uncertain, "uncertain_for_s": f.uncertain_for_s,
             "mission_end": f.mission_end}
+
+
+def dependability_table(d: DependabilityConfig) -> dict:
+    """The [dependability] table of ``d``."""
+    return {k: getattr(d, k) for k in DEPENDABILITY_FIELDS}
 
 
 def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:

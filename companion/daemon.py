@@ -27,6 +27,7 @@ import numpy as np
 
 from companion import notify, wire
 from companion.config import CompanionConfig
+from companion.dependability import DependabilityError
 from companion.pilot import Command, End, MissionPilot, Phase, PilotError, Step, model_decider
 from models.catalog import missing_weights
 
@@ -234,6 +235,10 @@ class Daemon:
         cfg = self.config
         if self.model is None:
             self.model = load_navigation_model(cfg)
+        try:
+            framework = cfg.framework()         # before arming: a missing fitted file stops us on the ground
+        except DependabilityError as e:
+            raise DaemonError(str(e)) from None
         self.out(f"mission {cfg.mission}: model {cfg.model.name} ({cfg.model.setpoint} setpoint), "
                  f"{'lockstep' if cfg.lockstep.enabled else 'real time'}")
         path = cfg.rrd_path()
@@ -263,7 +268,7 @@ class Daemon:
         except LinkError as e:
             raise DaemonError(str(e)) from None
         rules = cfg.pilot_rules()
-        self.pilot = MissionPilot(rules, model_decider(self.model, rules), resumed=in_air)
+        self.pilot = MissionPilot(rules, model_decider(self.model, rules), resumed=in_air, dependability=framework)
         self._fly()
         self._end()
         return 0
@@ -375,6 +380,8 @@ class Daemon:
         if step.prediction is not None:
             fl.log_prediction(step.prediction)
         fl.log_decision(step.decision, step.phase.value)
+        if step.dependability is not None:
+            fl.log_dependability(step.dependability)
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
         pose = self.bus.pose
         if pose is not None and "pos_ned" in pose:

@@ -21,6 +21,8 @@ import numpy as np
 import rerun as rr
 
 from companion import flight_view as view
+from companion.dependability.monitors import MONITORS
+from companion.dependability.risk import CRITICAL, HAZARDS
 from companion.flight_view import COMMANDS, ENTITIES, NO_SETPOINT, default_blueprint
 from companion.wire import TrackInfo
 
@@ -65,8 +67,8 @@ class FlightLog:
     """Per-flight Rerun recording on the "frame" and "sim_time" timelines.
 
     Per frame call set_time(frame, sim_time_s) first, then those that apply in this order: log_image,
-    log_prediction, log_decision (its plots use the prediction logged for this frame), log_telemetry,
-    log_truth. log_track, log_event and log_text whenever they come (after a set_time).
+    log_prediction, log_decision (its plots use the prediction logged for this frame), log_dependability (when
+    the mission runs the dependability framework), log_telemetry, log_truth. log_track, log_event and log_text whenever they come (after a set_time).
     """
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,
@@ -86,6 +88,7 @@ class FlightLog:
         self._truth: np.ndarray | None = None
         self._status: str | None = None
         self._gating: str | None = None
+        self._behaviour: tuple[str, str | None] | None = None     # (behaviour, end) last logged as text
         self._lanes: dict[str, str] = {}
         self._markers: tuple[list, list, list] = ([], [], [])      # positions, colours, labels
         self._track_logged = False
@@ -252,6 +255,36 @@ class FlightLog:
             else:
                 level = _LEVELS.get(verdict, rr.TextLogLevel.WARN)
             self._log(ENTITIES["gating"], rr.TextLog(text, level=level))
+
+    def log_dependability(self, tick) -> None:
+        """One frame of the dependability framework (a ``companion.dependability.Tick``): the risk and the hazards'
+        probabilities as one plot, each monitor's p as another, the active behaviour as a lane, and its text on
+        change: WARN when it leaves fly (or goes on to another intervention), INFO back to fly, ERROR when the
+        framework ends the flight."""
+        if not self._recs:
+            return
+        try:
+            behaviour, text = str(tick.behaviour), str(tick.decision.text)
+            if behaviour not in view.BEHAVIOUR_COLORS:
+                raise ValueError(f"unknown behaviour {behaviour!r}")
+            end = None if tick.end is None else str(tick.end)
+            total = float(tick.risk.total)
+            risk = np.array([total, tick.risk.p[CRITICAL], *(tick.risk.p[h] for h in HAZARDS)], np.float64)
+            monitors = np.array([tick.readout.p[m] for m in MONITORS], np.float64)
+        except Exception as e:                 # noqa: BLE001
+            self._bad_input("dependability", e)
+            return
+        self._log(ENTITIES["risk"], rr.Scalars(risk))
+        self._log(ENTITIES["monitors"], rr.Scalars(monitors))
+        self._lane("behaviour", behaviour)
+        if (behaviour, end) != self._behaviour:
+            self._behaviour = (behaviour, end)
+            if end is not None:
+                level, line = rr.TextLogLevel.ERROR, f"{behaviour}: ending the flight ({end}), risk {total:.2f}: {text}"
+            else:
+                level = rr.TextLogLevel.INFO if behaviour == "fly" else rr.TextLogLevel.WARN
+                line = f"{behaviour}, risk {total:.2f}: {text}"
+            self._log(ENTITIES["dependability"], rr.TextLog(line, level=level))
 
     def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool) -> None:
         """Position and attitude as series, mode/armed as text on change, the vehicle's pose, the path so far."""

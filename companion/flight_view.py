@@ -11,6 +11,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from companion.dependability.behaviours import BEHAVIOURS
+from companion.dependability.monitors import MONITORS
+from companion.dependability.risk import CRITICAL, HAZARDS
 from models.catalog import COMMANDS
 
 UNITS = {"vx": "m/s", "vy": "m/s", "vz": "m/s", "yaw_rate": "rad/s"}
@@ -36,12 +39,17 @@ ENTITIES = {
     **{f"cmd_{c}": f"commands/{c}" for c in COMMANDS},   # one plot per command
     "verdict": "timeline/verdict",          # StateChange on change: pass / slow / hold / no setpoint
     "phase": "timeline/phase",              # StateChange on change: the mission pilot's phase
+    # the dependability framework (only when the mission enables it)
+    "behaviour": "timeline/behaviour",      # StateChange on change: the behaviour tree's active behaviour
+    "risk": "dependability/risk",           # per frame, RISK_SERIES
+    "monitors": "dependability/monitors",   # per frame, each monitor's p (violation probability), MONITORS order
     # telemetry
     "position": "telemetry/position_ned",
     "attitude": "telemetry/attitude_deg",
     # text, with levels: DEBUG normal non-flying frames, INFO normal, WARN interventions, ERROR failures
     "gating": "log/gating",                 # the verdict and its reasons, on change
     "status": "log/mode",                   # flight mode and armed, on change
+    "dependability": "log/dependability",   # the behaviour and its decision, on change of behaviour
     "events": "log/referee",
     "companion": "log/companion",
 }
@@ -54,10 +62,16 @@ SERIES_COLORS = [_SETPOINT, _MEAN, _TOTAL, _TOTAL, _EPI, _EPI]
 SERIES_WIDTHS = [2.0, 1.5, 1.0, 1.0, 1.0, 1.0]
 STD_NAMES = [f"{c} {kind}" for kind in ("total", "aleatoric", "epistemic") for c in COMMANDS]
 
+# Dependability plots: risk = P x severity (total: the highest), and the hazards' probabilities, in this order.
+RISK_SERIES = ("total risk", f"P({CRITICAL})", *(f"P({h})" for h in HAZARDS))
+MONITOR_SERIES = tuple(f"p {m}" for m in MONITORS)
+
 NO_SETPOINT = "no setpoint"       # verdict lane while nothing is sent (take-off, held, ended)
 VERDICT_COLORS = {"pass": 0x43A047FF, "slow": 0xFFB300FF, "hold": 0xE53935FF, NO_SETPOINT: 0x757575FF}
 PHASE_COLORS = {"takeoff": 0x42A5F5FF, "offboard": 0x43A047FF, "uncertain": 0xFFB300FF, "held": 0xFB8C00FF,
                 "ended": 0x757575FF}
+BEHAVIOUR_COLORS = {"failsafe": 0xE53935FF, "search": 0x8E24AAFF, "hover": 0xFB8C00FF, "cautious": 0xFFB300FF,
+                    "fly": 0x43A047FF}
 EVENT_COLORS = {"gate_passed": (67, 160, 71), "miss": (255, 179, 0), "crash": (229, 57, 53),
                 "summary": (66, 165, 245)}
 GATE_RGB = (245, 110, 20)          # the renderer's gate colour
@@ -73,7 +87,9 @@ def static_styles() -> list[tuple[str, list]]:
     out.append((ENTITIES["std"], [rr.SeriesLines(names=STD_NAMES)]))
     out.append((ENTITIES["position"], [rr.SeriesLines(names=["north", "east", "down"])]))
     out.append((ENTITIES["attitude"], [rr.SeriesLines(names=["roll", "pitch", "yaw"])]))
-    for key, colors in (("verdict", VERDICT_COLORS), ("phase", PHASE_COLORS)):
+    out.append((ENTITIES["risk"], [rr.SeriesLines(names=list(RISK_SERIES))]))
+    out.append((ENTITIES["monitors"], [rr.SeriesLines(names=list(MONITOR_SERIES))]))
+    for key, colors in (("verdict", VERDICT_COLORS), ("phase", PHASE_COLORS), ("behaviour", BEHAVIOUR_COLORS)):
         rgba = np.array(list(colors.values()), dtype=np.uint32)       # 0xRRGGBBAA, unambiguous as uint32
         out.append((ENTITIES[key], [rr.StateConfiguration(values=list(colors), colors=rgba)]))
     # per-frame shapes take their style from here, so each frame sends only what changes (a third of the cost)
@@ -127,7 +143,8 @@ def quat_xyzw(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
 
 
 def default_blueprint() -> rrb.Blueprint:
-    """World and camera on the left; the verdict / phase lanes, one plot per command and telemetry on the right."""
+    """World and camera on the left; the verdict / phase / behaviour lanes, one plot per command, telemetry and the
+    dependability framework's risk and monitors on the right."""
     world = rrb.Spatial3DView(
         origin="world", name="world (NED)",
         line_grid=rrb.LineGrid3D(visible=True, spacing=2.0, color=(120, 120, 120, 90)),
@@ -139,7 +156,7 @@ def default_blueprint() -> rrb.Blueprint:
     events = rrb.TextLogView(origin="log", name="events",
                              rows=rrb.TextLogRows(filter_by_log_level=["INFO", "WARN", "ERROR", "CRITICAL"]))
     whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
-    lanes = rrb.StateTimelineView(origin="timeline", name="verdict and phase", time_view=rrb.TimeAxis(view_range=whole))
+    lanes = rrb.StateTimelineView(origin="timeline", name="verdict, phase and behaviour", time_view=rrb.TimeAxis(view_range=whole))
     key = ": sent red, mixture mean ±2σ blue, epistemic ±2σ orange"       # the legends would hide the plots
     axis = rrb.TimeAxis(link="Independent", view_range=whole)             # the whole flight, not the last seconds
     plots = [rrb.TimeSeriesView(origin=ENTITIES[f"cmd_{c}"], name=f"{c} ({UNITS[c]}){key if i == 0 else ''}",
@@ -148,10 +165,15 @@ def default_blueprint() -> rrb.Blueprint:
     telemetry = rrb.Tabs(rrb.TimeSeriesView(origin=ENTITIES["position"], name="position NED (m)", axis_x=axis),
                          rrb.TimeSeriesView(origin=ENTITIES["attitude"], name="attitude (deg)", axis_x=axis),
                          active_tab=0)
+    unit = rrb.ScalarAxis(range=(0.0, 1.0))                               # probabilities and risks
+    dependability = rrb.Tabs(
+        rrb.TimeSeriesView(origin=ENTITIES["risk"], name="risk and P(hazard)", axis_x=axis, axis_y=unit),
+        rrb.TimeSeriesView(origin=ENTITIES["monitors"], name="monitors p(violated)", axis_x=axis, axis_y=unit),
+        active_tab=0)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(world, rrb.Horizontal(camera, events, column_shares=[2, 3]), row_shares=[3, 2]),
-            rrb.Vertical(lanes, *plots, telemetry, row_shares=[3, 3, 3, 3, 3, 3]),
+            rrb.Vertical(lanes, *plots, telemetry, dependability, row_shares=[3, 3, 3, 3, 3, 3, 3]),
             column_shares=[3, 2],
         ),
         # a file opens at its end (the whole path), a live flight follows the newest frame

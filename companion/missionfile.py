@@ -17,7 +17,8 @@ from companion import wire
 
 # One mission file, two readers: each validates its own tables, and a table neither knows is a typo.
 BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee")
-COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep")
+COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep",
+                    "dependability")
 
 
 class MissionError(ValueError):

@@ -12,7 +12,9 @@ Phases:
   altitude is reached (within ``ALTITUDE_TOLERANCE_M``); then the first setpoint goes out and offboard starts.
 - OFFBOARD: every frame's gated setpoint is sent.
 - UNCERTAIN: offboard while the gating holds (a hover is sent); lasting ``uncertain_for_s`` ends the mission
-  with ``uncertain_action`` (never when that is "hold").
+  with ``uncertain_action`` (never when that is "hold"). With the dependability framework
+  (companion/dependability/) the behaviour tree decides instead: UNCERTAIN while it intervenes with a hover or a
+  search, and its failsafe ends the mission (reason "safe_stop").
 - HELD: offboard was stopped (the camera was lost and its failsafe is Hold, or the vehicle left offboard during
   a link loss); the next frame restarts offboard without waiting for the take-off.
 - ENDED: the mission is over; ``Step.end`` said why and what to do (hold, land, return).
@@ -84,7 +86,7 @@ class PilotRules:
 
 @dataclass(frozen=True)
 class End:
-    reason: str       # "uncertain" | "max_duration" | "max_gates" | "referee" | "camera_lost"
+    reason: str       # "uncertain" | "safe_stop" | "max_duration" | "max_gates" | "referee" | "camera_lost"
     action: str       # one of END_ACTIONS
     text: str
 
@@ -99,6 +101,7 @@ class Step:
     prediction: object | None = None
     events: tuple[tuple[str, str], ...] = ()   # (text, level) for the log: INFO, WARN, ERROR
     end: End | None = None
+    dependability: object | None = None        # the framework's Tick when it ran on this frame
 
 
 Decide = Callable[[np.ndarray, "float | None"], tuple[Decision, object]]
@@ -136,9 +139,10 @@ def as_received(setpoint: list[float]) -> list[float]:
 class MissionPilot:
     """The state machine of the module doc. ``resumed``: the vehicle was already flying when we started."""
 
-    def __init__(self, rules: PilotRules, decide: Decide, resumed: bool = False):
+    def __init__(self, rules: PilotRules, decide: Decide, resumed: bool = False, dependability=None):
         self.rules = rules
         self.decide = decide
+        self.dependability = dependability         # companion.dependability.Dependability, or None
         self.phase = Phase.HELD if resumed else Phase.TAKEOFF
         self._why_offboard = "resumed in the air" if resumed else "take-off done"
         self.t_first: float | None = None
@@ -174,11 +178,19 @@ class MissionPilot:
             self.phase = Phase.OFFBOARD
         else:
             command = Command.SETPOINT
+        tick = None
+        if self.dependability is not None:
+            tick = self.dependability.tick(t, decision, prediction, connected, alt)
+            decision = tick.decision
+            if tick.started:
+                events.append((f"dependability: {tick.behaviour} ({decision.text})", "WARN"))
         self.verdicts[decision.verdict] = self.verdicts.get(decision.verdict, 0) + 1     # frames flown
-        end = self._uncertain(decision, t, events) or self._limits(t)
+        end = (self._safe_stop(tick, events) if tick is not None else self._uncertain(decision, t, events)) \
+            or self._limits(t)
         if end is not None:
             self.phase = Phase.ENDED
-        return Step(self.phase, decision, command, quantise(decision.setpoint), prediction, tuple(events), end)
+        return Step(self.phase, decision, command, quantise(decision.setpoint), prediction, tuple(events), end,
+                    tick)
 
     def _takeoff_done(self, t: float, altitude_m: float | None) -> bool:
         """altitude_m: finite, or None when unknown."""
@@ -209,6 +221,15 @@ class MissionPilot:
         text = f"uncertain for {held:.1f} s ({decision.text}) -> {r.uncertain_action}"
         events.append((text, "ERROR"))
         return End("uncertain", r.uncertain_action, text)
+
+    def _safe_stop(self, tick, events: list) -> End | None:
+        """The framework's verdict: UNCERTAIN while it hovers or searches; its failsafe ends the mission."""
+        self.phase = Phase.OFFBOARD if tick.behaviour in ("fly", "cautious") else Phase.UNCERTAIN
+        if tick.end is None:
+            return None
+        text = f"dependability {tick.decision.text} -> {tick.end}"
+        events.append((text, "ERROR"))
+        return End("safe_stop", tick.end, text)
 
     def _limits(self, t: float) -> End | None:
         r = self.rules

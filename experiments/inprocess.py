@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from companion.gating import Decision, Limits, Thresholds
-from companion.pilot import OFFBOARD_AFTER_S, Command, MissionPilot, PilotRules, as_received, model_decider
+from companion.pilot import OFFBOARD_AFTER_S, Command, MissionPilot, PilotRules, Step, as_received, model_decider
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import CameraConfig, Randomization, Renderer
 from sim_bridge.expert import ExpertPilot
@@ -151,8 +151,12 @@ def takeoff_altitude(track: Track, config: FlightConfig) -> float:
 
 
 def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightConfig(),
-              perturb: Perturbation = Perturbation()) -> TrialResult:
-    """Fly one trial in-process and score it (see the module doc for the sequence)."""
+              perturb: Perturbation = Perturbation(),
+              frame_filter: Callable[[np.ndarray, float], np.ndarray] | None = None,
+              on_frame: Callable[[float, VehicleState, Step], None] | None = None) -> TrialResult:
+    """Fly one trial in-process and score it (see the module doc for the sequence). ``frame_filter(image, t)``
+    changes each rendered frame (camera faults, t in sim s from arming); ``on_frame(t, state, step)`` sees every
+    frame's pilot step (data collection)."""
     validate_track(track)
     if not isinstance(pilot, MissionPilot):
         raise ValueError(f"pilot must be a companion.pilot.MissionPilot, got {type(pilot).__name__}")
@@ -209,7 +213,12 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             s = vehicle.state()
             # Every frame is rendered and decided from the first one on, as the bridge and the companion do:
             # the renderer's noise and the model's sampling then stay in step with SITL.
-            step = pilot.frame(renderer.render(s.pos_ned, s.quat_wxyz), t, -float(s.pos_ned[2]))
+            image = renderer.render(s.pos_ned, s.quat_wxyz)
+            if frame_filter is not None:
+                image = frame_filter(image, t - t_arm)
+            step = pilot.frame(image, t, -float(s.pos_ned[2]))
+            if on_frame is not None:
+                on_frame(t - t_arm, s, step)
             frames += step.command is not Command.NONE
             if step.end is not None:            # the companion's own rules end the mission (e.g. uncertain)
                 referee.finish(t, "time_limit" if step.end.reason == "max_duration" else step.end.reason)
@@ -264,9 +273,10 @@ def flight_rules(track: Track, config: FlightConfig, thresholds: Thresholds | No
                       max_duration_s=config.time_limit_s, max_gates=config.max_gates)
 
 
-def model_pilot(model, rules: PilotRules) -> MissionPilot:
-    """The companion's pipeline as it flies in the daemon: model.predict -> gating -> the mission pilot."""
-    return MissionPilot(rules, model_decider(model, rules))
+def model_pilot(model, rules: PilotRules, dependability=None) -> MissionPilot:
+    """The companion's pipeline as it flies in the daemon: model.predict -> gating -> the mission pilot, with the
+    dependability framework (companion/dependability/) when one is given."""
+    return MissionPilot(rules, model_decider(model, rules), dependability=dependability)
 
 
 class ExpertReference:

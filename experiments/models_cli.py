@@ -6,6 +6,8 @@
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
                             [--dump-predictions FILE.npz]
+  python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
+                            # the runtime framework's monitors and risk network (validation tracks only)
 Training generates missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
 The shipped weights: train perception; train control; then generate dagger --round 1 (driver M4), train control,
 generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control, generate
@@ -127,6 +129,37 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_dependability(args) -> int:
+    from companion.dependability import DependabilityConfig, load_framework
+    from experiments import dependability as dep
+
+    seeds = tuple(args.seeds) if args.seeds else (tuple(range(100, 112)) if args.what == "fit"
+                                                  else tuple(range(200, 206)))
+    cfg = dep.CollectConfig(args.model, tuple(args.levels), seeds, args.trials, workers=args.workers or 2)
+    frames = Path(args.data_dir) / "dependability" / (
+        f"frames_{args.model}_L{''.join(map(str, cfg.levels))}_s{seeds[0]}-{seeds[-1]}_t{cfg.trials}.npz")
+    t0 = time.perf_counter()
+    if frames.is_file():
+        data = dep.load_frames(frames)
+        print(f"frames from {frames}")
+    else:
+        data = dep.collect(cfg, out=frames)
+        print(f"flew {len(data['trials'])} trials, {len(data['t'])} frames in {time.perf_counter() - t0:.0f} s "
+              f"-> {frames}")
+    if args.what == "fit":
+        params, risk = dep.fit(data, cfg, args.out, str(frames.name))
+        print(f"fitted monitors and risk network for {args.model} -> {args.out}")
+        return 0
+    fw = load_framework(DependabilityConfig(params_dir=args.out), args.model, 1.0 / 15.0, (0.5, 10.0))
+    res = dep.evaluate(fw.monitors, fw.risk, data, args.threshold)
+    res["tracks"] = {"levels": list(cfg.levels), "seeds": list(seeds), "trials": cfg.trials}
+    out = Path(args.eval_out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"dependability_{args.model}.json").write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps(res, indent=1))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m models", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -152,12 +185,24 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--weights-dir", default=None)
     e.add_argument("--out", default="data/eval")
     e.add_argument("--dump-predictions", default=None, metavar="FILE.npz")
-    for p in (g, t, e):
+    d = sub.add_parser("dependability", help="fit / evaluate the runtime framework on validation flights")
+    d.add_argument("what", choices=("fit", "evaluate"))
+    d.add_argument("--model", default="M0")
+    d.add_argument("--seeds", nargs="+", type=int, default=None,
+                   help="validation track seeds (100-999; default 100-111 to fit, 200-205 to evaluate)")
+    d.add_argument("--levels", nargs="+", type=int, default=[0, 1, 2])
+    d.add_argument("--trials", type=_positive, default=2)
+    d.add_argument("--workers", type=_positive, default=None)
+    d.add_argument("--out", default=str(wt.DEFAULT_DIR / "dependability"), help="fitted files")
+    d.add_argument("--eval-out", default="data/eval")
+    d.add_argument("--threshold", type=float, default=0.3, help="evaluate: the alarm threshold on the risk")
+    for p in (g, t, e, d):
         p.add_argument("--data-dir", default="data")
         p.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     try:
-        return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate}[args.cmd](args)
+        return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate,
+                "dependability": cmd_dependability}[args.cmd](args)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

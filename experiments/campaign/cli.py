@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     parser.add_argument("--weights", default=None, help=f"weights directory, or '{UNTRAINED}'")
     parser.add_argument("--ece", default=None, help="a `models evaluate` ece.csv for the table")
+    parser.add_argument("--dependability", choices=("on", "off"), default=None,
+                        help="the runtime dependability framework (monitors, risk network, behaviour tree); "
+                             "default from the config's [dependability] enabled (the paper's protocol: off)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Iterable
 
 from companion.config import load_config as load_companion
+from companion.dependability import DependabilityConfig, framework_files
 from companion.gating import Limits, Thresholds
 from companion.missionfile import MissionError, Section, load_toml
 from experiments.inprocess import FlightConfig
@@ -27,7 +28,7 @@ MODES = ("inprocess", "sitl")
 UNTRAINED = "untrained"
 MAX_THREADS = 64
 TABLES = ("campaign", "flight", "perturbation", "model", "gating", "limits", "failsafe", "params", "camera",
-          "home", "link", "camera_feed", "logging", "lockstep")
+          "home", "link", "camera_feed", "logging", "lockstep", "dependability")
 TOP_LEVEL = ("name", "vehicle", "seed")
 
 
@@ -52,6 +53,7 @@ class CampaignConfig:
     limits: Limits | None = None
     uncertain_for_s: float | None = 3.0   # companion failsafe.uncertain; None when it is "hold"
     threads: int = 1                      # torch threads per trial (a model's samples differ with the count)
+    dependability: DependabilityConfig = DependabilityConfig()   # the mission file's [dependability] table
 
     def fingerprint(self) -> dict:
         """The settings that change a trial's result (not which trials run, nor where or how fast)."""
@@ -66,7 +68,35 @@ class CampaignConfig:
                 "perturbation": {"start_position_m": self.start_position_m, "start_yaw_deg": self.start_yaw_deg,
                                  "image_noise_std": self.image_noise_std},
                 "pipeline": {"setpoint": self.setpoint, "thresholds": asdict(self.thresholds),
-                             "limits": asdict(self.limits), "uncertain_for_s": self.uncertain_for_s}}
+                             "limits": asdict(self.limits), "uncertain_for_s": self.uncertain_for_s,
+                             "dependability": dependability_fingerprint(self.dependability)}}
+
+
+def dependability_fingerprint(d: DependabilityConfig) -> dict:
+    """The framework's settings and the sha256 of its fitted files (``{"enabled": False}`` when off)."""
+    if not d.enabled:
+        return {"enabled": False}
+    out = asdict(d)
+    for model in MODEL_NAMES:
+        for f in framework_files(d, model):
+            if f.is_file():
+                import hashlib
+                out[f.name] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return out
+
+
+def check_dependability(cfg: "CampaignConfig") -> None:
+    """With the framework on, every model flown needs its fitted files; ValueError naming the first missing."""
+    if not cfg.dependability.enabled:
+        return
+    for model in cfg.models:
+        if model == "expert":
+            continue
+        for f in framework_files(cfg.dependability, model):
+            if not f.is_file():
+                raise ValueError(f"dependability on: no fitted {f.name} for {model} in {f.parent} (fit it with "
+                                 f"`python -m models dependability fit --model {model}`, or fly --models with "
+                                 "fitted ones)")
 
 
 def weights_digest(weights: str) -> dict[str, str]:
@@ -163,7 +193,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         str(path), models, levels, seeds, trials, mode, workers, weights, ece, out, flight,
         pt.number("start_position_m", 0.3, 0.0, 2.0), pt.number("start_yaw_deg", 5.0, 0.0, 45.0),
         pt.number("image_noise_std", 4.0, 0.0, 100.0), comp.model.setpoint, comp.gating, comp.limits.command,
-        comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads)
+        comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads, comp.dependability)
 
 
 def config_from_args(args: argparse.Namespace) -> CampaignConfig:
@@ -198,4 +228,8 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
         kw["ece"] = args.ece
     if args.out is not None:
         kw["out"] = args.out
-    return replace(cfg, **kw)
+    if getattr(args, "dependability", None) is not None:
+        kw["dependability"] = replace(cfg.dependability, enabled=args.dependability == "on")
+    cfg = replace(cfg, **kw)
+    check_dependability(cfg)
+    return cfg

@@ -1,8 +1,9 @@
 """A campaign's results: ``results.md`` (the paper's table: ECE from a ``models evaluate`` CSV, gates passed per
 level as mean and std over trials, mean speed, lap time; how trials ended), ``gates.png`` (bars per model and
 level with one dot per track) from trials.csv rows, and ``topview_L<level>.png`` (flown paths over the gates)
-from the trajectories the trials kept in ``trajectories/``. Figures are matplotlib Figures (``gates_figure``,
-``topview_figure``), written atomically by ``models.plots.save_png``.
+from the trajectories the trials kept in ``trajectories/``; with the dependability framework on, the risk
+estimator's section from the per-frame risk the in-process trials kept in ``risk/`` (``risk_summary``). Figures
+are matplotlib Figures (``gates_figure``, ``topview_figure``), written atomically by ``models.plots.save_png``.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from experiments.campaign.config import LEVELS, PILOTS, CampaignConfig
-from experiments.campaign.trial import trajectory_path, trial_track
+from experiments.campaign.trial import risk_path, trajectory_path, trial_track
 from models.plots import model_color, save_png
 from sim_bridge.world import GATE_OUTER_M, PRESETS, Track
 
@@ -59,15 +60,116 @@ def summarize(rows: list[dict]) -> dict:
     return res
 
 
+FAILED = ("crash", "miss")
+RISK_HORIZON_S = 1.0                   # a frame is critical when its trial ends in a crash or miss this soon
+
+
+def _number(v) -> float | None:
+    try:
+        return float(v) if v not in (None, "") else None
+    except (TypeError, ValueError):
+        return None
+
+
+def framework_columns(rows: list[dict]) -> dict[str, tuple[int | None, float]] | None:
+    """{model: (total interventions, max peak_risk)} over the rows that have them, or None when no row has
+    them (the framework was off)."""
+    if not any(_number(r.get("interventions")) is not None for r in rows):
+        return None
+    out: dict[str, tuple[int | None, float]] = {}
+    for r in rows:
+        n, peak = _number(r.get("interventions")), _number(r.get("peak_risk"))
+        if n is None and peak is None:
+            continue
+        tot, mx = out.get(r["model"], (0, math.nan))
+        out[r["model"]] = (tot + int(n or 0), mx if peak is None else (peak if math.isnan(mx) else max(mx, peak)))
+    return out
+
+
+def risk_summary(rows: list[dict], out: str | Path) -> dict:
+    """Per model, over the rows with a risk file in ``out`` (trial.keep_risk): frames, AUROC of P(critical) and
+    of the total risk for "crash or miss within RISK_HORIZON_S" (a frame is critical when its trial ended in a
+    crash or miss and sim_time_s - t <= RISK_HORIZON_S), the false-alarm rate (the fraction of non-critical
+    frames flown while intervening), interventions per minute of flight (the rows' time_s) on the trials that
+    ended without a crash or miss, and how many trials ended in a safe stop, a crash, a miss. {} when no row
+    has a risk file."""
+    from experiments.dependability import auroc
+
+    per: dict = {}
+    for r in rows:
+        path = risk_path(out, r["model"], int(r["level"]), int(r["seed"]), int(r["trial"]))
+        if not path.is_file():
+            continue
+        a = np.asarray(np.load(path), dtype=float).reshape(-1, 4)
+        failed = r["reason"] in FAILED
+        label = failed & (float(r["sim_time_s"]) - a[:, 0] <= RISK_HORIZON_S)
+        m = per.setdefault(r["model"], {"pc": [], "tot": [], "int": [], "y": [], "trials": 0, "reasons": {},
+                                        "ok_interventions": 0, "ok_minutes": 0.0})
+        m["pc"].append(a[:, 1])
+        m["tot"].append(a[:, 2])
+        m["int"].append(a[:, 3] > 0.5)
+        m["y"].append(label)
+        m["trials"] += 1
+        m["reasons"][r["reason"]] = m["reasons"].get(r["reason"], 0) + 1
+        if not failed:
+            n = _number(r.get("interventions"))
+            if n is None:                                   # count the starts of interventions in the file
+                on = a[:, 3] > 0.5
+                n = float(np.sum(on[1:] & ~on[:-1]) + (on[0] if len(on) else 0))
+            m["ok_interventions"] += int(n)
+            m["ok_minutes"] += float(r["time_s"]) / 60.0
+    res = {}
+    for name, m in per.items():
+        y, pc, tot, inter = (np.concatenate(m[k]) for k in ("y", "pc", "tot", "int"))
+        calm = ~y
+        res[name] = {"trials": m["trials"], "frames": len(y), "critical_frames": int(y.sum()),
+                     "auroc_p_critical": auroc(pc, y), "auroc_total": auroc(tot, y),
+                     "false_alarm_rate": float(inter[calm].mean()) if calm.any() else math.nan,
+                     "interventions_per_min": (m["ok_interventions"] / m["ok_minutes"] if m["ok_minutes"] > 0
+                                               else math.nan),
+                     "safe_stops": m["reasons"].get("safe_stop", 0), "crashes": m["reasons"].get("crash", 0),
+                     "misses": m["reasons"].get("miss", 0)}
+    return res
+
+
+def risk_markdown(summary: dict) -> list[str]:
+    """The "Risk estimator" section of results.md from ``risk_summary`` (no lines when it is empty)."""
+    if not summary:
+        return []
+
+    def f(v: float, fmt: str) -> str:
+        return "-" if math.isnan(v) else format(v, fmt)
+
+    lines = ["", "## Risk estimator (dependability framework on)", "",
+             f"Per commanded frame of the in-process trials: a frame is critical when its trial ended in a crash or "
+             f"a miss within {RISK_HORIZON_S:g} s of sim time. AUROC of P(critical) and of the total risk for it "
+             "(ties count half; - when a class is empty); false alarms: the fraction of non-critical frames flown "
+             "while the framework intervened; interventions per minute of flight (trial time) over the trials "
+             "that ended without a crash or miss.", ""]
+    head = ["model", "trials", "frames", "critical frames", "AUROC P(critical)", "AUROC total risk",
+            "false alarms", "interventions / min", "safe stops", "crashes", "misses"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in _order(summary):
+        m = summary[name]
+        cells = [name, str(m["trials"]), str(m["frames"]), str(m["critical_frames"]),
+                 f(m["auroc_p_critical"], ".3f"), f(m["auroc_total"], ".3f"), f(m["false_alarm_rate"], ".3f"),
+                 f(m["interventions_per_min"], ".2f"), str(m["safe_stops"]), str(m["crashes"]), str(m["misses"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def _order(names: Iterable[str]) -> list[str]:
     rank = {n: i for i, n in enumerate(PILOTS)}
     return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
 
 
 def results_markdown(rows: list[dict], ece: dict[str, float], cfg: CampaignConfig | None = None,
-                     figures: Iterable[str] = ()) -> str:
-    """The results table and how trials ended, as Markdown, then the folder's ``figures`` (file names)."""
+                     figures: Iterable[str] = (), out: str | Path | None = None) -> str:
+    """The results table and how trials ended, as Markdown, then the risk estimator's section when ``out`` (the
+    results folder) has the trials' risk files, then the folder's ``figures`` (file names). With the framework
+    on (rows with ``interventions``), the table has the total interventions and the peak risk per model."""
     s = summarize(rows)
+    fw = framework_columns(rows)
     levels = sorted({lv for m in s.values() for lv in m["levels"]})
     lines = ["# Campaign results", ""]
     if cfg is not None:
@@ -81,6 +183,10 @@ def results_markdown(rows: list[dict], ece: dict[str, float], cfg: CampaignConfi
               "over the trials with at least one (their count in brackets). ECE: regression ECE on D_c "
               "validation from `models evaluate` (- when not found).", ""]
     head = ["model", "ECE"] + [f"gates L{lv}" for lv in levels] + ["mean speed m/s", "lap time s", "trials"]
+    if fw is not None:
+        lines += ["Interventions: the dependability framework's, summed over the trials; peak risk: the highest "
+                  "total risk of any frame (- for pilots flown without it).", ""]
+        head += ["interventions", "peak risk"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name in _order(s):
         m = s[name]
@@ -95,10 +201,15 @@ def results_markdown(rows: list[dict], ece: dict[str, float], cfg: CampaignConfi
         cells += ["-" if math.isnan(m["speed"]) else f"{m['speed']:.2f}",
                   "-" if math.isnan(lap) else f"{lap:.1f} ({nl})",
                   str(sum(n for _, _, n in m["levels"].values()))]
+        if fw is not None:
+            n, peak = fw.get(name, (None, math.nan))
+            cells += ["-" if n is None else str(n), "-" if math.isnan(peak) else f"{peak:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "How trials ended:", "", "| model | " + " | ".join(["reasons"]) + " |", "|---|---|"]
     for name in _order(s):
         lines.append(f"| {name} | " + ", ".join(f"{k} {v}" for k, v in s[name]["reasons"].items()) + " |")
+    if out is not None:
+        lines += risk_markdown(risk_summary(rows, out))
     figures = list(figures)
     if figures:
         lines += ["", "Figures: gates passed per model and level (one dot per track); flown paths seen from above, "
@@ -255,5 +366,5 @@ def write_results(rows: list[dict], out: Path, cfg: CampaignConfig, ece_path: st
     ece = find_ece(cfg, ece_path)
     figures = [gates_png(rows, out / "gates.png", cfg.flight.max_gates), *topview_paths(rows, out)]
     md = out / "results.md"
-    md.write_text(results_markdown(rows, ece, cfg, [p.name for p in figures]))
+    md.write_text(results_markdown(rows, ece, cfg, [p.name for p in figures], out))
     return [out / "trials.csv", md, *figures]

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import FailsafeConfig, MissionLimits, failsafe_table, gating_table, limits_table
+from companion.config import (FailsafeConfig, MissionLimits, dependability_table, failsafe_table, gating_table,
+                              limits_table)
 from companion.missionfile import write_toml
 from companion.pilot import OFFBOARD_AFTER_S
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
@@ -74,6 +75,7 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
         "limits": limits_table(MissionLimits(f.max_gates, f.time_limit_s, cfg.limits)),
         "failsafe": failsafe_table(failsafe),
         "lockstep": {"enabled": True},
+        "dependability": dependability_table(cfg.dependability),
     }
     if cfg.weights and cfg.weights != UNTRAINED:
         doc["model"]["weights"] = cfg.weights

@@ -20,9 +20,13 @@ from experiments.inprocess import expert_pilot, flight_rules, fly_trial, model_p
 from sim_bridge.world import make_track
 
 CSV_FIELDS = ("model", "level", "seed", "trial", "gates_passed", "laps", "time_s", "mean_speed_mps", "lap_time_s",
-              "reason", "detail", "sim_time_s", "frames", "holds", "slows", "wall_s", "threads", "mode", "weights")
+              "reason", "detail", "sim_time_s", "frames", "holds", "slows", "interventions", "peak_risk", "wall_s",
+              "threads", "mode", "weights")
 KEY_FIELDS = ("model", "level", "seed", "trial")
 TRAJECTORY_DIR = "trajectories"           # in the results folder: one .npy per trial, for the top views
+RISK_DIR = "risk"                         # in the results folder: one .npy per in-process trial flown with the
+#                                           dependability framework on, for the risk estimator's evaluation
+RISK_COLUMNS = ("t_s", "p_critical", "total_risk", "intervening")
 
 _cache: dict = {}                         # per process: networks per weights, models per (name, weights)
 
@@ -77,15 +81,47 @@ def trial_pilot(cfg: CampaignConfig, model: str, level: int, seed: int, trial: i
     if model == "expert":
         return expert_pilot(track, rules)
     pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
-    return model_pilot(navigation_model(model, cfg.weights, pert.seed), rules)
+    return model_pilot(navigation_model(model, cfg.weights, pert.seed), rules,
+                       framework(cfg.dependability, model, cfg.flight.camera.rate_hz, cfg.limits.altitude))
 
 
-def fly_trial_inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int):
-    """(TrialResult, pilot) of one trial flown in this process."""
+def framework(config, model: str, rate_hz: float, altitude_band):
+    """A fresh dependability framework for one trial (its fitted parts loaded once per process), or None."""
+    if not config.enabled:
+        return None
+    from companion.dependability import Dependability, load_framework
+
+    key = ("framework", config.params_dir, model, rate_hz, tuple(altitude_band))
+    if key not in _cache:
+        _cache[key] = load_framework(config, model, 1.0 / rate_hz, tuple(altitude_band))
+    loaded = _cache[key]
+    return Dependability(config, loaded.monitors, loaded.risk)
+
+
+def fly_trial_inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, on_frame=None):
+    """(TrialResult, pilot) of one trial flown in this process; ``on_frame`` as ``inprocess.fly_trial``'s."""
 
     pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
     pilot = trial_pilot(cfg, model, level, seed, trial)
-    return fly_trial(trial_track(level, seed), pilot, cfg.flight, pert), pilot
+    return fly_trial(trial_track(level, seed), pilot, cfg.flight, pert, on_frame=on_frame), pilot
+
+
+class RiskRecorder:
+    """``fly_trial``'s on_frame: one row per commanded frame the framework ticked on, columns RISK_COLUMNS
+    (t in sim s from arming, P(critical), total risk, 1 while a behaviour other than "fly" runs)."""
+
+    def __init__(self):
+        self.rows: list[tuple[float, float, float, float]] = []
+
+    def __call__(self, t: float, state, step) -> None:
+        tick = getattr(step, "dependability", None)
+        if tick is None:
+            return
+        self.rows.append((float(t), float(tick.risk.p["critical"]), float(tick.risk.total),
+                          0.0 if tick.behaviour == "fly" else 1.0))
+
+    def array(self) -> np.ndarray:
+        return np.asarray(self.rows, dtype=np.float32).reshape(-1, len(RISK_COLUMNS))
 
 
 def trajectory_path(out: str | Path, model: str, level: int, seed: int, trial: int) -> Path:
@@ -93,38 +129,60 @@ def trajectory_path(out: str | Path, model: str, level: int, seed: int, trial: i
     return Path(out) / TRAJECTORY_DIR / f"{model}_L{int(level)}_s{int(seed)}_t{int(trial)}.npy"
 
 
-def keep_trajectory(out: str | Path, model: str, level: int, seed: int, trial: int, trajectory) -> Path:
-    """Write a trial's trajectory ([K, 9] float32, columns inprocess.TRAJECTORY_COLUMNS) atomically."""
-    path = trajectory_path(out, model, level, seed, trial)
+def _save_npy(path: Path, a) -> Path:
+    """np.save as float32, atomically (a temporary file beside it, then os.replace)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
-        np.save(f, np.asarray(trajectory, dtype=np.float32))
+        np.save(f, np.asarray(a, dtype=np.float32))
     os.replace(tmp, path)
     return path
 
 
+def keep_trajectory(out: str | Path, model: str, level: int, seed: int, trial: int, trajectory) -> Path:
+    """Write a trial's trajectory ([K, 9] float32, columns inprocess.TRAJECTORY_COLUMNS) atomically."""
+    return _save_npy(trajectory_path(out, model, level, seed, trial), trajectory)
+
+
+def risk_path(out: str | Path, model: str, level: int, seed: int, trial: int) -> Path:
+    """Where a trial's per-frame risk (framework on, in-process) is kept in a results folder."""
+    return Path(out) / RISK_DIR / f"{model}_L{int(level)}_s{int(seed)}_t{int(trial)}.npy"
+
+
+def keep_risk(out: str | Path, model: str, level: int, seed: int, trial: int, risk) -> Path:
+    """Write a trial's per-frame risk ([K, 4] float32, columns RISK_COLUMNS) atomically."""
+    return _save_npy(risk_path(out, model, level, seed, trial), np.asarray(risk).reshape(-1, len(RISK_COLUMNS)))
+
+
 def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> dict:
-    """Fly one trial (in the configured mode), keep its trajectory in cfg.out/trajectories and return its
-    trials.csv row."""
+    """Fly one trial (in the configured mode), keep its trajectory in cfg.out/trajectories (and, in-process with
+    the dependability framework on, its per-frame risk in cfg.out/risk) and return its trials.csv row. SITL
+    trials keep no risk file: the companion's .rrd has the framework's every frame."""
     t0 = time.perf_counter()
     if cfg.mode == "sitl":
         from experiments.campaign.sitl import fly_trial_sitl, sitl_workdir
 
         r = fly_trial_sitl(cfg, model, level, seed, trial, sitl_workdir(cfg, model, level, seed, trial))
         verdicts: dict = {}                       # the companion's verdicts are in its .rrd, not counted here
+        fw = None
         threads = cfg.threads                     # the companion's, from the trial mission's [model] threads
     else:
-        r, pilot = fly_trial_inprocess(cfg, model, level, seed, trial)
+        recorder = RiskRecorder()
+        r, pilot = fly_trial_inprocess(cfg, model, level, seed, trial, recorder)
         verdicts = getattr(pilot, "verdicts", {})
+        fw = pilot.dependability
         import torch
 
         threads = torch.get_num_threads()         # as set by the runner: cfg.threads
+        if fw is not None:
+            keep_risk(cfg.out, model, level, seed, trial, recorder.array())
     keep_trajectory(cfg.out, model, level, seed, trial, r.trajectory)
     return {"model": model, "level": level, "seed": seed, "trial": trial, "gates_passed": r.gates_passed,
             "laps": r.laps, "time_s": f"{r.time_s:.3f}", "mean_speed_mps": f"{r.mean_speed_mps:.3f}",
             "lap_time_s": "" if math.isnan(r.lap_time_s) else f"{r.lap_time_s:.3f}", "reason": r.reason,
             "detail": r.detail, "sim_time_s": f"{r.sim_time_s:.3f}", "frames": r.frames,
             "holds": verdicts.get("hold", ""), "slows": verdicts.get("slow", ""),
+            "interventions": "" if fw is None else fw.interventions,
+            "peak_risk": "" if fw is None else f"{fw.peak_risk:.4f}",
             "wall_s": f"{time.perf_counter() - t0:.2f}", "threads": threads, "mode": cfg.mode,
             "weights": cfg.weights or "shipped"}

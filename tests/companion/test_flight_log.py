@@ -1,5 +1,6 @@
-"""FlightLog writes a complete .rrd that Rerun reads back: the 3D world, one plot per command, the verdict and
-phase lanes, text with meaningful levels, the default blueprint; a broken log never raises into the flight."""
+"""FlightLog writes a complete .rrd that Rerun reads back: the 3D world, one plot per command, the verdict,
+phase and behaviour lanes, the dependability framework's risk and monitors, text with meaningful levels, the default
+blueprint; a broken log never raises into the flight."""
 import math
 import signal
 import socket
@@ -13,8 +14,12 @@ import numpy as np
 import pytest
 
 from companion import wire
+from companion.dependability import Tick
+from companion.dependability.behaviours import BEHAVIOURS
+from companion.dependability.monitors import MONITORS, Readout
+from companion.dependability.risk import CRITICAL, HAZARDS, Risk
 from companion.flight_log import COMMANDS, ENTITIES, FlightLog
-from companion.flight_view import NO_SETPOINT
+from companion.flight_view import MONITOR_SERIES, NO_SETPOINT, RISK_SERIES
 from companion.gating import Decision
 from rrd_read import blueprint_views, frames_by_entity, read_rrd
 
@@ -51,6 +56,23 @@ def position(i: int) -> list[float]:
 
 
 VERDICTS = {4: "pass", 5: "pass", 6: "slow", 7: "pass", 8: "hold", 9: "hold", 10: "pass", 11: "pass"}
+# the dependability framework's behaviour per commanded frame; frame 11 ends the flight
+BEHAVIOUR = {4: "fly", 5: "fly", 6: "cautious", 7: "fly", 8: "hover", 9: "hover", 10: "fly", 11: "failsafe"}
+
+
+def readout(i: int) -> Readout:
+    return Readout({m: (j + 1) / 20 + i / 100 for j, m in enumerate(MONITORS)}, {})
+
+
+def risk(i: int) -> Risk:
+    p = {"collision": 0.01 * i, "miss": 0.03 * i, "unresponsive": 0.005 * i, "perception": 0.002 * i,
+         CRITICAL: 0.035 * i}
+    return Risk(p, {h: p[h] * severity for h, (severity, _) in HAZARDS.items()})
+
+
+def tick(i: int, decision: Decision) -> Tick:
+    b = BEHAVIOUR[i]
+    return Tick(b, decision, readout(i), risk(i), "land" if i == 11 else None, b != "fly" and BEHAVIOUR[i - 1] == "fly")
 
 
 def write_flight(path, live_url: str | None = None) -> list[FakePrediction]:
@@ -72,8 +94,9 @@ def write_flight(path, live_url: str | None = None) -> list[FakePrediction]:
             else:
                 verdict = VERDICTS[i]
                 reasons = () if verdict == "pass" else ((f"vx std {i} > 1",) if i != 9 else ("model failed",))
-                fl.log_decision(Decision(np.array([1.0, 0, 0, 0.1]), verdict, reasons),
-                                "uncertain" if verdict == "hold" else "offboard")
+                decision = Decision(np.array([1.0, 0, 0, 0.1]), verdict, reasons)
+                fl.log_decision(decision, "uncertain" if verdict == "hold" else "offboard")
+                fl.log_dependability(tick(i, decision))
             fl.log_telemetry(position(i), [0.0, -5.0, 90.0], "OFFBOARD" if i >= TAKEOFF else "TAKEOFF", True)
             fl.log_truth(position(i))
             if i == 3:
@@ -190,6 +213,60 @@ def test_default_blueprint_shows_world_camera_plots_lanes_telemetry_events(fligh
     assert {("TimeSeries", ENTITIES[f"cmd_{c}"]) for c in COMMANDS} <= kinds, "one plot per command"
     assert ("StateTimeline", "timeline") in kinds and ("TextLog", "log") in kinds
     assert ("TimeSeries", ENTITIES["position"]) in kinds and ("TimeSeries", ENTITIES["attitude"]) in kinds
+    assert ("TimeSeries", ENTITIES["risk"]) in kinds and ("TimeSeries", ENTITIES["monitors"]) in kinds
+    assert ENTITIES["behaviour"].startswith("timeline/") and ENTITIES["dependability"].startswith("log/"), \
+        "the behaviour lane and its text are under the lanes' and the events' views"
+
+
+def test_dependability_risk_monitors_behaviour_lane_and_text(flight):
+    static, rows = read_rrd(flight[0])
+    commanded = list(range(TAKEOFF, FRAMES))
+    assert static[ENTITIES["risk"]]["SeriesLines:names"] == ["total risk", "P(critical)", "P(collision)", "P(miss)",
+                                                             "P(unresponsive)", "P(perception)"] == list(RISK_SERIES)
+    assert static[ENTITIES["monitors"]]["SeriesLines:names"] == list(MONITOR_SERIES)
+    assert len(MONITOR_SERIES) == len(MONITORS) and all(m in n for m, n in zip(MONITORS, MONITOR_SERIES))
+    risks, monitors = rows[ENTITIES["risk"]], rows[ENTITIES["monitors"]]
+    assert [r["frame"] for r in risks] == [r["frame"] for r in monitors] == commanded, "one row per tick"
+    for i, rr_, mr in zip(commanded, risks, monitors):
+        r = risk(i)
+        assert rr_["Scalars:scalars"] == pytest.approx([r.total, r.p[CRITICAL], r.p["collision"], r.p["miss"],
+                                                        r.p["unresponsive"], r.p["perception"]])
+        assert mr["Scalars:scalars"] == pytest.approx([readout(i).p[m] for m in MONITORS])
+    assert risks[1]["Scalars:scalars"][0] == pytest.approx(0.03 * 5 * 0.5), "total: the highest hazard risk"
+
+    lane = [(r["frame"], r["StateChange:state"][0]) for r in rows[ENTITIES["behaviour"]]]
+    assert lane == [(4, "fly"), (6, "cautious"), (7, "fly"), (8, "hover"), (10, "fly"), (11, "failsafe")]
+    assert set(static[ENTITIES["behaviour"]]["StateConfiguration:values"]) == set(BEHAVIOURS)
+    assert len(static[ENTITIES["behaviour"]]["StateConfiguration:colors"]) == len(BEHAVIOURS)
+
+    text = [(r["frame"], r["TextLog:level"][0], r["TextLog:text"][0]) for r in rows[ENTITIES["dependability"]]]
+    assert [(f, lvl) for f, lvl, _ in text] == [(4, "INFO"), (6, "WARN"), (7, "INFO"), (8, "WARN"), (10, "INFO"),
+                                                (11, "ERROR")], f"on change of behaviour only: {text}"
+    lines = {f: t for f, _, t in text}
+    assert lines[6].startswith("cautious") and "slow: vx std 6 > 1" in lines[6], "the decision's text"
+    assert lines[8].startswith("hover") and "hold: vx std 8 > 1" in lines[8]
+    assert lines[11].startswith("failsafe") and "land" in lines[11]
+
+
+def test_malformed_dependability_ticks_never_raise(tmp_path):
+    errors = []
+    path = tmp_path / "f.rrd"
+    good = Tick("hover", Decision(np.zeros(4), "hold", ("risk 0.7",)), readout(1), risk(1), None, True)
+    partial = Readout({m: 0.1 for m in MONITORS if m != "system"}, {})
+    with FlightLog(path, "gatepilot-test", on_error=errors.append) as fl:
+        fl.set_time(0, 0.0)
+        fl.log_dependability(object())                                            # no fields at all
+        fl.log_dependability(None)
+        fl.log_dependability(Tick("fly", good.decision, partial, risk(1)))        # a monitor missing
+        fl.log_dependability(Tick("dance", good.decision, readout(1), risk(1)))   # no such behaviour
+        fl.log_dependability(Tick("fly", good.decision, readout(1), Risk({}, {})))   # no hazards
+        fl.set_time(1, 0.05)
+        fl.log_dependability(good)
+    assert fl.rejected == {"dependability": 5} and len(errors) == 1 and "cannot log dependability" in errors[0]
+    assert fl.failed is None
+    seen = frames_by_entity(path)
+    for key in ("risk", "monitors", "behaviour", "dependability"):
+        assert seen[ENTITIES[key]] == {1}, f"{key}: only the good tick"
 
 
 def test_path_storage_stays_linear_in_the_flight(tmp_path):
@@ -216,6 +293,7 @@ def test_bad_path_is_reported_once_and_never_raises(bad):
         fl.set_time(i, 0.05 * i)
         fl.log_image(np.zeros((8, 8, 3), np.uint8))
         fl.log_decision(Decision(np.zeros(4), "hold", ("camera stale",)), "offboard")
+        fl.log_dependability(Tick("hover", Decision(np.zeros(4), "hold"), readout(i), risk(i)))
         fl.log_telemetry([0, 0, 0], [0, 0, 0], "HOLD", False)
         fl.log_track(circle_track())
         fl.log_event({"kind": "crash"})
@@ -317,6 +395,7 @@ def test_no_sink_is_a_quiet_no_op():
     fl.log_image(np.zeros((8, 8, 3), np.uint8))
     fl.log_track(circle_track())
     fl.log_event({"kind": "crash"})
+    fl.log_dependability(object())
     fl.close()
     assert fl.failed is None and not fl.enabled and fl.rejected == {}
 

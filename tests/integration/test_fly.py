@@ -106,3 +106,26 @@ def test_shipped_model_flies_8_gates_of_the_noise_free_track_in_lockstep(tmp_pat
     _, rows = read_rrd(rrd_path(out))
     labels = rows[ENTITIES["markers"]][-1]["Points3D:labels"]
     assert sum(lbl.startswith("gate_passed") for lbl in labels) >= 8, "a marker where each gate was passed"
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.skipif(bool(missing_weights(FLYING_MODEL, DEFAULT_WEIGHTS)),
+                    reason=f"no shipped {FLYING_MODEL} weights in {DEFAULT_WEIGHTS.name}/")
+def test_the_daemon_runs_the_dependability_framework_in_sitl(tmp_path):
+    """[dependability] on: the companion process ticks the same framework as the in-process campaign on every
+    commanded frame, and its .rrd carries the risk, the monitors and the behaviour lane for each of them."""
+    from companion.dependability import DependabilityConfig, framework_files
+    if not all(p.is_file() for p in framework_files(DependabilityConfig(), FLYING_MODEL)):
+        pytest.skip("no fitted dependability framework for M0 (python -m models dependability fit)")
+    mission = default_mission_with_free_ports(tmp_path, referee={"max_gates": 2}, model={"name": FLYING_MODEL},
+                                              dependability={"enabled": True})
+    r = run_fly(mission, timeout=380)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-4000:]
+    assert summary(out)["kind"] == "summary"
+    seen = frames_by_entity(rrd_path(out))
+    commanded = seen[ENTITIES["risk"]]
+    assert commanded and commanded == seen[ENTITIES["monitors"]]
+    assert min(commanded) in seen[ENTITIES["behaviour"]], "the behaviour lane starts with the first tick"
+    assert commanded <= flown_frames(seen), "the framework ticks on frames with a prediction"
+    assert len(commanded) >= 30, "it ticked on every commanded frame of the flight to gate 2"

@@ -1,0 +1,292 @@
+"""The dependability framework's parts on cases whose answer is known: the risk network's posterior against
+enumeration of its joint distribution, the tables it learns from data, the tree's choice in each situation, the
+[dependability] table, and the mission pilot's safe stop."""
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import load_config
+from companion.dependability import DependabilityConfig, DependabilityError, load_framework
+from companion.dependability.behaviours import Arbiter, FrameInputs
+from companion.dependability.framework import Dependability
+from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, Calibration, MonitorParams, Monitors,
+                                              Readout, SystemState, fit_monitors, multimodality)
+from companion.dependability.risk import CRITICAL, HAZARD_NODE, HAZARDS, LEARNED, RiskModel, learn_network, structure
+from companion.gating import Decision
+from companion.missionfile import MissionError
+from companion.pilot import Command, MissionPilot, Phase, PilotRules
+
+pytest.importorskip("pyagrum")
+pytest.importorskip("py_trees")
+
+
+def random_tables(seed: int):
+    """The network's structure with random tables (a case nothing was fitted to)."""
+    import pyagrum as gum
+    bn = structure()
+    rng = np.random.default_rng(seed)
+    for n in bn.names():
+        if n == CRITICAL:
+            continue
+        cpt = bn.cpt(n)
+        vals = rng.uniform(0.05, 1.0, cpt.domainSize()).reshape(-1, bn.variable(n).domainSize())
+        cpt.fillWith((vals / vals.sum(axis=1, keepdims=True)).reshape(-1).tolist())
+    for c, m in itertools.product(("no", "yes"), repeat=2):
+        bn.cpt(CRITICAL)[{"collision": c, "miss": m}] = [0.0, 1.0] if "yes" in (c, m) else [1.0, 0.0]
+    assert isinstance(bn, gum.BayesNet)
+    return bn
+
+
+def enumerate_posterior(bn, likelihood: dict[str, list[float]], target: str) -> float:
+    """P(target = yes | likelihood evidence) by summing the product of every table over every assignment (the
+    hand computation, with numpy: a table's array axes are its variables in reverse order)."""
+    names = sorted(bn.names())
+    letter = {n: chr(ord("a") + i) for i, n in enumerate(names)}
+    operands = []
+    for n in names:
+        cpt = bn.cpt(n)
+        operands += [cpt.toarray(), [letter[v] for v in reversed(cpt.names)]]
+    for n, lik in likelihood.items():
+        operands += [np.asarray(lik, dtype=float), [letter[n]]]
+    spec = ",".join("".join(sub) for sub in operands[1::2]) + "->" + letter[target]
+    joint = np.einsum(spec, *operands[0::2])
+    return float(joint[1] / joint.sum())
+
+
+def readout(**p) -> Readout:
+    return Readout({m: p.get(m, 0.5) for m in MONITORS}, {})
+
+
+def test_posterior_with_soft_evidence_matches_enumeration_and_pyagrum():
+    import pyagrum as gum
+    bn = random_tables(3)
+    model = RiskModel(bn)
+    r = readout(epistemic=0.9, ood=0.2, no_gate=0.7, system=0.1)
+    got = model.assess(r)
+    lik = {f"m_{m}": [1 - v, v] for m, v in r.p.items()}
+    ie = gum.ShaferShenoyInference(bn)
+    ie.setEvidence(lik)                   # a list of likelihoods per node: pyAgrum's soft evidence
+    ie.makeInference()
+    for h, node in (*HAZARD_NODE.items(), (CRITICAL, CRITICAL)):
+        assert got.p[h] == pytest.approx(enumerate_posterior(bn, lik, node), abs=1e-12)
+        assert got.p[h] == pytest.approx(ie.posterior(node)[1], abs=1e-12)
+    assert got.risk == {h: pytest.approx(got.p[h] * HAZARDS[h][0]) for h in HAZARDS}
+    assert got.total == max(got.risk.values())
+
+
+def test_unresponsive_posterior_by_hand():
+    """Only the system monitor speaks (every other likelihood is [0.5, 0.5], which is no evidence):
+    P(U | e) = 0.01 L1 / (0.01 L1 + 0.99 L0), L = P(e | U) with the analysis's 0.95 / 0.02."""
+    model = RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED}))
+    p = 0.8
+    l1, l0 = 0.05 * (1 - p) + 0.95 * p, 0.98 * (1 - p) + 0.02 * p
+    expected = 0.01 * l1 / (0.01 * l1 + 0.99 * l0)
+    assert model.assess(readout(system=p)).p["unresponsive"] == pytest.approx(expected, rel=1e-9)
+    assert model.assess(readout(system=1.0 - 1e-6)).p["unresponsive"] > 0.3
+
+
+def test_learned_tables_are_the_smoothed_frequencies():
+    rng = np.random.default_rng(0)
+    n = 4000
+    rows = {k: np.zeros(n, int) for k in LEARNED}
+    rows["collision"] = (rng.uniform(size=n) < 0.2).astype(int)
+    rows["m_epistemic"] = np.where(rows["collision"] == 1, rng.uniform(size=n) < 0.9,
+                                   rng.uniform(size=n) < 0.1).astype(int)
+    bn = learn_network(rows)
+    c = rows["collision"] == 1
+    for col, mask in (("yes", c), ("no", ~c)):
+        # parents: collision and miss (miss always "no" here); Laplace smoothing adds 1 to each of 2 states
+        want = (rows["m_epistemic"][mask].sum() + 1) / (mask.sum() + 2)
+        assert bn.cpt("m_epistemic")[{"collision": col, "miss": "no"}][1] == pytest.approx(want, rel=1e-9)
+    model = RiskModel(bn)
+    assert model.assess(readout(epistemic=0.95)).p["collision"] > model.assess(readout(epistemic=0.05)).p["collision"]
+
+
+def test_saved_network_round_trip_and_tampering(tmp_path):
+    model = RiskModel(random_tables(1), {"data": "test"})
+    path = tmp_path / "risk_M0.bifxml"
+    model.save(path)
+    again = RiskModel.load(path)
+    r = readout(aleatoric=0.7)
+    assert again.assess(r).p == pytest.approx(model.assess(r).p, abs=1e-5)   # BIFXML keeps 6 digits
+    path.write_text(path.read_text().replace("0.", "0.0", 1))
+    with pytest.raises(ValueError, match="sha256"):
+        RiskModel.load(path)
+
+
+# -- monitors ---------------------------------------------------------------------------------------
+
+def test_bimodality_coefficient_of_one_gaussian_a_uniform_and_two_modes():
+    one = multimodality(np.zeros((4, 4)), np.ones((4, 4)))
+    assert np.allclose(one, 1.0 / 3.0)
+    grid = np.linspace(-1.0, 1.0, 2001)[:, None].repeat(4, axis=1)      # a uniform, as many narrow components
+    assert np.allclose(multimodality(grid, np.full_like(grid, 1e-12)), 5.0 / 9.0, atol=1e-3)
+    two = np.array([[-1.0] * 4, [1.0] * 4] * 8)
+    assert np.all(multimodality(two, np.full_like(two, 0.01)) > 0.95)
+
+
+def synthetic_params() -> MonitorParams:
+    rng = np.random.default_rng(1)
+    n = 600
+    f = rng.normal(0.0, 1.0, (n, len(FEATURES)))
+    f[:, 11:19] = np.abs(f[:, 11:19]) * 0.1           # stds
+    f[:, 19:23] = rng.uniform(0, 0.2, (n, 4))          # multimodality
+    f[:, 23] = np.abs(f[:, 23])
+    views = (f[:, 0] > 1.0) * 0 + (f[:, 0] <= 1.0) * 1 + (f[:, 0] < -1.0) * 1
+    views = np.where(f[:, 0] > 1.0, 0, np.where(f[:, 0] < -1.0, 2, 1))
+    return fit_monitors(f, np.ones(n, bool), views, "M0", {"data": "synthetic"}), f
+
+
+def test_fitted_monitors_flag_what_they_were_fitted_against(tmp_path):
+    params, f = synthetic_params()
+    mon = Monitors(params)
+    p = mon.probabilities(f)
+    for k in CALIBRATED:                               # centred at the 95th percentile of nominal frames
+        assert 0.03 < np.mean(p[k] >= 0.5) < 0.07, k
+    far = f[:1].copy()
+    far[0, :10] = 8.0                                  # a latent far from every fitted one
+    assert mon.probabilities(far)["ood"][0] > 0.99
+    assert np.mean(p["no_gate"][f[:, 0] > 1.5] > 0.5) > 0.9
+    assert np.mean(p["several_gates"][f[:, 0] < -1.5] > 0.5) > 0.9
+    path = tmp_path / "monitors_M0.json"
+    params.save(path)
+    assert MonitorParams.load(path) == params
+    path.write_text(path.read_text().replace('"latent_mean"', '"latent_meen"'))
+    with pytest.raises(ValueError, match="monitors_M0.json.*latent_mean"):
+        MonitorParams.load(path)
+
+
+def test_system_monitor_rules():
+    mon = Monitors(synthetic_params()[0], camera_period_s=0.1, altitude_band=(0.5, 10.0))
+    assert mon.system_p(SystemState(0.1))[0] < 0.01
+    assert mon.system_p(SystemState(0.5))[0] > 0.99
+    assert mon.system_p(SystemState(0.1, connected=False))[0] == 1.0
+    assert mon.system_p(SystemState(0.1, altitude_m=12.0))[0] >= 0.9
+
+
+def test_an_unreadable_prediction_violates_every_model_monitor():
+    mon = Monitors(synthetic_params()[0])
+    r = mon.read(None, SystemState(None))
+    assert all(r.p[k] == 1.0 for k in MONITORS if k not in ("several_gates", "system"))
+
+
+# -- behaviour tree ------------------------------------------------------------------------------------
+
+CFG = DependabilityConfig(enabled=True, cautious_risk=0.3, cautious_factor=0.5, hover_risk=0.6, search_p=0.8,
+                          search_yaw_rate=0.4, failsafe_after_s=2.0, unresponsive_p=0.5)
+SP = np.array([2.0, 0.2, -0.1, 0.3])
+
+
+def inputs(t=10.0, risk=0.0, unresp=0.0, no_gate=0.0, side=1.0, since=None) -> FrameInputs:
+    return FrameInputs(t, SP, risk, unresp, no_gate, side, since)
+
+
+@pytest.mark.parametrize("case, behaviour, setpoint, end", [
+    (dict(), "fly", SP, False),
+    (dict(risk=0.35), "cautious", SP * 0.5, False),
+    (dict(risk=0.7), "hover", np.zeros(4), False),
+    (dict(no_gate=0.9, side=-1.0), "search", [0, 0, 0, -0.4], False),
+    (dict(no_gate=0.9, risk=0.9), "search", [0, 0, 0, 0.4], False),          # search comes before hover
+    (dict(risk=0.7, since=7.9), "failsafe", np.zeros(4), True),               # stopped for 2.1 s
+    (dict(unresp=0.6), "failsafe", np.zeros(4), True),
+])
+def test_tree_chooses_per_situation(case, behaviour, setpoint, end):
+    name, out = Arbiter(CFG.tree_params()).tick(inputs(**case))
+    assert name == behaviour
+    assert np.allclose(out.setpoint, setpoint)
+    assert out.end is end
+
+
+class FixedRisk:
+    """A risk model giving a scripted total risk per call (the tree's timing is under test, not the network)."""
+
+    def __init__(self, totals):
+        self.totals = list(totals)
+
+    def assess(self, r):
+        from companion.dependability.risk import Risk
+        t = self.totals.pop(0)
+        return Risk({"collision": t, "miss": 0.0, "unresponsive": 0.0, "perception": 0.0, CRITICAL: t},
+                    {"collision": t, "miss": 0.0, "unresponsive": 0.0, "perception": 0.0})
+
+
+class FixedMonitors:
+    def read(self, prediction, system):
+        return readout(no_gate=0.0)
+
+
+def test_framework_counts_interventions_and_fails_safe_after_failsafe_after_s():
+    risks = [0.0, 0.7, 0.7, 0.0] + [0.35] * 30 + [0.7] * 40
+    fw = Dependability(CFG, FixedMonitors(), FixedRisk(risks))
+    dec = Decision(SP.copy(), "pass")
+    ticks = [fw.tick(i / 10.0, dec, None) for i in range(len(risks))]
+    names = [t.behaviour for t in ticks]
+    assert names[:6] == ["fly", "hover", "hover", "fly", "cautious", "cautious"]
+    assert fw.interventions == 2                     # fly -> hover, fly -> cautious (-> hover is the same one)
+    ends = [i for i, t in enumerate(ticks) if t.end]
+    assert ends and ends[0] == 34 + 20               # cautious never fails safe; hovering from 3.4 s: at 5.4 s
+    assert ticks[ends[0]].end == "land"
+    assert fw.peak_risk == 0.7
+
+
+def test_mission_pilot_ends_in_a_safe_stop_when_the_framework_says_so():
+    risks = [0.9] * 100
+    fw = Dependability(CFG, FixedMonitors(), FixedRisk(risks))
+    rules = PilotRules(offboard_after_s=0.1, takeoff_altitude_m=1.0)
+    pilot = MissionPilot(rules, lambda img, alt: (Decision(SP.copy(), "pass"), None), dependability=fw)
+    steps = [pilot.frame(np.zeros((64, 64, 3), np.uint8), i / 10.0, 1.0) for i in range(40)]
+    flown = [s for s in steps if s.command is not Command.NONE]
+    assert flown[0].command is Command.START_OFFBOARD and flown[0].setpoint == [0.0, 0.0, 0.0, 0.0]
+    assert flown[0].phase is Phase.UNCERTAIN
+    end = next(s.end for s in steps if s.end is not None)
+    assert end.reason == "safe_stop" and end.action == "land"
+    assert pilot.phase is Phase.ENDED
+
+
+# -- the [dependability] table --------------------------------------------------------------------------
+
+def write_mission(tmp_path: Path, table: str) -> Path:
+    p = tmp_path / "m.toml"
+    p.write_text(f"name = 'm'\n[dependability]\n{table}\n")
+    return p
+
+
+def test_dependability_table_is_read_and_shown(tmp_path):
+    cfg = load_config(write_mission(tmp_path, "cautious_risk = 0.2\nfailsafe_action = 'hold'"))
+    assert cfg.dependability.cautious_risk == 0.2 and cfg.dependability.failsafe_action == "hold"
+    assert cfg.dependability.enabled is False and cfg.framework() is None
+    assert "dependability.cautious_risk = 0.2" in cfg.describe()
+
+
+@pytest.mark.parametrize("table, field", [
+    ("enabled = 1", "dependability.enabled"),
+    ("cautious_risk = 1.5", "dependability.cautious_risk"),
+    ("hover_risk = 0.1", "dependability.hover_risk"),
+    ("failsafe_action = 'crash'", "dependability.failsafe_action"),
+    ("threshold = 0.2", "dependability.threshold"),
+])
+def test_bad_dependability_fields_are_named(tmp_path, table, field):
+    with pytest.raises(MissionError, match=field.replace(".", r"\.")):
+        load_config(write_mission(tmp_path, table))
+
+
+def test_enabled_without_fitted_files_is_refused_before_flight(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(MissionError, match="no fitted monitors_M0.json"):
+        load_config(write_mission(tmp_path, "enabled = true\nparams_dir = 'empty'"))
+    with pytest.raises(DependabilityError, match="no fitted"):
+        load_framework(DependabilityConfig(enabled=True, params_dir=str(tmp_path / "empty")), "M0", 0.1, (0.5, 10))
+
+
+def test_framework_refuses_parameters_fitted_for_another_model(tmp_path):
+    params, _ = synthetic_params()
+    params.save(tmp_path / "monitors_M4.json")
+    RiskModel(random_tables(0)).save(tmp_path / "risk_M4.bifxml")
+    with pytest.raises(DependabilityError, match="fitted for M0, not M4"):
+        load_framework(DependabilityConfig(enabled=True, params_dir=str(tmp_path)), "M4", 0.1, (0.5, 10))
+    assert math.isfinite(Calibration(0.0, 1.0).p(0.0))

@@ -1,0 +1,86 @@
+"""The shipped, fitted dependability framework on real frames and in a real in-process flight: monitors whose
+verdict is known (a gate straight ahead, no gate in view, a blacked-out frame), and a camera blackout that the
+framework ends in a safe stop where the same flight without it loses the track."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.dependability import DependabilityConfig, framework_files, load_framework
+from companion.dependability.monitors import SystemState
+
+pytest.importorskip("pyagrum")
+pytest.importorskip("py_trees")
+FITTED = all(p.is_file() for p in framework_files(DependabilityConfig(), "M0"))
+pytestmark = pytest.mark.skipif(not FITTED, reason="no fitted framework for M0 in models/weights/dependability "
+                                                   "(python -m models dependability fit)")
+
+
+@pytest.fixture(scope="module")
+def m0():
+    from models.navigation import load_model
+    return load_model("M0", seed=0)
+
+
+@pytest.fixture(scope="module")
+def framework():
+    return load_framework(DependabilityConfig(enabled=True), "M0", 1.0 / 15.0, (0.5, 10.0))
+
+
+def frame(yaw_offset_rad: float, gates_in_view: int) -> np.ndarray:
+    """The noise-free circle's start pose at 2 m, turned by the offset; the simulator's ground truth is checked."""
+    from sim_bridge.camera import Renderer
+    from sim_bridge.world import make_track
+    track = make_track("circle", 0)
+    yaw = track.start_yaw_rad + yaw_offset_rad
+    n, e, _ = track.start_ned
+    pos, q = np.array([n, e, -2.0]), (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    renderer = Renderer(track)
+    assert len(renderer.visible_gates(pos, q)) == gates_in_view
+    return renderer.render(pos, q)
+
+
+def read(m0, framework, image):
+    m0.reseed(0)
+    return framework.monitors.read(m0.predict(image), SystemState(1.0 / 15.0, True, 2.0))
+
+
+def test_gate_context_monitor_on_frames_whose_answer_is_known(m0, framework):
+    ahead = read(m0, framework, frame(0.0, 3))                   # gate 0 straight ahead, gates 1 and 2 beyond
+    away = read(m0, framework, frame(np.radians(240.0), 0))     # turned away from the circle
+    assert ahead.p["no_gate"] < 0.2, ahead.p
+    assert away.p["no_gate"] > 0.8, away.p
+    assert ahead.p["system"] < 0.05
+
+
+def test_a_blacked_out_frame_is_out_of_distribution(m0, framework):
+    black = read(m0, framework, np.zeros((64, 64, 3), np.uint8))
+    normal = read(m0, framework, frame(0.0, 3))
+    assert black.p["latent"] > 0.9 > normal.p["latent"], (black.p, normal.p)
+    assert framework.risk.assess(black).p["perception"] > framework.risk.assess(normal).p["perception"]
+
+
+def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track():
+    from companion.dependability.monitors import Readout  # noqa: F401  (the framework's types, in flight)
+    from experiments.campaign.config import load_campaign
+    from experiments.campaign.trial import trial_pilot, trial_track
+    from experiments.inprocess import fly_trial, perturbation
+    from sim_bridge.faults import ImageFault, ImageFaults
+
+    camp = load_campaign()
+    pert = perturbation(0, 0, 0, camp.start_position_m, camp.start_yaw_deg, camp.image_noise_std)
+    results = {}
+    for on in (False, True):
+        cfg = replace(camp, dependability=replace(camp.dependability, enabled=on))
+        pilot = trial_pilot(cfg, "M0", 0, 0, 0)
+        blackout = ImageFaults([ImageFault("blackout", 15.0, 10.0, 1)])
+        results[on] = fly_trial(trial_track(0, 0), pilot, cfg.flight, pert, frame_filter=blackout), pilot
+    off, _ = results[False]
+    on, pilot = results[True]
+    assert off.reason in ("crash", "miss"), off.detail
+    assert on.reason == "safe_stop", on.detail
+    assert 15.0 < on.sim_time_s < 25.0 + 1.0, "the framework stops during the blackout"
+    assert pilot.dependability.interventions >= 1
+    assert on.gates_passed >= off.gates_passed
