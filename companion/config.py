@@ -297,7 +297,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
 
 
 DEPENDABILITY_FIELDS = ("enabled", "params_dir", "cautious_risk", "cautious_factor", "hover_risk", "search_p",
-                        "search_yaw_rate", "failsafe_after_s", "failsafe_action", "unresponsive_p")
+                        "search_after_s", "search_yaw_rate", "failsafe_after_s", "failsafe_action", "unresponsive_p")
 
 
 def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfig:

@@ -189,6 +189,16 @@ def assess_frames(monitors: Monitors, risk: RiskModel, data: dict) -> dict[str, 
     return out
 
 
+def fault_kinds(data: dict) -> np.ndarray:
+    """Per frame, the camera fault active ("" when none)."""
+    kinds = np.full(len(data["t"]), "", dtype=object)
+    for i, tr in enumerate(data["trials"]):
+        for f in tr["faults"]:
+            m = (data["trial_id"] == i) & (data["t"] >= f["start_s"]) & (data["t"] < f["start_s"] + f["duration_s"])
+            kinds[m] = f["kind"]
+    return kinds
+
+
 def evaluate(monitors: Monitors, risk: RiskModel, data: dict, threshold: float) -> dict:
     """Monitor AUROCs on their own property and the risk estimator's quality on ``data`` (other validation
     tracks than the fitted ones)."""
@@ -203,6 +213,11 @@ def evaluate(monitors: Monitors, risk: RiskModel, data: dict, threshold: float) 
                "no_gate (no gate in view)": auroc(p["no_gate"][clean], views[clean] == 0),
                "several_gates (2+ gates in view)": auroc(p["several_gates"][clean], views[clean] >= 2),
                "multimodal (2+ gates in view)": auroc(s["multimodal"][clean], views[clean] >= 2)}}
+    kinds = fault_kinds(data)
+    for kind in sorted(set(kinds[data["shift"]])):
+        m = (kinds == kind) | ~data["shift"]
+        res["monitor_auroc"][f"ood ({kind})"] = auroc(s["ood"][m], kinds[m] == kind)
+        res["monitor_auroc"][f"latent ({kind})"] = auroc(s["latent"][m], kinds[m] == kind)
     critical = data["collision"] | data["miss"]
     for k in CALIBRATED:
         res["monitor_auroc"][f"{k} (crash or miss within 1 s)"] = auroc(s[k], critical)

@@ -151,7 +151,8 @@ def cmd_dependability(args) -> int:
         print(f"fitted monitors and risk network for {args.model} -> {args.out}")
         return 0
     fw = load_framework(DependabilityConfig(params_dir=args.out), args.model, 1.0 / 15.0, (0.5, 10.0))
-    res = dep.evaluate(fw.monitors, fw.risk, data, args.threshold)
+    threshold = args.threshold if args.threshold is not None else DependabilityConfig().hover_risk
+    res = dep.evaluate(fw.monitors, fw.risk, data, threshold)
     res["tracks"] = {"levels": list(cfg.levels), "seeds": list(seeds), "trials": cfg.trials}
     out = Path(args.eval_out)
     out.mkdir(parents=True, exist_ok=True)
@@ -195,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--workers", type=_positive, default=None)
     d.add_argument("--out", default=str(wt.DEFAULT_DIR / "dependability"), help="fitted files")
     d.add_argument("--eval-out", default="data/eval")
-    d.add_argument("--threshold", type=float, default=0.3, help="evaluate: the alarm threshold on the risk")
+    d.add_argument("--threshold", type=float, default=None,
+                   help="evaluate: the alarm threshold on the total risk (default: [dependability] hover_risk)")
     for p in (g, t, e, d):
         p.add_argument("--data-dir", default="data")
         p.add_argument("--seed", type=int, default=0)

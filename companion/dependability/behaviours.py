@@ -5,7 +5,8 @@ setpoint, the monitors and the risk.
       failsafe   a stop (hover or search, not ended by a second of flight) lasted failsafe_after_s, or the
                  vehicle is unresponsive -> the mission's
                  failsafe action (land / return / hold): the framework ends the flight in a safe state
-      search     no gate in view -> yaw in place toward the side the gate was last seen, hold altitude
+      search     no gate in view for search_after_s -> yaw in place toward the side the gate was last seen,
+                 hold altitude
       hover      risk at or above hover_risk -> hover and re-acquire (the pipeline keeps deciding)
       cautious   risk at or above cautious_risk -> the pipeline's setpoint slowed by cautious_factor
       fly        the pipeline's setpoint
@@ -32,6 +33,7 @@ class TreeParams:
     cautious_factor: float
     hover_risk: float
     search_p: float
+    search_after_s: float
     search_yaw_rate: float
     failsafe_after_s: float
     unresponsive_p: float
@@ -102,8 +104,14 @@ def build_tree(params: TreeParams):
             return Output(HOVER.copy(), "hold", f"failsafe: {why}", end=True)
 
     class Search(Situation):
+        lost_since: float | None = None        # since when no gate is in view
+
         def applies(self, f, p):
-            return f.p_no_gate >= p.search_p
+            if f.p_no_gate < p.search_p:
+                self.lost_since = None
+                return False
+            self.lost_since = f.t if self.lost_since is None else self.lost_since
+            return f.t - self.lost_since >= p.search_after_s
 
         def command(self, f, p):
             return Output(np.array([0.0, 0.0, 0.0, f.gate_side * p.search_yaw_rate]), "hold",

@@ -30,13 +30,18 @@ class DependabilityError(ValueError):
 
 @dataclass(frozen=True)
 class DependabilityConfig:
-    """The ``[dependability]`` table (every threshold is a risk = P x severity, or a probability)."""
+    """The ``[dependability]`` table (every threshold is a risk = P x severity, or a probability).
+
+    The defaults were chosen on validation tracks (seeds 300-305, levels 1 and 2, 3 trials, M0; README): slowing
+    down hurt these imitation-trained policies there (x0.6 everywhere: 20.3 -> 12.6 gates at level 1), so
+    cautious_risk = hover_risk and "cautious" never engages by default."""
     enabled: bool = False
     params_dir: str = ""               # "": models/weights/dependability
-    cautious_risk: float = 0.3
-    cautious_factor: float = 0.6
-    hover_risk: float = 0.6
-    search_p: float = 0.8              # P(no gate in view) that starts a search
+    cautious_risk: float = 0.07
+    cautious_factor: float = 0.8
+    hover_risk: float = 0.07
+    search_p: float = 0.6              # P(no gate in view) that, held for search_after_s, starts a search
+    search_after_s: float = 0.0       # 0.3 on validation: 5x fewer interventions, more misses, fewer gates
     search_yaw_rate: float = 0.5       # rad/s
     failsafe_after_s: float = 3.0      # a stop episode (hover / search, until RECOVERED_AFTER_S of flight) this
     #                                    long ends the flight with failsafe_action
@@ -52,6 +57,9 @@ class DependabilityConfig:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo < v <= hi:
                 raise DependabilityError(f"{k} must be a number in ({lo:g}, {hi:g}], got {v!r}")
+        v = self.search_after_s
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 10.0:
+            raise DependabilityError(f"search_after_s must be a number in [0, 10], got {v!r}")
         if self.hover_risk < self.cautious_risk:
             raise DependabilityError(f"hover_risk ({self.hover_risk}) must be >= cautious_risk ({self.cautious_risk})")
         if self.failsafe_action not in FAILSAFE_ACTIONS:
@@ -60,7 +68,7 @@ class DependabilityConfig:
 
     def tree_params(self) -> TreeParams:
         return TreeParams(self.cautious_risk, self.cautious_factor, self.hover_risk, self.search_p,
-                          self.search_yaw_rate, self.failsafe_after_s, self.unresponsive_p)
+                          self.search_after_s, self.search_yaw_rate, self.failsafe_after_s, self.unresponsive_p)
 
 
 def framework_files(config: DependabilityConfig, model: str) -> tuple[Path, Path]:

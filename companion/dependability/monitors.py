@@ -57,34 +57,39 @@ class MonitorError(ValueError):
     """Monitor parameters that cannot be used; the message names the file and the field."""
 
 
-def multimodality(means: np.ndarray, variances: np.ndarray) -> np.ndarray:
+def multimodality(means: np.ndarray, variances: np.ndarray, mean: np.ndarray | None = None) -> np.ndarray:
     """Per command, Sarle's bimodality coefficient (skewness^2 + 1) / kurtosis of the equal-weight mixture, from
     its exact moments: 1/3 for a Gaussian, 5/9 for a uniform, towards 1 for two separated modes (the paper's RQ3:
-    with several gates in view the mixture's mean steers between them)."""
-    d = means - means.mean(axis=0)
+    with several gates in view the mixture's mean steers between them). ``mean``: the mixture mean, if known."""
+    k = 1.0 / len(means)                 # sums, not np.mean: its overhead dominates at these sizes
+    d = means - (means.sum(axis=0) * k if mean is None else mean)
     d2 = d * d
-    m2, m3, m4 = np.mean([variances + d2, d * (3.0 * variances + d2),
-                          variances * (3.0 * variances + 6.0 * d2) + d2 * d2], axis=1)
-    m2 = np.maximum(m2, _VAR_FLOOR)
+    m2 = np.maximum((variances + d2).sum(axis=0) * k, _VAR_FLOOR)
+    m3 = (d * (3.0 * variances + d2)).sum(axis=0) * k
+    m4 = (variances * (3.0 * variances + 6.0 * d2) + d2 * d2).sum(axis=0) * k
     return (m3 * m3 / (m2 * m2 * m2) + 1.0) / (m4 / (m2 * m2))
 
 
 def frame_features(prediction) -> np.ndarray:
     """The raw features (``FEATURES``) of one models ``Prediction``; float64, finite for a finite prediction."""
-    z = np.asarray(prediction.latent, dtype=np.float64)
-    means = np.asarray(prediction.means, dtype=np.float64)
-    variances = np.asarray(prediction.variances, dtype=np.float64)
-    total = np.asarray(prediction.variance, dtype=np.float64)
-    ale = np.maximum(np.asarray(prediction.aleatoric, dtype=np.float64), _VAR_FLOOR)
-    epi = np.maximum(np.asarray(prediction.epistemic, dtype=np.float64), 0.0)
+    z, means = prediction.latent, prediction.means
     if z.ndim != 2 or z.shape[1] != LATENT_DIM or means.ndim != 2 or means.shape[1] != N_COMMANDS:
         raise ValueError(f"prediction has latent {z.shape} and means {means.shape}, expected [M, {LATENT_DIM}] "
                          f"and [K, {N_COMMANDS}]")
-    entropy = (float(np.sum(0.5 * np.log(np.var(z, axis=0) + 1e-6))) if z.shape[0] > 1
-               else LATENT_DIM * 0.5 * math.log(1e-6))
-    mi = float(np.sum(0.5 * np.log(np.maximum(total, _VAR_FLOOR) / ale)))
-    return np.concatenate([z.mean(axis=0), [entropy], np.sqrt(ale), np.sqrt(epi),
-                           multimodality(means, np.maximum(variances, 0.0)), [max(mi, 0.0)]])
+    out = np.empty(len(FEATURES))
+    zm = z.sum(axis=0, dtype=np.float64) / z.shape[0]
+    out[_LATENT] = zm
+    if z.shape[0] > 1:
+        dz = z - zm
+        out[_ENTROPY] = 0.5 * np.log((dz * dz).sum(axis=0) / z.shape[0] + 1e-6).sum()
+    else:
+        out[_ENTROPY] = LATENT_DIM * 0.5 * math.log(1e-6)
+    ale = np.maximum(prediction.aleatoric, _VAR_FLOOR)
+    out[_ALEATORIC] = np.sqrt(ale)
+    out[_EPISTEMIC] = np.sqrt(np.maximum(prediction.epistemic, 0.0))
+    out[_MULTIMODAL] = multimodality(means, np.maximum(prediction.variances, 0.0), prediction.mean)
+    out[_MI] = max(float(0.5 * np.log(np.maximum(prediction.variance, _VAR_FLOOR) / ale).sum()), 0.0)
+    return out
 
 
 @dataclass(frozen=True)

@@ -149,33 +149,37 @@ class RiskModel:
         for n in hidden:                   # a table's array axes are its variables in reverse order (pyAgrum)
             cpt = bn.cpt(n)
             ops += [cpt.toarray(), "".join(letter[v] for v in reversed(cpt.names))]
-        self._prior = np.einsum(",".join(ops[1::2]) + "->" + out, *ops[0::2])
-        self._messages = []                # per monitor: its table as [hidden..., 2], broadcastable to the joint
+        prior = np.einsum(",".join(ops[1::2]) + "->" + out, *ops[0::2])
+        shape = prior.shape
+        self._prior = prior.reshape(-1)
+        messages = []                      # per monitor: its table over the whole hidden joint, [states, 2]
         for n in self._monitor_nodes:
             cpt = bn.cpt(n)
             names = tuple(reversed(cpt.names))          # array axes
             if names[-1] != n:
                 raise RiskError(f"monitor node {n} must be a leaf of hidden parents")
-            a = cpt.toarray()
-            parents = [v for v in names[:-1]]
-            order = [parents.index(h) for h in hidden if h in parents] + [len(parents)]
-            a = np.transpose(a, order)
-            shape = [bn.variable(h).domainSize() if h in parents else 1 for h in hidden] + [2]
-            self._messages.append(a.reshape(shape))
-        self._axis = {h: hidden.index(HAZARD_NODE.get(h, h)) for h in (*HAZARDS, CRITICAL)}
+            parents = list(names[:-1])
+            a = np.transpose(cpt.toarray(), [parents.index(h) for h in hidden if h in parents] + [len(parents)])
+            a = a.reshape([shape[i] if h in parents else 1 for i, h in enumerate(hidden)] + [2])
+            messages.append(np.broadcast_to(a, shape + (2,)).reshape(-1, 2))
+        self._messages = np.stack(messages)             # [monitors, states, 2]
+        targets = (*HAZARDS, CRITICAL)
+        yes = np.zeros(shape + (len(targets),))
+        for j, h in enumerate(targets):
+            idx = [slice(None)] * len(hidden) + [j]
+            idx[hidden.index(HAZARD_NODE.get(h, h))] = 1
+            yes[tuple(idx)] = 1.0
+        self._yes = yes.reshape(-1, len(targets))       # [states, targets]: 1 where the target is "yes"
+        self._targets = targets
 
     def assess(self, readout: Readout) -> Risk:
-        joint = self._prior
-        for m, table in zip(MONITORS, self._messages):
-            p = readout.p[m]
-            p = 0.5 if not math.isfinite(p) else min(max(p, 1e-6), 1.0 - 1e-6)
-            joint = joint * (table[..., 0] * (1.0 - p) + table[..., 1] * p)
-        total = joint.sum()
-        p = {}
-        for h, ax in self._axis.items():
-            yes = joint.take(1, axis=ax).sum()
-            p[h] = float(yes / total)
-        return Risk(p, {h: p[h] * HAZARDS[h][0] for h in HAZARDS})
+        p = np.array([readout.p[m] for m in MONITORS], dtype=float)
+        p = np.where(np.isfinite(p), np.clip(p, 1e-6, 1.0 - 1e-6), 0.5)
+        likelihood = self._messages[:, :, 0] * (1.0 - p)[:, None] + self._messages[:, :, 1] * p[:, None]
+        joint = self._prior * np.prod(likelihood, axis=0)
+        post = (joint @ self._yes) / joint.sum()
+        out = dict(zip(self._targets, post.tolist()))
+        return Risk(out, {h: out[h] * HAZARDS[h][0] for h in HAZARDS})
 
     def save(self, path: str | Path) -> None:
         """The network as BIFXML and its card (JSON beside it, with the file's sha256)."""

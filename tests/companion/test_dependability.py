@@ -178,6 +178,7 @@ def test_an_unreadable_prediction_violates_every_model_monitor():
 # -- behaviour tree ------------------------------------------------------------------------------------
 
 CFG = DependabilityConfig(enabled=True, cautious_risk=0.3, cautious_factor=0.5, hover_risk=0.6, search_p=0.8,
+                          search_after_s=0.0,
                           search_yaw_rate=0.4, failsafe_after_s=2.0, unresponsive_p=0.5)
 SP = np.array([2.0, 0.2, -0.1, 0.3])
 
@@ -257,16 +258,16 @@ def write_mission(tmp_path: Path, table: str) -> Path:
 
 
 def test_dependability_table_is_read_and_shown(tmp_path):
-    cfg = load_config(write_mission(tmp_path, "cautious_risk = 0.2\nfailsafe_action = 'hold'"))
-    assert cfg.dependability.cautious_risk == 0.2 and cfg.dependability.failsafe_action == "hold"
+    cfg = load_config(write_mission(tmp_path, "cautious_risk = 0.05\nfailsafe_action = 'hold'"))
+    assert cfg.dependability.cautious_risk == 0.05 and cfg.dependability.failsafe_action == "hold"
     assert cfg.dependability.enabled is False and cfg.framework() is None
-    assert "dependability.cautious_risk = 0.2" in cfg.describe()
+    assert "dependability.cautious_risk = 0.05" in cfg.describe()
 
 
 @pytest.mark.parametrize("table, field", [
     ("enabled = 1", "dependability.enabled"),
     ("cautious_risk = 1.5", "dependability.cautious_risk"),
-    ("hover_risk = 0.1", "dependability.hover_risk"),
+    ("hover_risk = 0.05", "dependability.hover_risk"),              # below cautious_risk (0.07)
     ("failsafe_action = 'crash'", "dependability.failsafe_action"),
     ("threshold = 0.2", "dependability.threshold"),
 ])
@@ -290,3 +291,11 @@ def test_framework_refuses_parameters_fitted_for_another_model(tmp_path):
     with pytest.raises(DependabilityError, match="fitted for M0, not M4"):
         load_framework(DependabilityConfig(enabled=True, params_dir=str(tmp_path)), "M4", 0.1, (0.5, 10))
     assert math.isfinite(Calibration(0.0, 1.0).p(0.0))
+
+
+def test_search_waits_for_the_gate_to_stay_out_of_view_for_search_after_s():
+    from dataclasses import replace as dc_replace
+    arbiter = Arbiter(dc_replace(CFG, search_after_s=0.3).tree_params())
+    seen = [(t, ng, arbiter.tick(inputs(t=t, no_gate=ng))[0]) for t, ng in
+            [(0.0, 0.9), (0.2, 0.9), (0.33, 0.9), (0.4, 0.1), (0.47, 0.9), (0.6, 0.9), (0.8, 0.9)]]
+    assert [b for _, _, b in seen] == ["fly", "fly", "search", "fly", "fly", "fly", "search"], seen

@@ -62,8 +62,8 @@ def test_a_blacked_out_frame_is_out_of_distribution(m0, framework):
     assert framework.risk.assess(black).p["perception"] > framework.risk.assess(normal).p["perception"]
 
 
-def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track():
-    from companion.dependability.monitors import Readout  # noqa: F401  (the framework's types, in flight)
+@pytest.mark.parametrize("start_s", [10.0, 13.0])
+def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track(start_s):
     from experiments.campaign.config import load_campaign
     from experiments.campaign.trial import trial_pilot, trial_track
     from experiments.inprocess import fly_trial, perturbation
@@ -75,12 +75,12 @@ def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track():
     for on in (False, True):
         cfg = replace(camp, dependability=replace(camp.dependability, enabled=on))
         pilot = trial_pilot(cfg, "M0", 0, 0, 0)
-        blackout = ImageFaults([ImageFault("blackout", 15.0, 10.0, 1)])
+        blackout = ImageFaults([ImageFault("blackout", start_s, 8.0, 1)])
         results[on] = fly_trial(trial_track(0, 0), pilot, cfg.flight, pert, frame_filter=blackout), pilot
     off, _ = results[False]
     on, pilot = results[True]
     assert off.reason in ("crash", "miss"), off.detail
     assert on.reason == "safe_stop", on.detail
-    assert 15.0 < on.sim_time_s < 25.0 + 1.0, "the framework stops during the blackout"
+    assert start_s < on.sim_time_s < start_s + 8.0, "the framework stops during the blackout"
     assert pilot.dependability.interventions >= 1
     assert on.gates_passed >= off.gates_passed
