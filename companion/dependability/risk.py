@@ -135,8 +135,8 @@ class RiskModel:
     Every monitor node is a leaf whose parents are hidden nodes, so the network compiles (once, from its pyAgrum
     tables) into the prior joint of the hidden nodes (96 states) and one table per monitor: a frame's posterior
     is that joint times each monitor's likelihood message, normalised. The same posteriors as pyAgrum's junction
-    tree (tests/companion/test_dependability.py compares both and a full enumeration), about 20x faster here
-    (bench/bench_dependability.py)."""
+    tree (tests/companion/test_dependability.py compares both and a full enumeration), 0.11 ms per frame here
+    against 1.70 ms for pyAgrum's Shafer-Shenoy inference (README)."""
 
     def __init__(self, bn, card: dict | None = None):
         self.bn = bn
