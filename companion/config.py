@@ -62,6 +62,8 @@ class FailsafeConfig:
     uncertain: str = "land"         # gating says hold for uncertain_for_s in a row
     uncertain_for_s: float = 3.0
     mission_end: str = "land"       # max gates or max duration reached
+    pipeline_hover_s: float = 0.3   # offboard and no decision for this long (a hung pipeline): hover
+    pipeline_hold_s: float = 0.8    # ... for this long: stop offboard (Hold), before PX4's COM_OF_LOSS_T (1 s)
 
 
 @dataclass(frozen=True)
@@ -259,11 +261,17 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
                            Limits(tuple(b[0] for b in bands), tuple(b[1] for b in bands),
                                   _band(s, "altitude_m", d.altitude, 0.0, 500.0)))
 
-    s = root.sub("failsafe", ["camera_lost", "uncertain", "uncertain_for_s", "mission_end"])
+    s = root.sub("failsafe", ["camera_lost", "uncertain", "uncertain_for_s", "mission_end", "pipeline_hover_s",
+                              "pipeline_hold_s"])
     failsafe = FailsafeConfig(s.choice("camera_lost", "hold", END_ACTIONS),
                               s.choice("uncertain", "land", END_ACTIONS),
                               s.number("uncertain_for_s", 3.0, 0.0, 600.0),
-                              s.choice("mission_end", "land", END_ACTIONS))
+                              s.choice("mission_end", "land", END_ACTIONS),
+                              s.number("pipeline_hover_s", 0.3, 0.05, 60.0),
+                              s.number("pipeline_hold_s", 0.8, 0.1, 600.0))
+    if failsafe.pipeline_hold_s <= failsafe.pipeline_hover_s:
+        raise s.error("pipeline_hold_s", f"must be > pipeline_hover_s ({failsafe.pipeline_hover_s}), "
+                                         f"got {failsafe.pipeline_hold_s}")
 
     s = root.sub("logging", ["rrd", "live_url", "app_id", "jpeg_quality"])
     live = s.string("live_url", "")
@@ -343,7 +351,7 @@ def limits_table(lim: MissionLimits) -> dict:
 def failsafe_table(f: FailsafeConfig) -> dict:
     """The [failsafe] table of ``f``."""
     return {"camera_lost": f.camera_lost, "uncertain": f.uncertain, "uncertain_for_s": f.uncertain_for_s,
-            "mission_end": f.mission_end}
+            "mission_end": f.mission_end, "pipeline_hover_s": f.pipeline_hover_s, "pipeline_hold_s": f.pipeline_hold_s}
 
 
 def dependability_table(d: DependabilityConfig) -> dict:

@@ -27,6 +27,7 @@ import numpy as np
 
 from companion import notify, wire
 from companion.config import CompanionConfig
+from companion.deadline import PipelineDeadline
 from companion.dependability import DependabilityError
 from companion.pilot import Command, End, MissionPilot, Phase, PilotError, Step, model_decider
 from models.catalog import missing_weights
@@ -165,6 +166,7 @@ class Daemon:
         self.pilot: MissionPilot | None = None
         self.flog = None
         self.link = None
+        self.deadline: PipelineDeadline | None = None
         self.bus: Bus | None = None
         self.offboard = False               # what the vehicle was told (the pilot says what it should be)
         self._phase: Phase | None = None    # the last phase published
@@ -268,6 +270,9 @@ class Daemon:
         except LinkError as e:
             raise DaemonError(str(e)) from None
         rules = cfg.pilot_rules()
+        f = cfg.failsafe
+        self.deadline = PipelineDeadline(f.pipeline_hover_s, f.pipeline_hold_s, self._deadline_hover,
+                                         self._deadline_hold).start()
         self.pilot = MissionPilot(rules, model_decider(self.model, rules), resumed=in_air, dependability=framework)
         self._fly()
         self._end()
@@ -304,9 +309,11 @@ class Daemon:
                 step = self.pilot.no_frame(self.bus.feed.seconds_since_frame())
                 if step is not None:
                     self._apply(step)
+                self._beat()
                 continue
             header, image = frame
             self._frame(header, image, header.stamp_ns / 1e9)
+            self._beat()
         if self.stop_requested:
             self.event("signal: stopping offboard (Hold)")
             self.end_reason = "signal"
@@ -347,6 +354,7 @@ class Daemon:
         except LinkError as e:
             raise DaemonError(str(e)) from None
         self.offboard = True
+        self.deadline.arm()
 
     def _send(self, setpoint: list[float]) -> None:
         from companion.vehicle_link import LinkError
@@ -429,6 +437,8 @@ class Daemon:
     def _stop_offboard(self) -> None:
         from companion.vehicle_link import LinkError
 
+        if self.deadline is not None:
+            self.deadline.disarm()
         if not self.offboard:
             return
         try:
@@ -437,6 +447,30 @@ class Daemon:
         except LinkError as e:
             self.event(f"offboard stop failed: {e}", "ERROR")
         self.offboard = False
+
+    def _beat(self) -> None:
+        """The loop is alive (a frame decided, or its absence handled); after the deadline's Hold, restart."""
+        if self.deadline.beat() == "hold":
+            self.offboard = False
+            self.pilot.pipeline_stalled()
+            self.event("pipeline back after the deadline's Hold: restarting offboard at the next frame", "WARN")
+
+    def _deadline_hover(self, late_s: float) -> None:
+        """The deadline's thread: replace the setpoint MAVSDK keeps resending by a hover."""
+        self.event(f"pipeline deadline: no decision for {late_s:.2f} s -> hover", "ERROR")
+        self._send([0.0, 0.0, 0.0, 0.0])
+
+    def _deadline_hold(self, late_s: float) -> None:
+        """The deadline's thread: stop offboard (Hold) before the autopilot's offboard-loss failsafe would."""
+        from companion.vehicle_link import LinkError
+
+        text = f"pipeline deadline: no decision for {late_s:.2f} s -> Hold"
+        self.event(text, "ERROR")
+        notify.status(text)
+        try:
+            self.link.hold()
+        except LinkError as e:
+            self.event(f"Hold failed: {e}", "ERROR")
 
     def _wait_landed(self) -> None:
         """Ack frames (no setpoint) until the vehicle is on the ground, bounded in sim and wall time."""
@@ -474,6 +508,8 @@ class Daemon:
         self._flush_events()
 
     def _close(self) -> None:
+        if self.deadline is not None:
+            self.deadline.close()
         if self.flog is not None:
             if not self._time_set:
                 self.flog.set_time(0, 0.0)       # every entry on the frame timeline, even without a frame

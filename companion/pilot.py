@@ -252,6 +252,12 @@ class MissionPilot:
             return [(f"link back with the vehicle in {flight_mode}: restarting offboard", "WARN")]
         return []
 
+    def pipeline_stalled(self) -> None:
+        """The daemon's pipeline deadline stopped offboard (Hold) while no decision came: the next frame restarts
+        offboard without waiting for the take-off."""
+        if self.offboard:
+            self.phase, self._why_offboard = Phase.HELD, "pipeline back"
+
     # -- no frame ----------------------------------------------------------------------------------
     def no_frame(self, age_s: float) -> Step | None:
         """The camera has given no valid frame for ``age_s`` (wall s): hover, then its failsafe. None: nothing."""

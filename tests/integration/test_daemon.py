@@ -229,6 +229,9 @@ def test_killed_companion_triggers_the_failsafe_and_a_restart_does_not_take_off_
         time.sleep(0.1)
     after_kill = bridge.output().split("mode OFFBOARD", 1)[1]
     assert "failsafe: offboard setpoints lost" in after_kill and "mode AUTO_LOITER" in after_kill, after_kill
+    # the autopilot's own clock: from the last setpoint the killed companion's MAVSDK sent to the failsafe
+    lost_for = float(re.search(r"offboard setpoints lost for ([0-9.]+) s", after_kill).group(1))
+    assert lost_for <= 1.0 + 0.2, f"failsafe {lost_for} s after the last setpoint (COM_OF_LOSS_T 1.0 + 0.2)"
 
     again = companions(mission)
     assert again.wait_for("resumed in the air: offboard", 60), again.output()[-3000:]
@@ -295,3 +298,45 @@ def test_stale_camera_hovers_then_holds(tmp_path, start_bridge, companions):
         assert comp.stop(signal.SIGTERM) == 0
     finally:
         camera.close()
+
+
+class StallingModel:
+    """The configured model, except that one predict() mid-flight hangs for ``stall_s`` (a stuck pipeline)."""
+
+    def __init__(self, model, stall_at: int, stall_s: float):
+        self.model, self.stall_at, self.stall_s, self.calls = model, stall_at, stall_s, 0
+
+    def predict(self, image):
+        self.calls += 1
+        if self.calls == self.stall_at:
+            time.sleep(self.stall_s)
+        return self.model.predict(image)
+
+
+@pytest.mark.timeout(240)
+def test_a_hung_pipeline_hovers_within_the_deadline_then_holds_and_resumes(tmp_path, start_bridge):
+    """MAVSDK would resend the last setpoint for as long as the pipeline hangs: the deadline replaces it by a hover
+    after 0.3 s and stops offboard (Hold) after 0.8 s, before PX4's COM_OF_LOSS_T (1.0 s) + 0.2 s."""
+    from companion.config import load_config
+    from companion.daemon import Daemon, load_navigation_model
+
+    bridge = start_bridge(bridge_mission_doc(tmp_path, "realtime", referee={"gate_timeout_s": 120.0}))
+    doc = _read_doc(bridge.mission_path)
+    doc.update(companion_tables(tmp_path, bridge.zenoh_endpoint, limits={"max_duration_s": 16.0},
+                                failsafe={"mission_end": "hold"}))
+    doc["link"]["url"] = bridge.mavsdk_url
+    cfg = load_config(write_mission(tmp_path / "stall.toml", doc))
+    # take-off lasts 6 s of frames at 15 Hz (about 90 decisions); stall about 2.5 s into offboard
+    model = StallingModel(load_navigation_model(cfg), stall_at=130, stall_s=2.0)
+    lines: list[str] = []
+    assert Daemon(cfg, model=model, out=lines.append).run() == 0, "\n".join(lines[-40:])
+    out = "\n".join(lines)
+    hover = re.search(r"pipeline deadline: no decision for ([0-9.]+) s -> hover", out)
+    hold = re.search(r"pipeline deadline: no decision for ([0-9.]+) s -> Hold", out)
+    assert hover and hold, out[-3000:]
+    assert 0.3 <= float(hover.group(1)) <= 0.3 + 0.1, hover.group(0)       # the watcher polls every 20 ms
+    assert 0.8 <= float(hold.group(1)) <= 1.0 + 0.2, hold.group(0)
+    assert "pipeline back: offboard" in out.split("-> Hold", 1)[1], out[-3000:]
+    flown = bridge.output().split("mode OFFBOARD", 1)[1]
+    assert "mode AUTO_LOITER" in flown and "mode OFFBOARD" in flown.split("mode AUTO_LOITER", 1)[1], flown[-2000:]
+    assert "failsafe: offboard setpoints lost" not in flown, "the deadline acted before the autopilot had to"
