@@ -8,7 +8,7 @@
                             [--dump-predictions FILE.npz]
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
-Training generates missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
+Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
 The shipped weights: train perception; train control; then generate dagger --round 1 (driver M4), train control,
 generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control, generate
 dagger --round 4 --driver M0, train control (control trains on D_c plus every DAgger round found).
@@ -103,7 +103,14 @@ def cmd_evaluate(args) -> int:
     torch.set_num_threads(train.THREADS)
     nets = wt.load_networks(args.weights_dir)
     models = evaluate.models_from(nets, args.seed)
-    dc = datasets.load_chunks(Path(args.data_dir) / "control")
+    _, cd = _data_cfgs(args)
+    control = Path(args.data_dir) / "control"
+    if not any(control.glob("chunk_*.npz")):     # a new user checking the shipped weights: make what is needed
+        print(f"no D_c in {control}: generating it (the recipe's default data config, seed {args.seed})")
+        datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
+    if not all((Path(args.data_dir) / "subsets" / f"{n}.npz").is_file() for n in datasets.SUBSETS):
+        datagen.generate_subsets(args.data_dir, cd, args.seed)
+    dc = datasets.load_chunks(control)
     _, va = train.split_laps(dc["lap"], nets["cards"]["ensemble"].get("split", {}).get("val_every_lap", 10))
     subsets = datasets.load_subsets(args.data_dir)
     dump: dict = {}                                   # every prediction: for the sub-set figures and --dump-predictions
@@ -186,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--weights-dir", default=None)
     e.add_argument("--out", default="data/eval")
     e.add_argument("--dump-predictions", default=None, metavar="FILE.npz")
+    e.add_argument("--workers", type=_positive, default=None, help="generation processes when data is missing")
+    e.add_argument("--count", type=_positive, default=None, help="D_c frames to generate when it is missing")
     d = sub.add_parser("dependability", help="fit / evaluate the runtime framework on validation flights")
     d.add_argument("what", choices=("fit", "evaluate"))
     d.add_argument("--model", default="M0")

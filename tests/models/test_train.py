@@ -116,6 +116,20 @@ def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
     assert dump["M0/val/means"].shape == (32, 160, 4)
 
 
+@pytest.mark.timeout(300)
+def test_evaluate_generates_the_data_it_needs_when_data_is_missing(trained, tmp_path, capsys):
+    """A new user checks weights with one command: no data/ yet, so D_c and the sub-sets are generated first."""
+    root = trained[0]
+    data, out = tmp_path / "fresh", tmp_path / "eval"
+    rc = main(["evaluate", "--data-dir", str(data), "--weights-dir", str(root / "w"), "--out", str(out),
+               "--count", "600", "--workers", "1"])
+    assert rc == 0, capsys.readouterr().err
+    assert "generating it" in capsys.readouterr().out
+    assert list((data / "control").glob("chunk_*.npz")) and all(
+        (data / "subsets" / f"{n}.npz").is_file() for n in ("one", "none", "several"))
+    assert {r["model"] for r in csv.DictReader(open(out / "ece.csv"))} == {"M0", "M1", "M2", "M3", "M4"}
+
+
 def test_training_refuses_bad_data(tmp_path):
     with pytest.raises(ValueError, match="matching images"):
         train.train_perception(np.zeros((4, 64, 64, 3), np.uint8), np.zeros((3, 4), np.float32), tmp_path,
