@@ -268,7 +268,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
                               s.number("uncertain_for_s", 3.0, 0.0, 600.0),
                               s.choice("mission_end", "land", END_ACTIONS),
                               s.number("pipeline_hover_s", 0.3, 0.05, 60.0),
-                              s.number("pipeline_hold_s", 0.8, 0.1, 600.0))
+                              s.number("pipeline_hold_s", 0.8, 0.1, 60.0))
     if failsafe.pipeline_hold_s <= failsafe.pipeline_hover_s:
         raise s.error("pipeline_hold_s", f"must be > pipeline_hover_s ({failsafe.pipeline_hover_s}), "
                                          f"got {failsafe.pipeline_hold_s}")
@@ -290,9 +290,10 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
 
     dependability = dependability_from(root.sub("dependability", DEPENDABILITY_FIELDS), path, model.name)
 
-    cam = doc.get("camera", {})
+    cam = doc.get("camera", {})            # the bridge's table (it validates it): the frame period we expect
     rate = cam.get("rate_hz", 15.0) if isinstance(cam, dict) else 15.0
-    period = 1.0 / rate if isinstance(rate, (int, float)) and not isinstance(rate, bool) and rate > 0 else 1.0 / 15
+    ok = isinstance(rate, (int, float)) and not isinstance(rate, bool) and 0.1 <= rate <= 240.0
+    period = 1.0 / rate if ok else 1.0 / 15.0
     config = CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep,
                              dependability, period)
     try:                    # format the pattern as run does, with every field: '{time:x}' fails here, not in flight
@@ -315,7 +316,7 @@ def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfi
     if params_dir and not Path(params_dir).is_absolute():
         params_dir = str((path.parent / params_dir).resolve())
     kw = {"enabled": s.boolean("enabled", False), "params_dir": params_dir,
-          "failsafe_action": s.string("failsafe_action", d.failsafe_action)}
+          "failsafe_action": s.choice("failsafe_action", d.failsafe_action, END_ACTIONS)}
     for k in DEPENDABILITY_FIELDS:
         if k not in kw:
             kw[k] = s.number(k, getattr(d, k))
@@ -365,4 +366,9 @@ def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:
         return config
     if name not in MODEL_NAMES:
         raise ValueError(f"--model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
+    if config.dependability.enabled:
+        missing = [f.name for f in framework_files(config.dependability, name) if not f.is_file()]
+        if missing:
+            raise ValueError(f"--model {name}: [dependability] is enabled but {', '.join(missing)} was never "
+                             f"fitted (`python -m models dependability fit --model {name}`)")
     return replace(config, model=replace(config.model, name=name))

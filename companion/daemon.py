@@ -166,7 +166,8 @@ class Daemon:
         self.pilot: MissionPilot | None = None
         self.flog = None
         self.link = None
-        self.deadline: PipelineDeadline | None = None
+        self.deadline: PipelineDeadline | None = None   # real time only
+        self._deadline_held = False         # the deadline's thread stopped offboard
         self.bus: Bus | None = None
         self.offboard = False               # what the vehicle was told (the pilot says what it should be)
         self._phase: Phase | None = None    # the last phase published
@@ -271,8 +272,9 @@ class Daemon:
             raise DaemonError(str(e)) from None
         rules = cfg.pilot_rules()
         f = cfg.failsafe
-        self.deadline = PipelineDeadline(f.pipeline_hover_s, f.pipeline_hold_s, self._deadline_hover,
-                                         self._deadline_hold).start()
+        if not cfg.lockstep.enabled:           # in lockstep the bridge's clock waits for each decision
+            self.deadline = PipelineDeadline(f.pipeline_hover_s, f.pipeline_hold_s, self._deadline_hover,
+                                             self._deadline_hold).start()
         self.pilot = MissionPilot(rules, model_decider(self.model, rules), resumed=in_air, dependability=framework)
         self._fly()
         self._end()
@@ -354,7 +356,8 @@ class Daemon:
         except LinkError as e:
             raise DaemonError(str(e)) from None
         self.offboard = True
-        self.deadline.arm()
+        if self.deadline is not None:
+            self.deadline.arm()
 
     def _send(self, setpoint: list[float]) -> None:
         from companion.vehicle_link import LinkError
@@ -450,10 +453,14 @@ class Daemon:
 
     def _beat(self) -> None:
         """The loop is alive (a frame decided, or its absence handled); after the deadline's Hold, restart."""
-        if self.deadline.beat() == "hold":
-            self.offboard = False
+        if self.deadline is None:
+            return
+        if self.deadline.beat() == "hold" and self._deadline_held:
+            self._deadline_held, self.offboard = False, False
             self.pilot.pipeline_stalled()
             self.event("pipeline back after the deadline's Hold: restarting offboard at the next frame", "WARN")
+        for text in self.deadline.errors():
+            self.event(text, "ERROR")
 
     def _deadline_hover(self, late_s: float) -> None:
         """The deadline's thread: replace the setpoint MAVSDK keeps resending by a hover."""
@@ -461,16 +468,23 @@ class Daemon:
         self._send([0.0, 0.0, 0.0, 0.0])
 
     def _deadline_hold(self, late_s: float) -> None:
-        """The deadline's thread: stop offboard (Hold) before the autopilot's offboard-loss failsafe would."""
+        """The deadline's thread: stop offboard (Hold) before the autopilot's offboard-loss failsafe would;
+        never when the vehicle already lands or returns (its own failsafe or the mission's end)."""
         from companion.vehicle_link import LinkError
 
+        mode = self.link.telemetry().flight_mode
+        if mode in LANDING_MODES:
+            self.event(f"pipeline deadline: no decision for {late_s:.2f} s; the vehicle is in {mode}: left as is",
+                       "ERROR")
+            return
         text = f"pipeline deadline: no decision for {late_s:.2f} s -> Hold"
         self.event(text, "ERROR")
         notify.status(text)
         try:
-            self.link.hold()
+            self.link.stop_offboard()
+            self._deadline_held = True
         except LinkError as e:
-            self.event(f"Hold failed: {e}", "ERROR")
+            self.event(f"offboard stop failed: {e}", "ERROR")
 
     def _wait_landed(self) -> None:
         """Ack frames (no setpoint) until the vehicle is on the ground, bounded in sim and wall time."""

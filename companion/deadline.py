@@ -4,7 +4,8 @@ MAVSDK keeps resending the last offboard setpoint from its own thread when our c
 so the autopilot's offboard-loss failsafe never fires for a stuck pipeline and the vehicle flies on the stale
 command. While the daemon is in offboard, every decision beats the deadline; no beat for ``hover_after_s``
 sends a hover (replacing what MAVSDK resends), and for ``hold_after_s`` stops offboard (Hold), before PX4's own
-COM_OF_LOSS_T would (it never does here). The frame loop learns what fired at its next beat.
+COM_OF_LOSS_T would (it never does here). The frame loop learns what fired at its next beat. In lockstep the
+daemon runs none: the bridge's clock waits for the decision, so nothing flies on a stale command.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ class PipelineDeadline:
         self._last = clock()
         self._armed = False
         self._fired = ""                  # "", "hover" or "hold": what fired since the last beat
+        self._errors: list[str] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pipeline-deadline", daemon=True)
 
@@ -58,15 +60,23 @@ class PipelineDeadline:
 
     def _run(self) -> None:
         while not self._stop.wait(POLL_S):
+            # the callbacks run under the lock: the frame loop's beat (and so its next command) waits for them
             with self._lock:
                 if not self._armed:
                     continue
                 late = self._clock() - self._last
                 act = ("hold" if late >= self.hold_after_s and self._fired != "hold" else
                        "hover" if late >= self.hover_after_s and not self._fired else "")
-                if act:
-                    self._fired = act
-            if act == "hold":
-                self._hold(late)
-            elif act == "hover":
-                self._hover(late)
+                if not act:
+                    continue
+                self._fired = act
+                try:
+                    (self._hold if act == "hold" else self._hover)(late)
+                except Exception as e:             # noqa: BLE001  the watcher must outlive any failed command
+                    self._errors.append(f"pipeline deadline: {act} failed: {type(e).__name__}: {e}")
+
+    def errors(self) -> list[str]:
+        """What failed in the watcher's commands since the last call (reported by the frame loop)."""
+        with self._lock:
+            out, self._errors = self._errors, []
+        return out

@@ -11,7 +11,6 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from companion.dependability.behaviours import BEHAVIOURS
 from companion.dependability.monitors import MONITORS
 from companion.dependability.risk import CRITICAL, HAZARDS
 from models.catalog import COMMANDS

@@ -13,8 +13,8 @@ Phases:
 - OFFBOARD: every frame's gated setpoint is sent.
 - UNCERTAIN: offboard while the gating holds (a hover is sent); lasting ``uncertain_for_s`` ends the mission
   with ``uncertain_action`` (never when that is "hold"). With the dependability framework
-  (companion/dependability/) the behaviour tree decides instead: UNCERTAIN while it intervenes with a hover or a
-  search, and its failsafe ends the mission (reason "safe_stop").
+  (companion/dependability/) the behaviour tree may replace the decision: UNCERTAIN while it hovers or searches,
+  and its failsafe ends the mission (reason "safe_stop"); the gating's uncertain rule still applies.
 - HELD: offboard was stopped (the camera was lost and its failsafe is Hold, or the vehicle left offboard during
   a link loss); the next frame restarts offboard without waiting for the take-off.
 - ENDED: the mission is over; ``Step.end`` said why and what to do (hold, land, return).
@@ -178,15 +178,21 @@ class MissionPilot:
             self.phase = Phase.OFFBOARD
         else:
             command = Command.SETPOINT
+        end = self._uncertain(decision, t, events)       # the gating's own rule, framework or not
         tick = None
         if self.dependability is not None:
-            tick = self.dependability.tick(t, decision, prediction, connected, alt)
-            decision = tick.decision
-            if tick.started:
-                events.append((f"dependability: {tick.behaviour} ({decision.text})", "WARN"))
+            try:
+                tick = self.dependability.tick(t, decision, prediction, connected, alt)
+            except (ValueError, ArithmeticError, KeyError, IndexError, TypeError) as e:   # never into the flight
+                decision = Decision(HOVER.copy(), "hold", (f"dependability framework failed: {e}",))
+                events.append((decision.text, "ERROR"))
+            else:
+                decision = tick.decision
+                if tick.started:
+                    events.append((f"dependability: {tick.behaviour} ({decision.text})", "WARN"))
+                end = self._safe_stop(tick, events) or end
         self.verdicts[decision.verdict] = self.verdicts.get(decision.verdict, 0) + 1     # frames flown
-        end = (self._safe_stop(tick, events) if tick is not None else self._uncertain(decision, t, events)) \
-            or self._limits(t)
+        end = end or self._limits(t)
         if end is not None:
             self.phase = Phase.ENDED
         return Step(self.phase, decision, command, quantise(decision.setpoint), prediction, tuple(events), end,
@@ -223,8 +229,9 @@ class MissionPilot:
         return End("uncertain", r.uncertain_action, text)
 
     def _safe_stop(self, tick, events: list) -> End | None:
-        """The framework's verdict: UNCERTAIN while it hovers or searches; its failsafe ends the mission."""
-        self.phase = Phase.OFFBOARD if tick.behaviour in ("fly", "cautious") else Phase.UNCERTAIN
+        """The framework's verdict: UNCERTAIN while it intervenes with a stop; its failsafe ends the mission."""
+        if tick.decision.verdict == "hold":
+            self.phase = Phase.UNCERTAIN
         if tick.end is None:
             return None
         text = f"dependability {tick.decision.text} -> {tick.end}"

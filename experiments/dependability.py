@@ -25,7 +25,6 @@ from companion.dependability.monitors import CALIBRATED, FEATURES, MONITORS, Mon
     SystemState, fit_monitors, frame_features
 from companion.dependability.risk import CRITICAL, HAZARDS, LEARNED, RiskModel, learn_network
 from companion.pilot import Command
-from experiments.campaign.config import LEVELS
 from experiments.pool import map_unordered
 from sim_bridge.camera import Renderer
 from sim_bridge.faults import IMAGE_FAULTS, ImageFault, ImageFaults

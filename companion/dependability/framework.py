@@ -17,8 +17,9 @@ from companion.dependability.behaviours import Arbiter, FrameInputs, TreeParams
 from companion.dependability.monitors import MonitorError, MonitorParams, Monitors, Readout, SystemState
 from companion.dependability.risk import Risk, RiskError, RiskModel
 from companion.gating import Decision
+from companion.pilot import END_ACTIONS
 
-FAILSAFE_ACTIONS = ("land", "return", "hold")
+FAILSAFE_ACTIONS = END_ACTIONS
 STOPPED = ("hover", "search")         # behaviours that stop the flight; lasting failsafe_after_s ends it
 RECOVERED_AFTER_S = 1.0               # flying this long without a stop ends a stop episode (no flicker resets it)
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models" / "weights" / "dependability"
@@ -140,7 +141,7 @@ def load_framework(config: DependabilityConfig, model: str, camera_period_s: flo
     for p in (monitors_path, risk_path):
         if not p.is_file():
             raise DependabilityError(f"dependability: no fitted {p.name} for model {model} in {p.parent} "
-                                     f"(fit it with `python -m models dependability --model {model}`)")
+                                     f"(fit it with `python -m models dependability fit --model {model}`)")
     try:
         params = MonitorParams.load(monitors_path)
         risk = RiskModel.load(risk_path)

@@ -263,7 +263,7 @@ class Monitors:
         return p, late
 
     def read(self, prediction, system: SystemState) -> Readout:
-        """One frame. A prediction that cannot be read (None, wrong shapes, NaN) violates every model monitor."""
+        """One frame. A prediction that cannot be read (None, wrong shapes, NaN) violates every calibrated monitor."""
         try:
             f = frame_features(prediction)
             if not np.all(np.isfinite(f)):
@@ -271,8 +271,8 @@ class Monitors:
         except (ValueError, TypeError, AttributeError):
             f = None
         ps, score = self.system_p(system)
-        if f is None:
-            p = {k: 1.0 for k in MONITORS if k != "several_gates"} | {"several_gates": 0.0}
+        if f is None:        # violated, and the gate context unknown: a dead pipeline hovers, it does not search
+            p = {k: 1.0 for k in CALIBRATED} | {"no_gate": 0.5, "several_gates": 0.5}
             s = {k: math.nan for k in CALIBRATED}
         else:
             s = {k: float(v) for k, v in self.scores(f).items()}

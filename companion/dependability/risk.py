@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -41,7 +40,8 @@ CRITICAL = "critical"                      # collision or miss within the next s
 CONTEXT = ("image_shift", "gate_view")
 LEARNED = CONTEXT + ("collision", "miss") + tuple(f"m_{m}" for m in MONITORS if m != "system")
 UNRESPONSIVE_PRIOR = 0.01                  # per frame, before any evidence
-SYSTEM_GIVEN_UNRESPONSIVE = (0.02, 0.95)   # P(system monitor violated | responsive, unresponsive)
+SYSTEM_GIVEN_UNRESPONSIVE = (0.002, 0.95)  # P(system monitor violated | responsive, unresponsive): a sure system
+#                                            monitor (link down) gives P(unresponsive) 0.83, which fails safe
 _ARCS = ([("image_shift", x) for x in ("m_ood", "m_latent", "collision", "miss")]
          + [("gate_view", x) for x in ("m_no_gate", "m_several_gates", "m_multimodal", "collision", "miss")]
          + [(h, x) for h in ("collision", "miss") for x in ("m_aleatoric", "m_epistemic", "m_mutual_info", CRITICAL)]

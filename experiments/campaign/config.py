@@ -7,6 +7,7 @@ file's own (read by the companion's and the bridge's readers), so a trial's SITL
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -73,14 +74,14 @@ class CampaignConfig:
 
 
 def dependability_fingerprint(d: DependabilityConfig) -> dict:
-    """The framework's settings and the sha256 of its fitted files (``{"enabled": False}`` when off)."""
+    """The framework's settings and the sha256 of every fitted file (``{"enabled": False}`` when off); every
+    model's, not only the flown ones', since which trials run is not a setting of their results."""
     if not d.enabled:
         return {"enabled": False}
     out = asdict(d)
     for model in MODEL_NAMES:
         for f in framework_files(d, model):
             if f.is_file():
-                import hashlib
                 out[f.name] = hashlib.sha256(f.read_bytes()).hexdigest()
     return out
 

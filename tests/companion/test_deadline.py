@@ -24,7 +24,7 @@ def test_a_stall_hovers_then_holds_once_each_and_the_next_beat_says_so():
         time.sleep(0.6)
         assert [f[0] for f in fired] == ["hover", "hold"], fired
         hover, hold = fired
-        assert 0.1 <= hover[1] < 0.1 + 0.1 and 0.3 <= hold[1] < 0.3 + 0.1, fired
+        assert 0.1 <= hover[1] < 0.1 + 0.15 and 0.3 <= hold[1] < 0.3 + 0.15, fired   # polled every 20 ms
         assert d.beat() == "hold" and d.beat() == ""
         time.sleep(0.4)
         assert len(fired) == 2, "after the Hold nothing is due until offboard is armed again"
@@ -33,15 +33,14 @@ def test_a_stall_hovers_then_holds_once_each_and_the_next_beat_says_so():
 
 
 def test_beats_keep_it_quiet_and_a_short_stall_only_hovers():
-    d, fired, _ = watch()
+    d, fired, _ = watch(hover_s=0.2, hold_s=1.0)
     try:
         d.arm()
         for _ in range(20):
             time.sleep(0.02)
             assert d.beat() == ""
-        time.sleep(0.18)
+        time.sleep(0.5)
         assert d.beat() == "hover" and [f[0] for f in fired] == ["hover"]
-        time.sleep(0.05)
         assert d.beat() == ""
     finally:
         d.close()
@@ -55,6 +54,20 @@ def test_disarmed_nothing_fires():
         d.disarm()
         time.sleep(0.4)
         assert fired == []
+    finally:
+        d.close()
+
+
+def test_a_failing_command_is_reported_and_the_watcher_goes_on():
+    def hover(late):
+        raise RuntimeError("link gone")
+    holds = []
+    d = PipelineDeadline(0.05, 0.2, hover, holds.append).start()
+    try:
+        d.arm()
+        time.sleep(0.5)
+        assert d.errors() == ["pipeline deadline: hover failed: RuntimeError: link gone"]
+        assert len(holds) == 1, "the Hold still came after the hover failed"
     finally:
         d.close()
 

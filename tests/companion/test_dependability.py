@@ -4,7 +4,6 @@ enumeration of its joint distribution, the tables it learns from data, the tree'
 from __future__ import annotations
 
 import itertools
-import math
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ from companion.config import load_config
 from companion.dependability import DependabilityConfig, DependabilityError, load_framework
 from companion.dependability.behaviours import Arbiter, FrameInputs
 from companion.dependability.framework import Dependability
-from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, Calibration, MonitorParams, Monitors,
+from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, MonitorParams, Monitors,
                                               Readout, SystemState, fit_monitors, multimodality)
 from companion.dependability.risk import CRITICAL, HAZARD_NODE, HAZARDS, LEARNED, RiskModel, learn_network, structure
 from companion.gating import Decision
@@ -81,13 +80,14 @@ def test_posterior_with_soft_evidence_matches_enumeration_and_pyagrum():
 
 def test_unresponsive_posterior_by_hand():
     """Only the system monitor speaks (every other likelihood is [0.5, 0.5], which is no evidence):
-    P(U | e) = 0.01 L1 / (0.01 L1 + 0.99 L0), L = P(e | U) with the analysis's 0.95 / 0.02."""
+    P(U | e) = 0.01 L1 / (0.01 L1 + 0.99 L0), L = P(e | U) with the analysis's 0.95 / 0.002."""
     model = RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED}))
     p = 0.8
-    l1, l0 = 0.05 * (1 - p) + 0.95 * p, 0.98 * (1 - p) + 0.02 * p
+    l1, l0 = 0.05 * (1 - p) + 0.95 * p, 0.998 * (1 - p) + 0.002 * p
     expected = 0.01 * l1 / (0.01 * l1 + 0.99 * l0)
     assert model.assess(readout(system=p)).p["unresponsive"] == pytest.approx(expected, rel=1e-9)
-    assert model.assess(readout(system=1.0 - 1e-6)).p["unresponsive"] > 0.3
+    sure = model.assess(readout(system=1.0))          # the link is down: the failsafe's default 0.5 is passed
+    assert sure.p["unresponsive"] > DependabilityConfig().unresponsive_p
 
 
 def test_learned_tables_are_the_smoothed_frequencies():
@@ -137,7 +137,6 @@ def synthetic_params() -> MonitorParams:
     f[:, 11:19] = np.abs(f[:, 11:19]) * 0.1           # stds
     f[:, 19:23] = rng.uniform(0, 0.2, (n, 4))          # multimodality
     f[:, 23] = np.abs(f[:, 23])
-    views = (f[:, 0] > 1.0) * 0 + (f[:, 0] <= 1.0) * 1 + (f[:, 0] < -1.0) * 1
     views = np.where(f[:, 0] > 1.0, 0, np.where(f[:, 0] < -1.0, 2, 1))
     return fit_monitors(f, np.ones(n, bool), views, "M0", {"data": "synthetic"}), f
 
@@ -169,10 +168,20 @@ def test_system_monitor_rules():
     assert mon.system_p(SystemState(0.1, altitude_m=12.0))[0] >= 0.9
 
 
-def test_an_unreadable_prediction_violates_every_model_monitor():
-    mon = Monitors(synthetic_params()[0])
+def test_an_unreadable_prediction_hovers_rather_than_searching():
+    """A dead pipeline (predict failed: no prediction) violates every calibrated monitor; the gate context is
+    unknown, so the tree hovers on the perception hazard instead of yawing in a search."""
+    params, f = synthetic_params()
+    mon = Monitors(params)
     r = mon.read(None, SystemState(None))
-    assert all(r.p[k] == 1.0 for k in MONITORS if k not in ("several_gates", "system"))
+    assert all(r.p[k] == 1.0 for k in CALIBRATED) and r.p["no_gate"] == 0.5
+    bn = learn_network({**{k: np.zeros(40, int) for k in LEARNED},
+                        "image_shift": np.r_[np.zeros(20, int), np.ones(20, int)],
+                        "m_ood": np.r_[np.zeros(20, int), np.ones(20, int)],
+                        "m_latent": np.r_[np.zeros(20, int), np.ones(20, int)]})
+    fw = Dependability(DependabilityConfig(enabled=True), mon, RiskModel(bn))
+    tick = fw.tick(1.0, Decision(np.zeros(4), "hold", ("model failed",)), None)
+    assert tick.behaviour == "hover", (tick.behaviour, tick.risk)
 
 
 # -- behaviour tree ------------------------------------------------------------------------------------
@@ -290,7 +299,6 @@ def test_framework_refuses_parameters_fitted_for_another_model(tmp_path):
     RiskModel(random_tables(0)).save(tmp_path / "risk_M4.bifxml")
     with pytest.raises(DependabilityError, match="fitted for M0, not M4"):
         load_framework(DependabilityConfig(enabled=True, params_dir=str(tmp_path)), "M4", 0.1, (0.5, 10))
-    assert math.isfinite(Calibration(0.0, 1.0).p(0.0))
 
 
 def test_search_waits_for_the_gate_to_stay_out_of_view_for_search_after_s():

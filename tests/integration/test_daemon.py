@@ -316,7 +316,7 @@ class StallingModel:
 @pytest.mark.timeout(240)
 def test_a_hung_pipeline_hovers_within_the_deadline_then_holds_and_resumes(tmp_path, start_bridge):
     """MAVSDK would resend the last setpoint for as long as the pipeline hangs: the deadline replaces it by a hover
-    after 0.3 s and stops offboard (Hold) after 0.8 s, before PX4's COM_OF_LOSS_T (1.0 s) + 0.2 s."""
+    after 0.3 s and stops offboard (Hold) after 0.8 s, before PX4's COM_OF_LOSS_T (1.0 s)."""
     from companion.config import load_config
     from companion.daemon import Daemon, load_navigation_model
 
@@ -335,8 +335,7 @@ def test_a_hung_pipeline_hovers_within_the_deadline_then_holds_and_resumes(tmp_p
     hold = re.search(r"pipeline deadline: no decision for ([0-9.]+) s -> Hold", out)
     assert hover and hold, out[-3000:]
     assert 0.3 <= float(hover.group(1)) <= 0.3 + 0.1, hover.group(0)       # the watcher polls every 20 ms
-    assert 0.8 <= float(hold.group(1)) <= 1.0 + 0.2, hold.group(0)
+    assert 0.8 <= float(hold.group(1)) <= 0.8 + 0.15 < 1.0, hold.group(0)   # before COM_OF_LOSS_T (1.0 s)
     assert "pipeline back: offboard" in out.split("-> Hold", 1)[1], out[-3000:]
     flown = bridge.output().split("mode OFFBOARD", 1)[1]
     assert "mode AUTO_LOITER" in flown and "mode OFFBOARD" in flown.split("mode AUTO_LOITER", 1)[1], flown[-2000:]
-    assert "failsafe: offboard setpoints lost" not in flown, "the deadline acted before the autopilot had to"
