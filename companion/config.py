@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from companion import wire
-from companion.dependability import DependabilityConfig, DependabilityError, framework_files
+from companion.dependability import DependabilityConfig, DependabilityError, missing_files
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
 from companion.missionfile import Section, check_tables, endpoint_host, exposure_warning, load_toml
 from companion.pilot import END_ACTIONS, PilotRules
@@ -325,11 +325,8 @@ def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfi
     except DependabilityError as e:
         field_name = str(e).split(" ", 1)[0]
         raise s.error(field_name if field_name in DEPENDABILITY_FIELDS else "enabled", str(e)) from None
-    if config.enabled:
-        for f in framework_files(config, model):
-            if not f.is_file():
-                raise s.error("params_dir", f"no fitted {f.name} for model {model} in {f.parent} (fit it with "
-                                            f"`python -m models dependability fit --model {model}`)")
+    if config.enabled and missing_files(config, model):
+        raise s.error("params_dir", missing_files(config, model))
     return config
 
 
@@ -366,9 +363,6 @@ def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:
         return config
     if name not in MODEL_NAMES:
         raise ValueError(f"--model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
-    if config.dependability.enabled:
-        missing = [f.name for f in framework_files(config.dependability, name) if not f.is_file()]
-        if missing:
-            raise ValueError(f"--model {name}: [dependability] is enabled but {', '.join(missing)} was never "
-                             f"fitted (`python -m models dependability fit --model {name}`)")
+    if config.dependability.enabled and missing_files(config.dependability, name):
+        raise ValueError(f"--model {name} with [dependability] enabled: {missing_files(config.dependability, name)}")
     return replace(config, model=replace(config.model, name=name))

@@ -12,7 +12,8 @@ setpoint, the monitors and the risk.
       fly        the pipeline's setpoint
 
 Each behaviour reads the blackboard keys it declares (``frame``: the frame's inputs; writes ``out``), returns
-FAILURE when its situation does not hold and RUNNING while it is the one flying.
+FAILURE when its situation does not hold and RUNNING while it is the one flying; search latches its side in
+``initialise``, when py_trees makes it the active one.
 """
 from __future__ import annotations
 
@@ -77,10 +78,6 @@ def build_tree(params: TreeParams):
             self.bb = self.attach_blackboard_client(name=name, namespace=ns)
             self.bb.register_key("frame", access=Access.READ)
             self.bb.register_key("out", access=Access.WRITE)
-            self.since: float | None = None
-
-        def initialise(self) -> None:
-            self.since = self.bb.frame.t
 
         def update(self):
             f = self.bb.frame
@@ -88,10 +85,6 @@ def build_tree(params: TreeParams):
                 return Status.FAILURE
             self.bb.out = self.command(f, params)
             return Status.RUNNING
-
-        def terminate(self, new_status) -> None:
-            if new_status is Status.INVALID:
-                self.since = None
 
     class Failsafe(Situation):
         def applies(self, f, p):
@@ -105,6 +98,11 @@ def build_tree(params: TreeParams):
 
     class Search(Situation):
         lost_since: float | None = None        # since when no gate is in view
+        side = 1.0
+
+        def initialise(self) -> None:
+            """The side is chosen when the search starts and kept until it ends (no flip-flop mid-turn)."""
+            self.side = self.bb.frame.gate_side
 
         def applies(self, f, p):
             if f.p_no_gate < p.search_p:
@@ -114,9 +112,9 @@ def build_tree(params: TreeParams):
             return f.t - self.lost_since >= p.search_after_s
 
         def command(self, f, p):
-            return Output(np.array([0.0, 0.0, 0.0, f.gate_side * p.search_yaw_rate]), "hold",
+            return Output(np.array([0.0, 0.0, 0.0, self.side * p.search_yaw_rate]), "hold",
                           f"search: no gate in view (P {f.p_no_gate:.2f}), yawing "
-                          f"{'right' if f.gate_side > 0 else 'left'}")
+                          f"{'right' if self.side > 0 else 'left'}")
 
     class Hover(Situation):
         def applies(self, f, p):

@@ -72,6 +72,15 @@ class DependabilityConfig:
                           self.search_after_s, self.search_yaw_rate, self.failsafe_after_s, self.unresponsive_p)
 
 
+def missing_files(config: DependabilityConfig, model: str) -> str:
+    """"" when ``model``'s fitted files are there, else what is missing and how to make it (one sentence)."""
+    missing = [p for p in framework_files(config, model) if not p.is_file()]
+    if not missing:
+        return ""
+    return (f"no fitted {' and '.join(p.name for p in missing)} for model {model} in {missing[0].parent} (fit it "
+            f"with `python -m models dependability fit --model {model}`)")
+
+
 def framework_files(config: DependabilityConfig, model: str) -> tuple[Path, Path]:
     """(monitor parameters, risk network) for ``model``."""
     folder = Path(config.params_dir) if config.params_dir else DEFAULT_DIR
@@ -138,10 +147,8 @@ def load_framework(config: DependabilityConfig, model: str, camera_period_s: flo
                    altitude_band: tuple[float, float]) -> Dependability:
     """The framework for one flight of ``model``; a clear error when its fitted files are missing or broken."""
     monitors_path, risk_path = framework_files(config, model)
-    for p in (monitors_path, risk_path):
-        if not p.is_file():
-            raise DependabilityError(f"dependability: no fitted {p.name} for model {model} in {p.parent} "
-                                     f"(fit it with `python -m models dependability fit --model {model}`)")
+    if missing_files(config, model):
+        raise DependabilityError(f"dependability: {missing_files(config, model)}")
     try:
         params = MonitorParams.load(monitors_path)
         risk = RiskModel.load(risk_path)

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Iterable
 
 from companion.config import load_config as load_companion
-from companion.dependability import DependabilityConfig, framework_files
+from companion.dependability import DependabilityConfig, framework_files, missing_files
 from companion.gating import Limits, Thresholds
 from companion.missionfile import MissionError, Section, load_toml
 from experiments.inprocess import FlightConfig
@@ -91,13 +91,9 @@ def check_dependability(cfg: "CampaignConfig") -> None:
     if not cfg.dependability.enabled:
         return
     for model in cfg.models:
-        if model == "expert":
-            continue
-        for f in framework_files(cfg.dependability, model):
-            if not f.is_file():
-                raise ValueError(f"dependability on: no fitted {f.name} for {model} in {f.parent} (fit it with "
-                                 f"`python -m models dependability fit --model {model}`, or fly --models with "
-                                 "fitted ones)")
+        if model != "expert" and missing_files(cfg.dependability, model):
+            raise ValueError(f"dependability on: {missing_files(cfg.dependability, model)}, or fly --models "
+                             "with fitted ones")
 
 
 def weights_digest(weights: str) -> dict[str, str]:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.dependability.risk import CRITICAL
 from companion.pilot import PilotRules
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
 from experiments.inprocess import expert_pilot, flight_rules, fly_trial, model_pilot, perturbation
@@ -117,7 +118,7 @@ class RiskRecorder:
         tick = getattr(step, "dependability", None)
         if tick is None:
             return
-        self.rows.append((float(t), float(tick.risk.p["critical"]), float(tick.risk.total),
+        self.rows.append((float(t), float(tick.risk.p[CRITICAL]), float(tick.risk.total),
                           0.0 if tick.behaviour == "fly" else 1.0))
 
     def array(self) -> np.ndarray:
