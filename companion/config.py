@@ -323,10 +323,10 @@ def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfi
     try:
         config = DependabilityConfig(**kw)
     except DependabilityError as e:
-        field_name = str(e).split(" ", 1)[0]
-        raise s.error(field_name if field_name in DEPENDABILITY_FIELDS else "enabled", str(e)) from None
-    if config.enabled and missing_files(config, model):
-        raise s.error("params_dir", missing_files(config, model))
+        raise s.error(e.field or "enabled", str(e)) from None
+    missing = missing_files(config, model) if config.enabled else ""
+    if missing:
+        raise s.error("params_dir", missing)
     return config
 
 
@@ -363,6 +363,7 @@ def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:
         return config
     if name not in MODEL_NAMES:
         raise ValueError(f"--model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
-    if config.dependability.enabled and missing_files(config.dependability, name):
-        raise ValueError(f"--model {name} with [dependability] enabled: {missing_files(config.dependability, name)}")
+    missing = missing_files(config.dependability, name) if config.dependability.enabled else ""
+    if missing:
+        raise ValueError(f"--model {name} with [dependability] enabled: {missing}")
     return replace(config, model=replace(config.model, name=name))

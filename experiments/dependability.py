@@ -30,6 +30,12 @@ from sim_bridge.camera import Renderer
 from sim_bridge.faults import IMAGE_FAULTS, ImageFault, ImageFaults
 
 HORIZON_S = 1.0
+FAILED = ("crash", "miss")        # the trial ends that make its last HORIZON_S of frames critical
+
+
+def within_horizon(t: np.ndarray, end_s: float, reason: str) -> np.ndarray:
+    """Per frame at sim time ``t``: its trial ended in ``reason`` (a crash or a miss) within HORIZON_S."""
+    return (reason in FAILED) & (end_s - np.asarray(t, dtype=float) <= HORIZON_S)
 CENTRE_QUANTILE = 0.9      # monitors read p = 0.5 at this quantile of nominal frames (chosen on seeds 200-205)
 COLLECT_FAULTS = tuple(k for k in IMAGE_FAULTS if k != "freeze")   # a frozen frame is in distribution per frame
 
@@ -87,8 +93,7 @@ def _fly_one(job) -> dict:
 
     r = fly_trial(track, pilot, camp.flight, pert, frame_filter=faults, on_frame=on_frame)
     t = np.array([x[0] for x in rows])
-    until_end = r.sim_time_s - t
-    soon = until_end <= HORIZON_S
+    soon = within_horizon(t, r.sim_time_s, r.reason)
     return {"level": level, "seed": seed, "trial": trial, "t": t, "views": np.array([x[1] for x in rows], int),
             "shift": np.array([x[2] for x in rows], bool), "features": np.array([x[3] for x in rows]).reshape(
                 -1, len(FEATURES)), "collision": soon & (r.reason == "crash"), "miss": soon & (r.reason == "miss"),

@@ -26,7 +26,11 @@ DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models" / "weights" / "depe
 
 
 class DependabilityError(ValueError):
-    """The framework cannot run as configured; the message names the file or the field."""
+    """The framework cannot run as configured; the message names the file or the field (``field``, if one)."""
+
+    def __init__(self, message: str, field: str = ""):
+        super().__init__(message)
+        self.field = field
 
 
 @dataclass(frozen=True)
@@ -51,21 +55,22 @@ class DependabilityConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
-            raise DependabilityError(f"enabled must be true or false, got {self.enabled!r}")
+            raise DependabilityError(f"enabled must be true or false, got {self.enabled!r}", "enabled")
         for k, lo, hi in (("cautious_risk", 0.0, 1.0), ("hover_risk", 0.0, 1.0), ("search_p", 0.0, 1.0),
                           ("unresponsive_p", 0.0, 1.0), ("cautious_factor", 0.0, 1.0),
                           ("search_yaw_rate", 0.0, 1.0), ("failsafe_after_s", 0.0, 60.0)):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo < v <= hi:
-                raise DependabilityError(f"{k} must be a number in ({lo:g}, {hi:g}], got {v!r}")
+                raise DependabilityError(f"{k} must be a number in ({lo:g}, {hi:g}], got {v!r}", k)
         v = self.search_after_s
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 10.0:
-            raise DependabilityError(f"search_after_s must be a number in [0, 10], got {v!r}")
+            raise DependabilityError(f"search_after_s must be a number in [0, 10], got {v!r}", "search_after_s")
         if self.hover_risk < self.cautious_risk:
-            raise DependabilityError(f"hover_risk ({self.hover_risk}) must be >= cautious_risk ({self.cautious_risk})")
+            raise DependabilityError(f"hover_risk ({self.hover_risk}) must be >= cautious_risk "
+                                     f"({self.cautious_risk})", "hover_risk")
         if self.failsafe_action not in FAILSAFE_ACTIONS:
             raise DependabilityError(f"failsafe_action must be one of {FAILSAFE_ACTIONS}, "
-                                     f"got {self.failsafe_action!r}")
+                                     f"got {self.failsafe_action!r}", "failsafe_action")
 
     def tree_params(self) -> TreeParams:
         return TreeParams(self.cautious_risk, self.cautious_factor, self.hover_risk, self.search_p,
@@ -146,9 +151,10 @@ class Dependability:
 def load_framework(config: DependabilityConfig, model: str, camera_period_s: float,
                    altitude_band: tuple[float, float]) -> Dependability:
     """The framework for one flight of ``model``; a clear error when its fitted files are missing or broken."""
+    missing = missing_files(config, model)
+    if missing:
+        raise DependabilityError(f"dependability: {missing}")
     monitors_path, risk_path = framework_files(config, model)
-    if missing_files(config, model):
-        raise DependabilityError(f"dependability: {missing_files(config, model)}")
     try:
         params = MonitorParams.load(monitors_path)
         risk = RiskModel.load(risk_path)

@@ -91,9 +91,9 @@ def check_dependability(cfg: "CampaignConfig") -> None:
     if not cfg.dependability.enabled:
         return
     for model in cfg.models:
-        if model != "expert" and missing_files(cfg.dependability, model):
-            raise ValueError(f"dependability on: {missing_files(cfg.dependability, model)}, or fly --models "
-                             "with fitted ones")
+        missing = missing_files(cfg.dependability, model) if model != "expert" else ""
+        if missing:
+            raise ValueError(f"dependability on: {missing}, or fly --models with fitted ones")
 
 
 def weights_digest(weights: str) -> dict[str, str]:

@@ -60,8 +60,6 @@ def summarize(rows: list[dict]) -> dict:
     return res
 
 
-FAILED = ("crash", "miss")
-RISK_HORIZON_S = 1.0                   # a frame is critical when its trial ends in a crash or miss this soon
 
 
 def _number(v) -> float | None:
@@ -88,12 +86,12 @@ def framework_columns(rows: list[dict]) -> dict[str, tuple[int | None, float]] |
 
 def risk_summary(rows: list[dict], out: str | Path) -> dict:
     """Per model, over the rows with a risk file in ``out`` (trial.keep_risk): frames, AUROC of P(critical) and
-    of the total risk for "crash or miss within RISK_HORIZON_S" (a frame is critical when its trial ended in a
-    crash or miss and sim_time_s - t <= RISK_HORIZON_S), the false-alarm rate (the fraction of non-critical
+    of the total risk for "crash or miss within 1 s" (``experiments.dependability.within_horizon``: a frame is
+    critical when its trial ended in a crash or miss within HORIZON_S of it), the false-alarm rate (the fraction of non-critical
     frames flown while intervening), interventions per minute of flight (the rows' time_s) on the trials that
     ended without a crash or miss, and how many trials ended in a safe stop, a crash, a miss. {} when no row
     has a risk file."""
-    from experiments.dependability import auroc
+    from experiments.dependability import FAILED, auroc, within_horizon
 
     per: dict = {}
     for r in rows:
@@ -102,7 +100,7 @@ def risk_summary(rows: list[dict], out: str | Path) -> dict:
             continue
         a = np.asarray(np.load(path), dtype=float).reshape(-1, 4)
         failed = r["reason"] in FAILED
-        label = failed & (float(r["sim_time_s"]) - a[:, 0] <= RISK_HORIZON_S)
+        label = within_horizon(a[:, 0], float(r["sim_time_s"]), r["reason"])
         m = per.setdefault(r["model"], {"pc": [], "tot": [], "int": [], "y": [], "trials": 0, "reasons": {},
                                         "ok_interventions": 0, "ok_minutes": 0.0})
         m["pc"].append(a[:, 1])
@@ -140,9 +138,11 @@ def risk_markdown(summary: dict) -> list[str]:
     def f(v: float, fmt: str) -> str:
         return "-" if math.isnan(v) else format(v, fmt)
 
+    from experiments.dependability import HORIZON_S
+
     lines = ["", "## Risk estimator (dependability framework on)", "",
              f"Per commanded frame of the in-process trials: a frame is critical when its trial ended in a crash or "
-             f"a miss within {RISK_HORIZON_S:g} s of sim time. AUROC of P(critical) and of the total risk for it "
+             f"a miss within {HORIZON_S:g} s of sim time. AUROC of P(critical) and of the total risk for it "
              "(ties count half; - when a class is empty); false alarms: the fraction of non-critical frames flown "
              "while the framework intervened; interventions per minute of flight (trial time) over the trials "
              "that ended without a crash or miss.", ""]
