@@ -81,6 +81,60 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
     return 0
 
 
+# -- the probed companion (`bench_companion.py --companion MISSION OUT.json`): `companion run` with stage marks --
+
+STAGES = ("arrived", "picked", "decided", "sent", "acked", "logged")
+
+
+def run_probed_companion(mission_path: str, out_path: str) -> int:
+    """Wall time (CLOCK_MONOTONIC) of each stage of every frame: arrived (Zenoh's callback entered), picked
+    (the frame loop has it), decided (the pilot returned), sent (MAVSDK returned), acked, logged."""
+    from companion import camera_feed, daemon
+    from companion.cli import main as companion_main
+
+    marks: dict[int, dict[str, float]] = {}
+    current = {"seq": None}
+    take, frame = camera_feed.CameraFeed._take, daemon.Daemon._frame
+
+    def probed_take(self, sample):
+        t = time.monotonic()
+        take(self, sample)
+        if self._last is not None and self._last.seq not in marks:
+            marks[self._last.seq] = {"arrived": t}
+
+    def mark(name: str) -> None:
+        if current["seq"] is not None:
+            marks.setdefault(current["seq"], {})[name] = time.monotonic()
+
+    def wrap(obj, attr: str, name: str) -> None:
+        fn = getattr(obj, attr)
+
+        def probed(*a, **kw):
+            r = fn(*a, **kw)
+            mark(name)
+            return r
+        setattr(obj, attr, probed)
+
+    def probed_frame(self, header, image, t):
+        current["seq"] = header.seq
+        mark("picked")
+        if not getattr(self, "_probed", False):
+            self._probed = True
+            wrap(self.pilot, "frame", "decided")
+            wrap(self.link, "send_setpoint", "sent")
+            wrap(self.bus, "ack", "acked")
+        frame(self, header, image, t)
+        mark("logged")
+        current["seq"] = None
+
+    camera_feed.CameraFeed._take = probed_take
+    daemon.Daemon._frame = probed_frame
+    try:
+        return companion_main(["run", "--mission", mission_path])
+    finally:
+        Path(out_path).write_text(json.dumps({str(k): v for k, v in marks.items()}))
+
+
 # -- one flight ----------------------------------------------------------------------------------------------
 
 def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
@@ -105,7 +159,7 @@ def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
 
 def fly(tmp: Path, model: str, weights: Path, seconds: float) -> dict:
     path = mission(tmp, model, weights, seconds)
-    probe = tmp / f"{model}-probe.json"
+    probe, cprobe = tmp / f"{model}-probe.json", tmp / f"{model}-companion-probe.json"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     blog, clog = open(tmp / f"{model}-bridge.log", "w"), open(tmp / f"{model}-companion.log", "w")
     bridge = subprocess.Popen([sys.executable, __file__, "--bridge", str(path), str(probe)], cwd=ROOT, env=env,
@@ -117,7 +171,7 @@ def fly(tmp: Path, model: str, weights: Path, seconds: float) -> dict:
             if bridge.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError("probed bridge did not start:\n" + (tmp / f"{model}-bridge.log").read_text())
             time.sleep(0.05)
-        comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--mission", str(path)], cwd=ROOT,
+        comp = subprocess.Popen([sys.executable, __file__, "--companion", str(path), str(cprobe)], cwd=ROOT,
                                 env=env, stdout=clog, stderr=subprocess.STDOUT)
         comp.wait(seconds + 90)
     finally:
@@ -131,7 +185,7 @@ def fly(tmp: Path, model: str, weights: Path, seconds: float) -> dict:
                     p.wait()
     if comp.returncode != 0:
         raise RuntimeError(f"companion exited {comp.returncode}:\n" + (tmp / f"{model}-companion.log").read_text()[-3000:])
-    return json.loads(probe.read_text())
+    return {**json.loads(probe.read_text()), "companion": json.loads(cprobe.read_text())}
 
 
 def _same(got: list[float], want: list[float]) -> bool:
@@ -139,12 +193,12 @@ def _same(got: list[float], want: list[float]) -> bool:
     return all(abs(g - w) <= 1e-6 for g, w in zip(got, want))
 
 
-def latencies(probe: dict) -> tuple[np.ndarray, float, int]:
-    """(latency per matched frame in s, fraction of frames dropped, frames left out as ambiguous)."""
+def latencies(probe: dict) -> tuple[dict[int, float], float, int]:
+    """(latency per matched frame seq in s, fraction of frames dropped, frames left out as ambiguous)."""
     published = {seq: t for seq, t in probe["frames"]}
     arrivals = probe["arrivals"]
     acks = sorted((a for a in probe["acks"] if a[2] is not None), key=lambda a: a[1])
-    out, ambiguous, prev = [], 0, None
+    out, ambiguous, prev = {}, 0, None
     for _, seq, sp in acks:
         t_pub = published.get(seq)
         if t_pub is None:
@@ -155,10 +209,27 @@ def latencies(probe: dict) -> tuple[np.ndarray, float, int]:
         prev = sp
         t_arr = next((t for t, got in arrivals if t >= t_pub and _same(got, sp)), None)
         if t_arr is not None:
-            out.append(t_arr - t_pub)
+            out[seq] = t_arr - t_pub
     seqs = [a[1] for a in probe["acks"]]           # every processed frame is acked, take-off included
     dropped = 1.0 - len(set(seqs)) / (max(seqs) - min(seqs) + 1) if seqs else float("nan")
-    return np.array(out), dropped, ambiguous
+    return out, dropped, ambiguous
+
+
+def stage_profile(probe: dict, latency: dict[int, float]) -> list[tuple[str, np.ndarray]]:
+    """Where each matched frame's milliseconds went, stage by stage, from the bridge's publish to its MAVLink
+    read of the setpoint; "logging" runs after the ack (off the critical path unless it overruns a period)."""
+    published = {seq: t for seq, t in probe["frames"]}
+    rows = []
+    for seq, lat in latency.items():
+        m = probe["companion"].get(str(seq), {})
+        if all(k in m for k in STAGES):
+            t = [published[seq], *(m[k] for k in STAGES[:4])]
+            rows.append([b - a for a, b in zip(t, t[1:])] + [published[seq] + lat - m["sent"],
+                                                             m["logged"] - m["acked"]])
+    names = ("zenoh delivery", "hand-off to loop", "pilot (predict, gating, framework)", "MAVSDK send",
+             "MAVLink to bridge", "logging (after ack)")
+    a = np.array(rows).reshape(-1, len(names))
+    return [(n, a[:, i]) for i, n in enumerate(names)]
 
 
 def predict_baseline(model: str, weights: Path, n: int = 30) -> float:
@@ -200,7 +271,9 @@ def main(argv: list[str] | None = None) -> int:
         for model in args.models:
             weights, kind = weights_for(model, tmp)
             base = predict_baseline(model, weights)
-            lat, dropped, ambiguous = latencies(fly(tmp, model, weights, args.seconds))
+            probe = fly(tmp, model, weights, args.seconds)
+            by_seq, dropped, ambiguous = latencies(probe)
+            lat = np.array(list(by_seq.values()))
             if len(lat) == 0:
                 print(f"{model}: no setpoint matched a frame")
                 continue
@@ -209,10 +282,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
                   f"predict() alone {base * 1e3:.1f} ms: p50/predict {p50 / base:.2f}x, "
                   f"p99/frame period {p99 / period:.2f} ({'meets' if p99 < period else 'misses'} the target)")
+            for name, ms in stage_profile(probe, by_seq):
+                print(f"  {name:<36} p50 {np.percentile(ms, 50) * 1e3:6.2f} ms   p99 {np.percentile(ms, 99) * 1e3:6.2f} ms")
     return 0
 
 
 if __name__ == "__main__":
     if len(sys.argv) == 4 and sys.argv[1] == "--bridge":
         sys.exit(run_probed_bridge(sys.argv[2], sys.argv[3]))
+    if len(sys.argv) == 4 and sys.argv[1] == "--companion":
+        sys.exit(run_probed_companion(sys.argv[2], sys.argv[3]))
     sys.exit(main())

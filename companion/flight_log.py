@@ -17,6 +17,7 @@ import uuid
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 import rerun as rr
 
@@ -186,7 +187,14 @@ class FlightLog:
             return
         try:
             a = np.asarray(image)
-            img = rr.Image(a, color_model="RGB").compress(jpeg_quality=self.jpeg_quality)
+            if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+                raise ValueError(f"expected an HxWx3 uint8 RGB frame, got {a.dtype} {a.shape}")
+            # OpenCV's encoder: a tenth of rerun's own compress() here; it takes BGR
+            ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(a, cv2.COLOR_RGB2BGR),
+                                    [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
+            if not ok:
+                raise ValueError("JPEG encoding failed")
+            img = rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg")
             self._pinhole(a.shape[1], a.shape[0])
         except Exception as e:                 # noqa: BLE001 -- a bad frame is the caller's bug, not a crash
             self._bad_input("image", e)

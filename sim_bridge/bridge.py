@@ -2,15 +2,20 @@
 
 Real time: sim time follows wall time; a slow subscriber never stalls the loop (Zenoh drops, we do not wait).
 Lockstep: after publishing frame k the loop waits for the companion's ack of frame k and, when the ack names a
-setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged and counted), then steps.
-MAVLink is served while waiting, so heartbeats and commands stay on wall time.
+setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged and counted), then steps at once:
+it sleeps in one select() on the MAVLink socket and the acks' wake-up pipe, so neither arrival waits for a poll
+interval. MAVLink is served while waiting (heartbeats and commands stay on wall time) and, with a companion
+acking, only then: a command lands at a frame boundary, not at whichever physics tick it happened to reach.
 Zenoh carries the camera, the pose, the referee's events and the bridge's status: "ready" once the links are
 open, then the autopilot's events ("armed", "mode OFFBOARD", ...), which the console shows too.
 """
 from __future__ import annotations
 
+import collections
 import json
+import os
 import select
+import threading
 import time
 from typing import Callable
 
@@ -26,6 +31,57 @@ from sim_bridge.world import GATE_INNER_M, GATE_OUTER_M
 
 Log = Callable[[str], None]
 SETPOINT_MATCH_TOL = 1e-4   # m/s and rad/s: far below any command change that matters, above float32 round trips
+WAIT_SLICE_S = 0.005        # longest sleep while waiting: stop requests, MAVLink streams on wall time, timeouts
+
+
+class AckInbox:
+    """Lockstep acks as Zenoh's thread delivers them, for the loop to decode, with a wake-up byte on a pipe so
+    that the loop can sleep in select() beside the MAVLink socket. Bounded: in a flood the oldest are dropped."""
+
+    CAPACITY = 1024
+
+    def __init__(self):
+        self._queue: collections.deque[bytes] = collections.deque(maxlen=self.CAPACITY)
+        self._lock = threading.Lock()
+        self._r, self._w = os.pipe()
+        for fd in (self._r, self._w):
+            os.set_blocking(fd, False)
+        self.dropped = 0
+
+    def on_sample(self, sample) -> None:
+        """Zenoh's callback: never raises."""
+        try:
+            self.put(sample.payload.to_bytes())
+        except Exception:          # noqa: BLE001 - a payload that cannot be read is a lost ack, not a crash
+            pass
+
+    def put(self, payload: bytes) -> None:
+        with self._lock:
+            self.dropped += len(self._queue) == self.CAPACITY
+            self._queue.append(payload)
+        try:
+            os.write(self._w, b"\0")
+        except OSError:                # pipe full: a wake-up is pending anyway
+            pass
+
+    def take(self) -> bytes | None:
+        with self._lock:
+            return self._queue.popleft() if self._queue else None
+
+    def fileno(self) -> int:
+        return self._r
+
+    def clear_wakeups(self) -> None:
+        """Before draining: a put after this leaves a byte, so the next select() returns at once."""
+        try:
+            while os.read(self._r, 4096):
+                pass
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        for fd in (self._r, self._w):
+            os.close(fd)
 
 
 class Bridge:
@@ -45,6 +101,8 @@ class Bridge:
         self.seq = 0
         self.lockstep_timeouts = 0
         self.ack_rejects = wire.Rejects("lockstep: ack", lambda line: self.log(line))
+        self._acks: AckInbox | None = None
+        self._unscored: list[tuple[float, object, str | None]] = []     # (sim s, pos_ned, crash reason) per tick
         self._acked_once = False
         self._crash_reported = False
         self._summary_sent = False
@@ -59,7 +117,9 @@ class Bridge:
             self._pub_pose = self.zenoh.declare_publisher(wire.pose_key(v))
             self._pub_referee = self.zenoh.declare_publisher(wire.referee_key(v))
             self._pub_status = self.zenoh.declare_publisher(wire.bridge_status_key(v))
-            self._acks = self.zenoh.declare_subscriber(wire.ack_key(v)) if self.lockstep else None
+            if self.lockstep:
+                self._acks = AckInbox()
+                self._ack_sub = self.zenoh.declare_subscriber(wire.ack_key(v), self._acks.on_sample)
             # Peers we connect to are known once the session is open, so they hear this (a recorder waits for it).
             self._pub_status.put(wire.encode_status(0, "ready"))
             # The track as rendered, for the companion's log only; re-sent on wall time for a late subscriber.
@@ -76,16 +136,11 @@ class Bridge:
         ap = self.autopilot
         ap.step()
         state = ap.state()
-        for ev in self.referee.update(state.time_s, state.pos_ned):
-            self._referee_event(ev)
-        if ap.crashed and not self._crash_reported:
-            self._crash_reported = True
-            for ev in self.referee.report_crash(state.time_s, ap.crash_reason):
-                self._referee_event(ev)
-        if self.referee.done and not self._summary_sent:
-            self._summary_sent = True
-            self._referee_event(self.referee.summary(state.time_s))
-        self.endpoint.poll()
+        self._unscored.append((state.time_s, state.pos_ned, ap.crash_reason if ap.crashed else None))
+        if self._acks is None:             # with a companion acking, scored while waiting for it
+            self._score()
+        if self._acks is None:             # with a companion acking, MAVLink is read while waiting for it
+            self.endpoint.poll()
         self.endpoint.update(time.monotonic())
         if self.zenoh is not None and time.monotonic() >= self._track_due:
             self._publish_track()
@@ -93,6 +148,22 @@ class Bridge:
             self.next_frame_t += self.frame_period
             return self._publish_frame(state)
         return None
+
+    def _score(self) -> None:
+        """The referee over the ticks not scored yet, in order. In lockstep this runs while the companion works
+        on the frame just published (the ticks and their order are the same, so are the events and their
+        stamps; the companion handles them after that frame, as it would have anyway)."""
+        for t, pos_ned, crash in self._unscored:
+            for ev in self.referee.update(t, pos_ned):
+                self._referee_event(ev)
+            if crash is not None and not self._crash_reported:
+                self._crash_reported = True
+                for ev in self.referee.report_crash(t, crash):
+                    self._referee_event(ev)
+            if self.referee.done and not self._summary_sent:
+                self._summary_sent = True
+                self._referee_event(self.referee.summary(t))
+        self._unscored.clear()
 
     def _publish_frame(self, state) -> int:
         seq = self.seq
@@ -126,8 +197,8 @@ class Bridge:
             self._pub_status.put(wire.encode_status(int(round(t * 1e9)), "vehicle", text))
 
     # --- clocks ----------------------------------------------------------------------------------
-    def _serve_mavlink(self, timeout_s: float) -> None:
-        select.select([self.endpoint.fileno()], [], [], max(0.0, timeout_s))
+    def _serve_mavlink(self, timeout_s: float, *wake_fds: int) -> None:
+        select.select([self.endpoint.fileno(), *wake_fds], [], [], max(0.0, timeout_s))
         self.endpoint.poll()
         self.endpoint.update(time.monotonic())
 
@@ -137,10 +208,12 @@ class Bridge:
         want_setpoint = None
         acked = False
         republish_at = time.monotonic() + 0.5
+        self._score()
         while not should_stop():
-            while (sample := self._acks.try_recv()) is not None:
+            self._acks.clear_wakeups()
+            while (payload := self._acks.take()) is not None:
                 try:
-                    ack_seq, setpoint = wire.decode_ack(sample.payload.to_bytes())
+                    ack_seq, setpoint = wire.decode_ack(payload)
                 except wire.WireError as e:
                     self.ack_rejects.error(e)      # counted; one line per reason per few seconds
                     continue
@@ -149,19 +222,21 @@ class Bridge:
             if acked and (want_setpoint is None or self._setpoint_arrived(want_setpoint)):
                 self._acked_once = True
                 return
+            now = time.monotonic()
             # Until the companion's first ack the vehicle waits on the ground, so the flight starts at sim time 0;
             # the waiting frame is re-sent for a companion that subscribes late (same seq: a duplicate to skip).
-            if not self._acked_once and time.monotonic() > republish_at:
+            if not self._acked_once and now > republish_at:
                 republish_at += 0.5
                 self._pub_camera.put(self._last_frame[0], attachment=self._last_frame[1])
-            if self._acked_once and time.monotonic() > deadline:
+            if self._acked_once and now > deadline:
                 self.lockstep_timeouts += 1
                 what = ("no ack" if not acked else
                         f"setpoint {want_setpoint} not arrived (last {self.autopilot.last_setpoint_body()})")
                 self.log(f"lockstep: timeout on frame {seq} after {timeout:.2f} s: {what} "
                          f"({self.lockstep_timeouts} timeouts)")
                 return
-            self._serve_mavlink(0.0005)
+            left = deadline - now if self._acked_once else WAIT_SLICE_S
+            self._serve_mavlink(min(WAIT_SLICE_S, left), self._acks.fileno())
 
     def _setpoint_arrived(self, want: list) -> bool:
         got = self.autopilot.last_setpoint_body()
@@ -192,10 +267,13 @@ class Bridge:
             self._serve_mavlink(t0 + self.vehicle.state().time_s + dt - time.monotonic())
 
     def _run_lockstep(self, should_stop: Callable[[], bool]) -> None:
-        while not should_stop():
-            seq = self.tick()
-            if seq is not None and self._acks is not None:
-                self._wait_for_ack(seq, should_stop)
+        try:
+            while not should_stop():
+                seq = self.tick()
+                if seq is not None and self._acks is not None:
+                    self._wait_for_ack(seq, should_stop)
+        finally:
+            self._score()
 
     def close(self) -> None:
         if self.ack_rejects.counts:
@@ -204,3 +282,6 @@ class Bridge:
         if self.zenoh is not None:
             self.zenoh.close()
             self.zenoh = None
+        if self._acks is not None:
+            self._acks.close()
+            self._acks = None

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from companion import wire
 from companion.camera_feed import CameraFeed
-from sim_bridge.bridge import Bridge
+from sim_bridge.bridge import AckInbox, Bridge
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 INT_LO, INT_HI = wire.INT_RANGE
@@ -227,14 +227,6 @@ def test_camera_feed_locks_on_the_first_size_and_counts_holes():
     assert feed.wire_rejects.counts == {"range": 1, "size": 1, "depth": 1}
 
 
-class FakeAcks:
-    def __init__(self, samples):
-        self.samples = list(samples)
-
-    def try_recv(self):
-        return self.samples.pop(0) if self.samples else None
-
-
 def fake_bridge(samples) -> Bridge:
     """Just what Bridge._wait_for_ack reads: no physics, no sockets."""
     b = Bridge.__new__(Bridge)
@@ -242,12 +234,15 @@ def fake_bridge(samples) -> Bridge:
     b.log = lines.append
     b.lines = lines
     b.mission = SimpleNamespace(clock=SimpleNamespace(lockstep_timeout_s=5.0))
-    b._acks = FakeAcks(samples)
+    b._acks = AckInbox()
+    for s in samples:
+        b._acks.on_sample(s)
     b._acked_once = True
+    b._unscored = []
     b.lockstep_timeouts = 0
     b.ack_rejects = wire.Rejects("lockstep: ack", b.log)
     b.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0])
-    b._serve_mavlink = lambda timeout_s: None
+    b._serve_mavlink = lambda timeout_s, *fds: None
     return b
 
 
@@ -259,13 +254,30 @@ def test_bridge_ack_handling_never_raises(bad):
     t0 = time.monotonic()
     b._wait_for_ack(4, lambda: next(calls) > 3)
     assert b.lockstep_timeouts == 0 and time.monotonic() - t0 < 5.0
-    assert not b._acks.samples              # everything drained: the good ack after the bad ones was seen
+    assert b._acks.take() is None           # everything drained: the good ack after the bad ones was seen
     assert b.ack_rejects.total <= len(bad)
 
 
 def test_bridge_ack_flood_logs_one_line_per_reason():
-    bad = [b'{"seq": 1e999, "stamp_ns": 0}', b"[" * 200_000, b"[" * 3000, b"\xff\xfe"] * 500
+    bad = [b'{"seq": 1e999, "stamp_ns": 0}', b"[" * 200_000, b"[" * 3000, b"\xff\xfe"] * 250
     b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(9, 0))])
     b._wait_for_ack(9, lambda: False)
-    assert b.ack_rejects.counts == {"range": 500, "size": 500, "depth": 500, "json": 500}
+    assert b.ack_rejects.counts == {"range": 250, "size": 250, "depth": 250, "json": 250}
     assert len(b.lines) == 4
+
+
+def test_ack_inbox_is_bounded_and_wakes_select():
+    import select
+
+    inbox = AckInbox()
+    try:
+        assert select.select([inbox], [], [], 0)[0] == []
+        for i in range(AckInbox.CAPACITY + 10):
+            inbox.put(wire.encode_ack(i, 0))
+        assert select.select([inbox], [], [], 0)[0] == [inbox]       # a put wakes the loop's select()
+        inbox.clear_wakeups()
+        assert select.select([inbox], [], [], 0)[0] == []
+        assert inbox.dropped == 10                                   # the oldest went
+        assert wire.decode_ack(inbox.take())[0] == 10
+    finally:
+        inbox.close()

@@ -1,0 +1,136 @@
+"""Sim seconds per wall second: lockstep `sim-bridge fly` against the in-process loop, on one mission.
+
+The mission is a campaign trial's (experiments.campaign.sitl.trial_mission: the same track, start pose, noise,
+model seed and limits as ``fly_trial_inprocess``; tests/integration/test_campaign_sitl.py checks that both fly
+the same trajectory). Baseline, measured in the same run: the in-process loop (world, autopilot, camera,
+referee and the companion's pilot in one process, no Zenoh and no MAVLink), timed around the flight.
+SITL: `sim-bridge fly --mission` (the bridge and `companion run` as processes), timed by a Zenoh peer of ours
+on the bridge's pose topic: the flight runs from the second frame's pose (the first waits while the companion
+starts, arms and takes off) to the last pose before the referee's summary; start-up (processes, model load, MAVSDK discovery, health, take-off) is reported apart.
+
+Target: lockstep at least 0.7x the in-process loop's sim seconds per wall second.
+
+    python bench/bench_lockstep.py [--model M0] [--level 0 --seed 0 --trial 0] [--repeat 1] [--no-log]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from companion import wire  # noqa: E402
+from companion.missionfile import write_toml  # noqa: E402
+from experiments.campaign.config import CampaignConfig, load_campaign  # noqa: E402
+from experiments.campaign.sitl import SITL_VEHICLE, trial_mission  # noqa: E402
+from experiments.campaign.trial import fly_trial_inprocess, navigation_model  # noqa: E402
+from experiments.fly import fly  # noqa: E402
+from experiments.processes import free_port  # noqa: E402
+
+
+def inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> tuple[float, float]:
+    """(sim s, wall s) of the in-process flight, the model built beforehand."""
+    from models.navigation import set_threads
+
+    set_threads(cfg.threads)
+    navigation_model(model, cfg.weights)
+    t0 = time.perf_counter()
+    result, _ = fly_trial_inprocess(cfg, model, level, seed, trial)
+    return result.sim_time_s, time.perf_counter() - t0
+
+
+class PoseClock:
+    """Wall arrival time of every pose the bridge publishes (a Zenoh peer the bridge connects to)."""
+
+    def __init__(self, listen: str):
+        self.poses: list[tuple[float, float]] = []          # (wall s, sim s)
+        self.summary_wall: float | None = None
+        self._lock = threading.Lock()
+        self.session = wire.open_session((), (listen,))
+        self._subs = [self.session.declare_subscriber(wire.pose_key(SITL_VEHICLE), self._on_pose),
+                      self.session.declare_subscriber(wire.referee_key(SITL_VEHICLE), self._on_referee)]
+
+    def _on_pose(self, sample) -> None:
+        t = time.monotonic()
+        with self._lock:
+            if self.summary_wall is None:
+                self.poses.append((t, wire.decode_pose(sample.payload.to_bytes())["stamp_ns"] / 1e9))
+
+    def _on_referee(self, sample) -> None:
+        if wire.decode_referee(sample.payload.to_bytes()).get("kind") == "summary":
+            with self._lock:
+                self.summary_wall = time.monotonic()
+
+    def flight(self) -> tuple[float, float]:
+        """(sim s, wall s) from the second frame's pose (the first waits for the companion to start, arm and
+        take off) to the last pose before the summary."""
+        with self._lock:
+            first = min(s for _, s in self.poses)
+            moving = [(w, s) for w, s in self.poses if s > first]
+        (w0, s0), (w1, s1) = moving[0], moving[-1]
+        return s1 - s0, w1 - w0
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp: Path,
+         log: bool) -> tuple[float, float, float]:
+    """(sim s, wall s) of the lockstep flight, and the wall s of the whole `sim-bridge fly`."""
+    mav, bridge_ep, clock_ep = (free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port()}",
+                                f"tcp/127.0.0.1:{free_port()}")
+    doc = trial_mission(cfg, model, level, seed, trial, f"127.0.0.1:{mav}", bridge_ep)
+    doc["zenoh"]["connect"] = [clock_ep]
+    doc["link"]["url"] = f"udpin://127.0.0.1:{mav}"
+    doc["logging"] = {"rrd": str(tmp / "{mission}.rrd") if log else ""}
+    path = write_toml(tmp / "mission.toml", doc)
+    clock = PoseClock(clock_ep)
+    try:
+        t0 = time.perf_counter()
+        rc = fly(str(path))
+        total = time.perf_counter() - t0
+        if rc != 0:
+            raise RuntimeError(f"sim-bridge fly exited {rc}")
+        sim_s, wall_s = clock.flight()
+    finally:
+        clock.close()
+    return sim_s, wall_s, total
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="M0")
+    p.add_argument("--level", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trial", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads, both modes")
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--no-log", action="store_true", help="SITL without the companion's .rrd")
+    args = p.parse_args(argv)
+    cfg = replace(load_campaign(), threads=args.threads)     # missions/campaign.toml: the default campaign
+    key = (args.model, args.level, args.seed, args.trial)
+    print(f"{os.cpu_count()} CPUs, torch threads {args.threads}; trial {args.model} L{args.level} "
+          f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}")
+    for _ in range(args.repeat):
+        ip_sim, ip_wall = inprocess(cfg, *key)
+        with tempfile.TemporaryDirectory() as d:
+            sim_s, wall_s, total = sitl(cfg, *key, Path(d), not args.no_log)
+        ip, ls = ip_sim / ip_wall, sim_s / wall_s
+        print(f"in-process: {ip_sim:.2f} sim s in {ip_wall:.2f} s = {ip:.2f} sim s/s; "
+              f"lockstep sim-bridge fly: {sim_s:.2f} sim s in {wall_s:.2f} s = {ls:.2f} sim s/s "
+              f"({total:.1f} s with start-up); ratio {ls / ip:.2f}x (target >= 0.7x)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
