@@ -3,8 +3,11 @@
 Logging is a passenger: a log that cannot be written (bad path, disk full, viewer gone) is reported once
 and then switched off; input it cannot show is reported once per kind and counted; it never raises into the
 flight. The daemon logs after the setpoint went out, and every call costs a bounded amount per frame (the
-path so far is re-logged only every few frames; see ``_PathBuffer``). What the log looks like (entity paths,
-colours, the default blueprint) is companion/flight_view.py.
+path so far is re-logged only every few frames; see ``_PathBuffer``). Rerun's Python side costs about 0.1 ms
+per log call whatever its size, so the per-frame numbers, poses and images are kept as columns and sent every
+``BATCH_FRAMES`` frames (one ``send_columns`` per entity; a live viewer sees them that much later, a killed
+process loses at most that many frames of them); text and lanes, which change seldom, are logged at once.
+What the log looks like (entity paths, colours, the default blueprint) is companion/flight_view.py.
 
 Ground truth (the bridge's pose and track) is logged for people and scoring only; nothing here feeds back
 into the flight.
@@ -35,6 +38,7 @@ FLYING_PHASES = ("offboard", "uncertain")     # the mission pilot's phases in wh
 DEFAULT_HFOV_DEG = 90.0                        # the bridge's default camera, until its track message says
 PATH_EVERY_MIN = 5                             # frames between re-logs of the whole path, at least
 PATH_EVERY_FRACTION = 32                       # ... and at least 1/32 of its length: O(32 n) points in all
+BATCH_FRAMES = 10                              # frames of per-frame entities sent together
 _LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN}
 
 
@@ -91,6 +95,9 @@ class FlightLog:
         self._gating: str | None = None
         self._behaviour: tuple[str, str | None] | None = None     # (behaviour, end) last logged as text
         self._lanes: dict[str, str] = {}
+        self._now: tuple[int, float] = (0, 0.0)                     # the frame set_time named
+        self._columns: dict[tuple[str, str], tuple[list, list, list]] = {}   # (entity, kind): frames, times, rows
+        self._batch_start: int | None = None
         self._markers: tuple[list, list, list] = ([], [], [])      # positions, colours, labels
         self._track_logged = False
         self._hfov_deg = DEFAULT_HFOV_DEG
@@ -172,12 +179,42 @@ class FlightLog:
             self._log(ENTITIES[key], rr.StateChange(state=state))
 
     # -- per frame --------------------------------------------------------------------------------------
+    def _column(self, entity: str, kind: str, row) -> None:
+        """One frame's value of a per-frame entity, sent with the batch (kind: a key of _COLUMNS)."""
+        frames, times, rows = self._columns.setdefault((entity, kind), ([], [], []))
+        frames.append(self._now[0])
+        times.append(self._now[1])
+        rows.append(row)
+
+    def _send_columns(self) -> None:
+        columns, self._columns, self._batch_start = self._columns, {}, None
+        for (entity, kind), (frames, times, rows) in columns.items():
+            try:
+                data = _COLUMNS[kind](rows)
+            except Exception as e:             # noqa: BLE001
+                self._bad_input(f"{kind} batch", e)
+                continue
+            index = [rr.TimeColumn("frame", sequence=np.asarray(frames, np.int64)),
+                     rr.TimeColumn("sim_time", duration=np.asarray(times, np.float64))]
+            for sink, rec in list(self._recs.items()):
+                try:
+                    rec.send_columns(entity, indexes=index, columns=data)
+                except Exception as e:         # noqa: BLE001
+                    self._fail(sink, e)
+
     def set_time(self, frame: int, sim_time_s: float) -> None:
         self._pred = None
+        frame, sim_time_s = int(frame), float(sim_time_s)
+        if self._batch_start is None:
+            self._batch_start = frame
+        elif not 0 <= frame - self._batch_start < BATCH_FRAMES:
+            self._send_columns()
+            self._batch_start = frame
+        self._now = (frame, sim_time_s)
         for sink, rec in list(self._recs.items()):
             try:
-                rec.set_time("frame", sequence=int(frame))
-                rec.set_time("sim_time", duration=float(sim_time_s))
+                rec.set_time("frame", sequence=frame)
+                rec.set_time("sim_time", duration=sim_time_s)
             except Exception as e:             # noqa: BLE001
                 self._fail(sink, e)
 
@@ -194,12 +231,11 @@ class FlightLog:
                                     [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
             if not ok:
                 raise ValueError("JPEG encoding failed")
-            img = rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg")
             self._pinhole(a.shape[1], a.shape[0])
         except Exception as e:                 # noqa: BLE001 -- a bad frame is the caller's bug, not a crash
             self._bad_input("image", e)
             return
-        self._log(ENTITIES["image"], img)
+        self._column(ENTITIES["image"], "jpeg", jpeg.tobytes())
 
     def _pinhole(self, width: int, height: int) -> None:
         key = (width, height, self._hfov_deg)
@@ -208,7 +244,8 @@ class FlightLog:
             self._log_static(ENTITIES["pinhole"], view.pinhole(width, height, self._hfov_deg))
 
     def log_prediction(self, prediction) -> None:
-        """Latent samples, the std per command (total, aleatoric, epistemic) and the gate pose if any; the
+        """Latent samples (a float image: one row per sample, one column per latent dimension; a Tensor costs ten
+        times more to log), the std per command (total, aleatoric, epistemic) and the gate pose if any; the
         mixture mean and bands go into this frame's command plots (log_decision)."""
         if not self._recs:
             return
@@ -217,16 +254,18 @@ class FlightLog:
             alea, epi = _std(prediction.aleatoric), _std(prediction.epistemic)
             if not (len(mean) == len(total) == len(alea) == len(epi) == len(COMMANDS)):
                 raise ValueError(f"expected {len(COMMANDS)} commands, got mean {mean.shape}, std {total.shape}")
-            latent = rr.Tensor(np.asarray(prediction.latent, np.float32), dim_names=["sample", "latent"])
+            latent = np.ascontiguousarray(prediction.latent, np.float32)
+            if latent.ndim != 2:
+                raise ValueError(f"latent samples must be [samples, dims], got shape {latent.shape}")
         except Exception as e:                 # noqa: BLE001
             self._bad_input("prediction", e)
             return
         self._pred = (mean, total, epi)
-        self._log(ENTITIES["latent"], latent)
-        self._log(ENTITIES["std"], rr.Scalars(np.concatenate([total, alea, epi])))
+        self._column(ENTITIES["latent"], "matrix", latent)
+        self._column(ENTITIES["std"], "scalars", np.concatenate([total, alea, epi]))
         gate = getattr(prediction, "gate_pose", None)
         if gate is not None:
-            self._log(ENTITIES["gate"], rr.Scalars(_flat(gate)))
+            self._column(ENTITIES["gate"], "scalars", _flat(gate))
 
     def log_decision(self, decision, phase: str | None = None) -> None:
         """One plot row per command (setpoint sent, mean, bands), the verdict and phase lanes, and the verdict's
@@ -250,7 +289,7 @@ class FlightLog:
             rows = np.full((len(COMMANDS), len(view.SERIES)), np.nan)
             rows[:, 0] = sp
         for i, c in enumerate(COMMANDS):
-            self._log(ENTITIES[f"cmd_{c}"], rr.Scalars(rows[i]))
+            self._column(ENTITIES[f"cmd_{c}"], "scalars", rows[i])
         self._lane("verdict", verdict if flying else NO_SETPOINT)
         if phase is not None:
             self._lane("phase", str(phase))
@@ -282,8 +321,8 @@ class FlightLog:
         except Exception as e:                 # noqa: BLE001
             self._bad_input("dependability", e)
             return
-        self._log(ENTITIES["risk"], rr.Scalars(risk))
-        self._log(ENTITIES["monitors"], rr.Scalars(monitors))
+        self._column(ENTITIES["risk"], "scalars", risk)
+        self._column(ENTITIES["monitors"], "scalars", monitors)
         self._lane("behaviour", behaviour)
         if (behaviour, end) != self._behaviour:
             self._behaviour = (behaviour, end)
@@ -305,8 +344,8 @@ class FlightLog:
         except Exception as e:                 # noqa: BLE001
             self._bad_input("telemetry", e)
             return
-        self._log(ENTITIES["position"], rr.Scalars(p))
-        self._log(ENTITIES["attitude"], rr.Scalars(att))
+        self._column(ENTITIES["position"], "scalars", p)
+        self._column(ENTITIES["attitude"], "scalars", att)
         status = f"{mode} {'armed' if armed else 'disarmed'}"
         if status != self._status:
             self._status = status
@@ -315,11 +354,11 @@ class FlightLog:
             return
         self._last_pos = p
         q = view.quat_xyzw(*att) if np.all(np.isfinite(att)) else [0.0, 0.0, 0.0, 1.0]
-        self._log(ENTITIES["vehicle"], rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q)))
+        self._column(ENTITIES["vehicle"], "pose", (p, q))
         self._path.append(p)
         if self._path.whole_due():
             self._log_path()
-        self._log(ENTITIES["trajectory_tail"], rr.LineStrips3D([self._path.tail()]))     # styles: static
+        self._column(ENTITIES["trajectory_tail"], "strip", self._path.tail().copy())     # styles: static
 
     def _log_path(self) -> None:
         self._log(ENTITIES["trajectory"], rr.LineStrips3D([self._path.whole()]))
@@ -334,7 +373,7 @@ class FlightLog:
             self._bad_input("truth", e)
             return
         self._truth = p
-        self._log(ENTITIES["truth"], rr.Points3D([p]))
+        self._column(ENTITIES["truth"], "point", p)
 
     def log_track(self, track: TrackInfo) -> None:
         """The bridge's track, static, once: each gate's frame bars and a labelled centre (ground truth)."""
@@ -388,6 +427,7 @@ class FlightLog:
         """
         if not self._closed and self._path.n > self._path.logged_n:
             self._log_path()
+        self._send_columns()
         with self._slock:
             self._closed = True
         live = self._recs.pop("live", None)
@@ -414,6 +454,20 @@ def _let_go(rec: rr.RecordingStream) -> None:
         rec.disconnect()
     except Exception as e:                     # noqa: BLE001
         log.warning("live viewer: %s", e)
+
+
+_COLUMNS = {      # rows of one entity -> its columns for send_columns
+    "scalars": lambda rows: rr.Scalars.columns(scalars=np.concatenate(rows)).partition([len(r) for r in rows]),
+    "jpeg": lambda rows: rr.EncodedImage.columns(blob=rows, media_type=["image/jpeg"] * len(rows)),
+    "pose": lambda rows: rr.Transform3D.columns(translation=np.array([p for p, _ in rows]),
+                                                quaternion=np.array([q for _, q in rows])),
+    "strip": lambda rows: rr.LineStrips3D.columns(strips=rows).partition([1] * len(rows)),
+    "point": lambda rows: rr.Points3D.columns(positions=np.array(rows)).partition([1] * len(rows)),
+    "matrix": lambda rows: rr.Image.columns(
+        buffer=[r.tobytes() for r in rows],
+        format=[rr.components.ImageFormat(width=r.shape[1], height=r.shape[0], color_model="L", channel_datatype="F32")
+                for r in rows]),
+}
 
 
 def _flat(v) -> np.ndarray:

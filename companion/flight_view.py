@@ -151,7 +151,7 @@ def default_blueprint() -> rrb.Blueprint:
         eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(-13.0, -13.0, -11.0),
                                        look_target=(0.0, 0.0, -1.5), eye_up=(0.0, 0.0, -1.0)))
     camera = rrb.Tabs(rrb.Spatial2DView(origin=ENTITIES["pinhole"], name="camera"),
-                      rrb.TensorView(origin=ENTITIES["latent"], name="latent samples"), active_tab=0)
+                      rrb.Spatial2DView(origin=ENTITIES["latent"], name="latent samples (rows) x dims"), active_tab=0)
     events = rrb.TextLogView(origin="log", name="events",
                              rows=rrb.TextLogRows(filter_by_log_level=["INFO", "WARN", "ERROR", "CRITICAL"]))
     whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())

@@ -28,17 +28,9 @@ def check_settings(path: str | Path, settings: dict) -> list[str]:
     return [k for k in keys if json.dumps(new.get(k), sort_keys=True) != json.dumps(old.get(k), sort_keys=True)]
 
 
-def set_threads(threads: int) -> None:
-    """Torch's and OpenCV's thread pools in this process (processes that share the cores must not spin)."""
-    import cv2
-
-    from models.navigation import set_threads as set_torch_threads
-
-    set_torch_threads(threads)
-    cv2.setNumThreads(threads)
-
-
 def _init_worker(threads: int, initializer: Callable[[], None] | None) -> None:
+    from models.navigation import set_threads
+
     set_threads(threads)
     if initializer is not None:
         initializer()

@@ -193,12 +193,16 @@ def build_model(name: str, cmvae: nw.CMVAE, ensemble: nw.EnsemblePolicy, probabi
 
 
 def set_threads(n: int) -> None:
-    """Torch threads for inference in this process (the ONNX Runtime sessions follow). The kernels, and so the
-    last bits of every prediction, depend on it: flights that must agree (SITL and in-process) run on the same
-    count."""
+    """Torch threads for inference in this process (the ONNX Runtime sessions follow), and OpenCV's pool: on
+    64x64 frames its workers cost more CPU than they save, spinning on cores that another process needs. The
+    kernels, and so the last bits of every prediction, depend on it: flights that must agree (SITL and
+    in-process) run on the same count."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"threads must be a positive integer, got {n!r}")
+    import cv2
+
     torch.set_num_threads(n)
+    cv2.setNumThreads(n)
 
 
 def load_model(name: str, weights_dir: str | Path | None = None, seed: int = 0,

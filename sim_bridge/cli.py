@@ -36,8 +36,10 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    import cv2
     import zenoh
 
+    cv2.setNumThreads(1)        # the renderer's 64x64 frames: a pool would spin on the companion's cores
     try:
         bridge = Bridge(mission, log=lambda s: print(s, flush=True))
     except (OSError, zenoh.ZError) as e:     # a port in use

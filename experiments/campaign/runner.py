@@ -16,7 +16,8 @@ from pathlib import Path
 from experiments.campaign.config import CampaignConfig
 from experiments.campaign.report import write_results
 from experiments.campaign.trial import CSV_FIELDS, navigation_model, run_trial
-from experiments.pool import check_settings, map_unordered, set_threads
+from experiments.pool import check_settings, map_unordered
+from models.navigation import set_threads
 
 
 def trial_keys(cfg: CampaignConfig) -> list[tuple[str, int, int, int]]:

@@ -103,6 +103,8 @@ def write_flight(path, live_url: str | None = None) -> list[FakePrediction]:
                 fl.log_event({"stamp_ns": 150_000_000, "kind": "gate_passed", "gate": 0}, position_ned=[1, 2, -2])
             if i == 10:
                 fl.log_event({"stamp_ns": 500_000_000, "kind": "crash", "gate": 1, "detail": "hit gate 1"})
+            if live_url:
+                time.sleep(0.03)       # frames come at a camera's pace: the viewer connects during the flight
         assert fl.failed is None and fl.rejected == {}
     return preds
 
