@@ -7,12 +7,17 @@ bridge ignores acks; the probe reads them), so each setpoint is matched to its f
 within 1e-6, the bridge's lockstep test; first arrival after the frame). Frames whose setpoint equals the previous one are left out (the arrival
 could be MAVSDK's 50 ms resend of it). Both processes use CLOCK_MONOTONIC, so their times compare.
 
-Baseline measured in the same run: the model's own predict() time on this machine, so the ratio
-latency / predict says what the pipeline (Zenoh, gating, MAVSDK, UDP) adds. Target: p99 below one frame
-period (66.7 ms at 15 Hz) with M0. Uses the shipped weights when present, random weights otherwise (the
-latency does not depend on the weights' values).
+The companion runs with stage marks (``--companion``: `companion run` with its frame path wrapped), so each
+matched frame's time is split: Zenoh delivery, hand-off to the frame loop, the pilot (predict, gating, the
+dependability framework when on), the MAVSDK call, MAVLink to the bridge's read, and the logging after the
+ack (off the critical path while it ends before the next frame).
 
-    python bench/bench_companion.py [--seconds 8] [--models M0 M4]
+Baseline measured in the same run: the model's own predict() time on this machine, so latency - predict says
+what the pipeline (Zenoh, gating, MAVSDK, UDP) adds. Targets with M0: p50 at most predict() + 1 ms, p99 at most
+2x p50, no frame dropped. Uses the shipped weights when present, random weights otherwise (the latency does
+not depend on the weights' values).
+
+    python bench/bench_companion.py [--seconds 8] [--models M0 M4] [--threads 1]
 """
 from __future__ import annotations
 
@@ -137,7 +142,7 @@ def run_probed_companion(mission_path: str, out_path: str) -> int:
 
 # -- one flight ----------------------------------------------------------------------------------------------
 
-def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
+def mission(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> Path:
     sys.path.insert(0, str(ROOT / "tests"))
     from conftest import write_mission
 
@@ -148,7 +153,7 @@ def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
            "mavlink": {"target": f"127.0.0.1:{mav}"}, "zenoh": {"listen": [zen]},
            "params": {"MIS_TAKEOFF_ALT": 2.0},
            "link": {"url": f"udpin://127.0.0.1:{mav}", "takeoff_altitude_m": 2.0},
-           "camera_feed": {"connect": [zen]}, "model": {"name": model, "weights": str(weights)},
+           "camera_feed": {"connect": [zen]}, "model": {"name": model, "weights": str(weights), "threads": threads},
            "gating": {"std": [100.0, 100.0, 100.0, 100.0], "latent_dispersion": 1e6},
            "limits": {"max_duration_s": OFFBOARD_AFTER_S + seconds, "vx": [-0.5, 0.5], "vy": [-0.5, 0.5], "vz": [-0.2, 0.2],
                       "yaw_rate": [-0.2, 0.2]},
@@ -157,8 +162,8 @@ def mission(tmp: Path, model: str, weights: Path, seconds: float) -> Path:
     return write_mission(tmp / f"{model}.toml", doc)
 
 
-def fly(tmp: Path, model: str, weights: Path, seconds: float) -> dict:
-    path = mission(tmp, model, weights, seconds)
+def fly(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> dict:
+    path = mission(tmp, model, weights, seconds, threads)
     probe, cprobe = tmp / f"{model}-probe.json", tmp / f"{model}-companion-probe.json"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     blog, clog = open(tmp / f"{model}-bridge.log", "w"), open(tmp / f"{model}-companion.log", "w")
@@ -232,9 +237,10 @@ def stage_profile(probe: dict, latency: dict[int, float]) -> list[tuple[str, np.
     return [(n, a[:, i]) for i, n in enumerate(names)]
 
 
-def predict_baseline(model: str, weights: Path, n: int = 30) -> float:
-    from models.navigation import load_model
+def predict_baseline(model: str, weights: Path, threads: int, n: int = 30) -> float:
+    from models.navigation import load_model, set_threads
 
+    set_threads(threads)
     m = load_model(model, weights, seed=0)
     img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     m.predict(img)
@@ -263,15 +269,16 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seconds", type=float, default=8.0, help="offboard seconds per flight")
     p.add_argument("--models", nargs="+", default=["M0", "M4"])
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the companion ([model] threads)")
     args = p.parse_args(argv)
     period = 1.0 / RATE_HZ
-    print(f"frame period {period * 1e3:.1f} ms ({RATE_HZ:g} Hz); {os.cpu_count()} CPUs")
+    print(f"frame period {period * 1e3:.1f} ms ({RATE_HZ:g} Hz); {os.cpu_count()} CPUs; torch threads {args.threads}")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for model in args.models:
             weights, kind = weights_for(model, tmp)
-            base = predict_baseline(model, weights)
-            probe = fly(tmp, model, weights, args.seconds)
+            base = predict_baseline(model, weights, args.threads)
+            probe = fly(tmp, model, weights, args.seconds, args.threads)
             by_seq, dropped, ambiguous = latencies(probe)
             lat = np.array(list(by_seq.values()))
             if len(lat) == 0:
@@ -280,8 +287,8 @@ def main(argv: list[str] | None = None) -> int:
             p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
             print(f"{model} ({kind} weights): frame->setpoint p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms "
                   f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
-                  f"predict() alone {base * 1e3:.1f} ms: p50/predict {p50 / base:.2f}x, "
-                  f"p99/frame period {p99 / period:.2f} ({'meets' if p99 < period else 'misses'} the target)")
+                  f"predict() alone {base * 1e3:.1f} ms: p50 - predict {(p50 - base) * 1e3:.2f} ms (target <= 1), "
+                  f"p99/p50 {p99 / p50:.2f} (target <= 2), p99/frame period {p99 / period:.2f}")
             for name, ms in stage_profile(probe, by_seq):
                 print(f"  {name:<36} p50 {np.percentile(ms, 50) * 1e3:6.2f} ms   p99 {np.percentile(ms, 99) * 1e3:6.2f} ms")
     return 0

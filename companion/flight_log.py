@@ -5,8 +5,9 @@ and then switched off; input it cannot show is reported once per kind and counte
 flight. The daemon logs after the setpoint went out, and every call costs a bounded amount per frame (the
 path so far is re-logged only every few frames; see ``_PathBuffer``). Rerun's Python side costs about 0.1 ms
 per log call whatever its size, so the per-frame numbers, poses and images are kept as columns and sent every
-``BATCH_FRAMES`` frames (one ``send_columns`` per entity; a live viewer sees them that much later, a killed
-process loses at most that many frames of them); text and lanes, which change seldom, are logged at once.
+``BATCH_FRAMES`` frames (one ``send_columns`` per entity, the entities' turns spread over the frames so that no
+frame pays for all; a live viewer sees them that much later, a killed process loses at most that many frames of
+them); text and lanes, which change seldom, are logged at once.
 What the log looks like (entity paths, colours, the default blueprint) is companion/flight_view.py.
 
 Ground truth (the bridge's pose and track) is logged for people and scoring only; nothing here feeds back
@@ -38,7 +39,7 @@ FLYING_PHASES = ("offboard", "uncertain")     # the mission pilot's phases in wh
 DEFAULT_HFOV_DEG = 90.0                        # the bridge's default camera, until its track message says
 PATH_EVERY_MIN = 5                             # frames between re-logs of the whole path, at least
 PATH_EVERY_FRACTION = 32                       # ... and at least 1/32 of its length: O(32 n) points in all
-BATCH_FRAMES = 10                              # frames of per-frame entities sent together
+BATCH_FRAMES = 20                              # per-frame entities: each sent once per this many frames
 _LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN}
 
 
@@ -97,7 +98,8 @@ class FlightLog:
         self._lanes: dict[str, str] = {}
         self._now: tuple[int, float] = (0, 0.0)                     # the frame set_time named
         self._columns: dict[tuple[str, str], tuple[list, list, list]] = {}   # (entity, kind): frames, times, rows
-        self._batch_start: int | None = None
+        self._turns: dict[tuple[str, str], int] = {}                # (entity, kind): its turn among BATCH_FRAMES
+        self._frames_set = 0
         self._markers: tuple[list, list, list] = ([], [], [])      # positions, colours, labels
         self._track_logged = False
         self._hfov_deg = DEFAULT_HFOV_DEG
@@ -180,15 +182,20 @@ class FlightLog:
 
     # -- per frame --------------------------------------------------------------------------------------
     def _column(self, entity: str, kind: str, row) -> None:
-        """One frame's value of a per-frame entity, sent with the batch (kind: a key of _COLUMNS)."""
-        frames, times, rows = self._columns.setdefault((entity, kind), ([], [], []))
+        """One frame's value of a per-frame entity, sent on the entity's turn (kind: a key of _COLUMNS)."""
+        key = (entity, kind)
+        if key not in self._turns:
+            self._turns[key] = len(self._turns) % BATCH_FRAMES
+        frames, times, rows = self._columns.setdefault(key, ([], [], []))
         frames.append(self._now[0])
         times.append(self._now[1])
         rows.append(row)
 
-    def _send_columns(self) -> None:
-        columns, self._columns, self._batch_start = self._columns, {}, None
-        for (entity, kind), (frames, times, rows) in columns.items():
+    def _send_columns(self, turn: int | None = None) -> None:
+        """The buffered rows of the entities whose turn it is (all with None)."""
+        keys = [k for k in self._columns if turn is None or self._turns[k] == turn]
+        for entity, kind in keys:
+            frames, times, rows = self._columns.pop((entity, kind))
             try:
                 data = _COLUMNS[kind](rows)
             except Exception as e:             # noqa: BLE001
@@ -205,11 +212,8 @@ class FlightLog:
     def set_time(self, frame: int, sim_time_s: float) -> None:
         self._pred = None
         frame, sim_time_s = int(frame), float(sim_time_s)
-        if self._batch_start is None:
-            self._batch_start = frame
-        elif not 0 <= frame - self._batch_start < BATCH_FRAMES:
-            self._send_columns()
-            self._batch_start = frame
+        self._frames_set += 1
+        self._send_columns(self._frames_set % BATCH_FRAMES)
         self._now = (frame, sim_time_s)
         for sink, rec in list(self._recs.items()):
             try:
