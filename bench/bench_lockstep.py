@@ -121,14 +121,19 @@ def main(argv: list[str] | None = None) -> int:
     key = (args.model, args.level, args.seed, args.trial)
     print(f"{os.cpu_count()} CPUs, torch threads {args.threads}; trial {args.model} L{args.level} "
           f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}")
-    for _ in range(args.repeat):
+    best_ip = best_ls = 0.0
+    for _ in range(args.repeat):          # alternating, so load from elsewhere hits both alike
         ip_sim, ip_wall = inprocess(cfg, *key)
         with tempfile.TemporaryDirectory() as d:
             sim_s, wall_s, total = sitl(cfg, *key, Path(d), not args.no_log)
         ip, ls = ip_sim / ip_wall, sim_s / wall_s
+        best_ip, best_ls = max(best_ip, ip), max(best_ls, ls)
         print(f"in-process: {ip_sim:.2f} sim s in {ip_wall:.2f} s = {ip:.2f} sim s/s; "
               f"lockstep sim-bridge fly: {sim_s:.2f} sim s in {wall_s:.2f} s = {ls:.2f} sim s/s "
               f"({total:.1f} s with start-up); ratio {ls / ip:.2f}x (target >= 0.7x)", flush=True)
+    if args.repeat > 1:
+        print(f"best of {args.repeat}: in-process {best_ip:.2f} sim s/s, lockstep {best_ls:.2f} sim s/s, "
+              f"ratio {best_ls / best_ip:.2f}x (target >= 0.7x)")
     return 0
 
 

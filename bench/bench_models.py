@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from models import backends  # noqa: E402
 from models import navigation as nav  # noqa: E402
 from models import networks as nw  # noqa: E402
 from models import weights as wt  # noqa: E402
@@ -86,7 +87,7 @@ def main() -> int:
           f"default backend {auto!r}")
     floor = None
     if nav.onnxruntime_available():
-        enc = nav.ort_session(nav.onnx_encoder(cm), args.threads)
+        enc = backends.ort_session(backends.onnx_encoder(cm), args.threads)
         x = nav.images_to_tensor(image[None]).contiguous().numpy()
         floor = measure({"floor": lambda: enc.run(None, {"x": x})}, args.frames)["floor"][0]
         print(f"floor: one ONNX Runtime encoder pass p50 {floor:.3f} ms")

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from models import backends  # noqa: E402
 from models import navigation as nav  # noqa: E402
 from models import networks as nw  # noqa: E402
 from models import weights as wt  # noqa: E402
@@ -151,7 +152,7 @@ def after_steps(model: nav.NavigationModel, image: np.ndarray, marks: list) -> N
 def ort_stage_profile(model: nav.NavigationModel, image: np.ndarray, runs: int) -> tuple[dict, dict, float]:
     """ONNX Runtime's own profile of the model's graph: {stage: sum of its nodes' median µs}, {stage: nodes}."""
     with tempfile.TemporaryDirectory() as d:
-        sess = nav.ort_session(model._runner.graph, torch.get_num_threads(), profile=os.path.join(d, "ort"))
+        sess = backends.ort_session(model._runner.graph, torch.get_num_threads(), profile=os.path.join(d, "ort"))
         feeds_names = model._runner.feeds
         for _ in range(runs):
             sess.run(None, dict(zip(feeds_names, (image[None], *model.draw_noise(1)))))
@@ -179,7 +180,7 @@ class Trunks:
         self.x = nav.images_to_tensor(image[None]).contiguous()
         self.xcl = self.x.contiguous(memory_format=torch.channels_last)
         self.xn = self.x.numpy()
-        self.graph = nav.onnx_encoder(cmvae) if nav.onnxruntime_available() else None
+        self.graph = backends.onnx_encoder(cmvae) if nav.onnxruntime_available() else None
 
         class Pass(torch.nn.Module):
             def __init__(self, trunk):
@@ -194,7 +195,7 @@ class Trunks:
                 return enc._stage(0, x)
 
         eager = Pass(Stage0()).eval()
-        folded = Pass(nav.FoldedTrunk(enc)).eval()
+        folded = Pass(backends.FoldedTrunk(enc)).eval()
         self.variants = {"eager": (eager, self.x),
                          "channels-last": (copy.deepcopy(eager).to(memory_format=torch.channels_last), self.xcl),
                          "batch norm folded": (folded, self.x),
@@ -221,7 +222,7 @@ class Trunks:
             for k, (mod, x) in self.variants.items():
                 self.err[k] = float(np.abs(mod(x).numpy() - ref).max())
         if self.graph is not None:
-            self.err["ONNX Runtime"] = float(np.abs(nav.ort_session(self.graph, 1).run(None, {"x": self.xn})[0]
+            self.err["ONNX Runtime"] = float(np.abs(backends.ort_session(self.graph, 1).run(None, {"x": self.xn})[0]
                                                     - ref).max())
 
     def fns(self, threads: int) -> dict:
@@ -232,7 +233,7 @@ class Trunks:
                     mod(x)
             out[k] = run
         if self.graph is not None:
-            sess = nav.ort_session(self.graph, threads)
+            sess = backends.ort_session(self.graph, threads)
             out["ONNX Runtime"] = lambda: sess.run(None, {"x": self.xn})
         return out
 
@@ -300,7 +301,7 @@ def main() -> int:
             line = f"  {'':12} {name:6}" + "".join(f" {r[b]:8.3f}" for b in backends) + f" {r['before']:8.3f}"
             print(line + f"  {r['before'] / best:6.1f}x")
         if trunks.graph is not None:         # the target, timed alone: M0 against the encoder pass, alternating
-            sess = nav.ort_session(trunks.graph, th)
+            sess = backends.ort_session(trunks.graph, th)
             m0 = nav.build_model("M0", *nets, backend="onnx")
             r = measure({"M0": lambda: m0.predict(image), "floor": lambda: sess.run(None, {"x": trunks.xn})},
                         args.frames)

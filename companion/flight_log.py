@@ -196,6 +196,8 @@ class FlightLog:
         keys = [k for k in self._columns if turn is None or self._turns[k] == turn]
         for entity, kind in keys:
             frames, times, rows = self._columns.pop((entity, kind))
+            if not self._recs:                 # the log is off or gave up: nothing to convert
+                continue
             try:
                 data = _COLUMNS[kind](rows)
             except Exception as e:             # noqa: BLE001

@@ -137,9 +137,8 @@ class Bridge:
         ap.step()
         state = ap.state()
         self._unscored.append((state.time_s, state.pos_ned, ap.crash_reason if ap.crashed else None))
-        if self._acks is None:             # with a companion acking, scored while waiting for it
+        if self._acks is None:             # with a companion acking, both happen while waiting for it
             self._score()
-        if self._acks is None:             # with a companion acking, MAVLink is read while waiting for it
             self.endpoint.poll()
         self.endpoint.update(time.monotonic())
         if self.zenoh is not None and time.monotonic() >= self._track_due:
@@ -283,5 +282,8 @@ class Bridge:
             self.zenoh.close()
             self.zenoh = None
         if self._acks is not None:
+            if self._acks.dropped:
+                self.log(f"lockstep: {self._acks.dropped} acks dropped unread (more than "
+                         f"{AckInbox.CAPACITY} waiting at once)")
             self._acks.close()
             self._acks = None
