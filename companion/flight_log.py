@@ -455,11 +455,12 @@ class FlightLog:
 
 
 def _let_go(rec: rr.RecordingStream) -> None:
-    try:
-        rec.flush(timeout_sec=1.0)
-        rec.disconnect()
-    except Exception as e:                     # noqa: BLE001
-        log.warning("live viewer: %s", e)
+    """Flush (the last columns go at close) and always disconnect: a viewer waits for its clients to leave."""
+    for step in (lambda: rec.flush(timeout_sec=5.0), rec.disconnect):
+        try:
+            step()
+        except Exception as e:                 # noqa: BLE001
+            log.warning("live viewer: %s", e)
 
 
 _COLUMNS = {      # rows of one entity -> its columns for send_columns

@@ -6,6 +6,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -356,10 +357,12 @@ def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
         _wait_listening(port)
         path = tmp_path / "file.rrd"
         write_flight(path, live_url=f"rerun+http://127.0.0.1:{port}/proxy")
-        time.sleep(3.0)                                  # the live stream is let go in the background
+        for t in threading.enumerate():                  # the live stream is let go in the background
+            if t.name == "flight-log-live-close":
+                t.join(10)
     finally:
         viewer.send_signal(signal.SIGINT)
-        viewer.wait(10)
+        viewer.wait(20)
     assert [r["frame"] for r in read_rrd(path)[1][ENTITIES["cmd_vx"]]] == list(range(FRAMES))
     for rrd in (path, live):
         static, rows = read_rrd(rrd)

@@ -227,3 +227,18 @@ def test_without_onnxruntime_auto_falls_back_to_torch():
             "assert m.predict(np.zeros((64, 64, 3), np.uint8)).means.shape == (160, 4)\n"
             "assert 'onnxruntime' not in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_set_threads_sets_opencvs_pool_too():
+    """OpenCV's workers spin on 64x64 frames: the companion and campaign workers keep them to their thread count."""
+    import cv2
+
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        nav.set_threads(1)
+        assert torch.get_num_threads() == 1 and cv2.getNumThreads() == 1
+        with pytest.raises(ValueError, match="positive integer"):
+            nav.set_threads(0)
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
