@@ -104,6 +104,9 @@ class Bus:
                       self.session.declare_subscriber(wire.pose_key(config.vehicle), self._on_pose),
                       self.session.declare_subscriber(wire.track_key(config.vehicle), self._on_track)]
         self._acks = (self.session.declare_publisher(config.lockstep.ack_key) if config.lockstep.enabled else None)
+        # held from before arming: a lockstep bridge then keeps its clock waiting for our acks
+        self._token = (self.session.liveliness().declare_token(wire.lockstep_token_key(config.vehicle))
+                       if config.lockstep.enabled else None)
         self._status = self.session.declare_publisher(wire.companion_status_key(config.vehicle))
 
     # Zenoh's threads call these: each decodes with a total decoder, counts a reject, and never raises.
@@ -145,6 +148,8 @@ class Bus:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         self.feed.close()
         self.session.close()
 

@@ -68,6 +68,11 @@ def ack_key(vehicle: str) -> str:
     return f"companion/{vehicle}/ack"
 
 
+def lockstep_token_key(vehicle: str) -> str:
+    """A Zenoh liveliness token a lockstep companion holds while it runs: the bridge's clock waits only for it."""
+    return f"companion/{vehicle}/lockstep"
+
+
 def bridge_status_key(vehicle: str) -> str:
     return f"sim/{vehicle}/status"
 

@@ -6,6 +6,9 @@ setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged a
 it sleeps in one select() on the MAVLink socket and the acks' wake-up pipe, so neither arrival waits for a poll
 interval. MAVLink is served while waiting (heartbeats and commands stay on wall time) and, with a companion
 acking, only then: a command lands at a frame boundary, not at whichever physics tick it happened to reach.
+A lockstep companion holds a Zenoh liveliness token (``wire.lockstep_token_key``); when a MAVLink client arms
+the vehicle while none is present (a plain MAVSDK script, a ground station), the clock leaves lockstep for real
+time and says so, since nobody would ever ack a frame.
 Zenoh carries the camera, the pose, the referee's events and the bridge's status: "ready" once the links are
 open, then the autopilot's events ("armed", "mode OFFBOARD", ...), which the console shows too.
 """
@@ -102,6 +105,7 @@ class Bridge:
         self.lockstep_timeouts = 0
         self.ack_rejects = wire.Rejects("lockstep: ack", lambda line: self.log(line))
         self._acks: AckInbox | None = None
+        self._companions = 0                # lockstep companions present (their liveliness tokens)
         self._unscored: list[tuple[float, object, str | None]] = []     # (sim s, pos_ned, crash reason) per tick
         self._acked_once = False
         self._crash_reported = False
@@ -120,6 +124,8 @@ class Bridge:
             if self.lockstep:
                 self._acks = AckInbox()
                 self._ack_sub = self.zenoh.declare_subscriber(wire.ack_key(v), self._acks.on_sample)
+                self._presence = self.zenoh.liveliness().declare_subscriber(
+                    wire.lockstep_token_key(v), self._on_presence, history=True)
             # Peers we connect to are known once the session is open, so they hear this (a recorder waits for it).
             self._pub_status.put(wire.encode_status(0, "ready"))
             # The track as rendered, for the companion's log only; re-sent on wall time for a late subscriber.
@@ -147,6 +153,31 @@ class Bridge:
             self.next_frame_t += self.frame_period
             return self._publish_frame(state)
         return None
+
+    def _on_presence(self, sample) -> None:
+        """Zenoh's thread: a lockstep companion's token appeared (PUT) or went (DELETE)."""
+        import zenoh
+
+        self._companions = max(0, self._companions + (1 if sample.kind == zenoh.SampleKind.PUT else -1))
+
+    def clock_line(self) -> str:
+        """Which clock the loop runs on, and why (printed at start)."""
+        if not self.lockstep:
+            return "clock: real time ([clock] mode or --realtime)"
+        if self._acks is None:
+            return "clock: lockstep without Zenoh: physics runs as fast as it can, nothing to wait for"
+        return (f"clock: lockstep: after each frame sim time waits for a lockstep companion's ack (it holds "
+                f"{wire.lockstep_token_key(self.mission.vehicle)}); until one acks, the vehicle waits at t = 0; a "
+                "MAVLink client that arms with no lockstep companion present switches the clock to real time")
+
+    def _leave_lockstep(self, why: str) -> None:
+        self.log(f"clock: lockstep -> real time: {why}")
+        self._vehicle_event(self.vehicle.state().time_s, f"clock: real time ({why})")
+        self._ack_sub.undeclare()
+        self._presence.undeclare()
+        self._acks.close()
+        self._acks, self.lockstep = None, False
+        self._score()
 
     def _score(self) -> None:
         """The referee over the ticks not scored yet, in order. In lockstep this runs while the companion works
@@ -222,6 +253,9 @@ class Bridge:
                 self._acked_once = True
                 return
             now = time.monotonic()
+            if not self._acked_once and self._companions == 0 and self.autopilot.armed:
+                self._leave_lockstep("a MAVLink client armed the vehicle and no lockstep companion is present")
+                return
             # Until the companion's first ack the vehicle waits on the ground, so the flight starts at sim time 0;
             # the waiting frame is re-sent for a companion that subscribes late (same seq: a duplicate to skip).
             if not self._acked_once and now > republish_at:
@@ -247,7 +281,7 @@ class Bridge:
     def run(self, should_stop: Callable[[], bool]) -> None:
         if self.lockstep:
             self._run_lockstep(should_stop)
-        else:
+        if not self.lockstep:               # from the start, or after leaving lockstep
             self._run_realtime(should_stop)
 
     def _run_realtime(self, should_stop: Callable[[], bool]) -> None:
@@ -267,7 +301,7 @@ class Bridge:
 
     def _run_lockstep(self, should_stop: Callable[[], bool]) -> None:
         try:
-            while not should_stop():
+            while self.lockstep and not should_stop():
                 seq = self.tick()
                 if seq is not None and self._acks is not None:
                     self._wait_for_ack(seq, should_stop)

@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"sim-bridge: mission {mission.path} ({mission.clock.mode}); MAVLink udp {ep.local_port} -> "
           f"{mission.mavlink.target[0]}:{mission.mavlink.target[1]}; zenoh "
           f"{','.join(mission.zenoh.listen) if mission.zenoh.enabled else 'off'}", flush=True)
+    print(f"sim-bridge: {bridge.clock_line()}", flush=True)
     try:
         bridge.run(lambda: stop["flag"])
     finally:

@@ -262,3 +262,26 @@ def test_land_and_auto_disarm(drone):
     assert wait_for(lambda: drone.telemetry.landed_state() == LandedState.ON_GROUND, 8.0), drone.altitude()
     assert abs(drone.altitude()) < 0.2
     assert wait_for(lambda: not drone.telemetry.armed(), 4.0), "no auto-disarm after landing"
+
+
+@pytest.mark.timeout(120)
+def test_a_plain_mavsdk_client_flies_a_lockstep_bridge(tmp_path):
+    """The default mission is lockstep, yet a MAVSDK script with no companion flies it: when the client arms and
+    no lockstep companion holds its token, the bridge leaves lockstep for real time and says so."""
+    bridge = start_bridge_process(tmp_path, {"clock": {"mode": "lockstep"}})
+    try:
+        assert "clock: lockstep: after each frame sim time waits" in bridge.output()
+        with Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)) as m:
+            assert m.add_any_connection(bridge.mavsdk_url) == ConnectionResult.SUCCESS
+            system = m.first_autopilot(5.0)
+            assert system is not None, bridge.output()
+            d = Drone(bridge, system)
+            assert wait_for(d.telemetry.health_all_ok, 10.0), vars(d.telemetry.health())
+            d.action.set_takeoff_altitude(TAKEOFF_ALT)
+            d.ensure_hovering()
+            d.start_offboard(VelocityBodyYawspeed(1.5, 0.0, 0.0, 0.0))
+            assert wait_for(lambda: d.body_velocity()[0] > 1.0, 5.0), d.body_velocity()
+            d.offboard.stop()
+        assert "clock: lockstep -> real time: a MAVLink client armed the vehicle" in bridge.output()
+    finally:
+        assert bridge.stop() == 0, bridge.output()[-3000:]

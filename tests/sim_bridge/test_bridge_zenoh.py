@@ -56,6 +56,7 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> lis
             frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
             referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
             acks = session.declare_publisher(wire.ack_key("f450"))
+            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))   # "I ack: wait for me"
             time.sleep(0.3)  # let the subscriptions reach the bridge before the first ack
             assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED
             assert _command(m, 22) == mav.MAV_RESULT_ACCEPTED    # to MIS_TAKEOFF_ALT, the gate's height
@@ -83,6 +84,7 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> lis
                 while (r := referee.try_recv()) is not None:
                     events.append(wire.decode_json(r.payload.to_bytes()))
                 if t > until_s or any(e["kind"] == "gate_passed" for e in events):
+                    token.undeclare()
                     return events
     finally:
         m.close()
