@@ -379,7 +379,7 @@ class Daemon:
             if kind == "summary":
                 self.summary = ev
                 self.out(f"referee summary: {wire.encode_json(ev).decode()}")
-            elif kind in ("miss", "crash"):
+            elif kind in ("miss", "crash", "fault"):
                 self.event(f"referee: {kind}: {ev.get('detail', '')}", "WARN")
             end = self.pilot.referee_event(kind) if self._commanded and self.pilot is not None else None
             if end is not None:

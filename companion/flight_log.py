@@ -405,7 +405,8 @@ class FlightLog:
         then), else the last true or telemetry position."""
         kind = str(event.get("kind", "?"))
         rest = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "stamp_ns"))
-        level = rr.TextLogLevel.ERROR if kind in ("crash", "miss") else rr.TextLogLevel.INFO
+        level = (rr.TextLogLevel.ERROR if kind in ("crash", "miss") else
+                 rr.TextLogLevel.WARN if kind == "fault" else rr.TextLogLevel.INFO)
         self._log(ENTITIES["events"], rr.TextLog(f"{kind}: {rest}" if rest else kind, level=level))
         try:
             where = _flat(position_ned) if position_ned is not None else (

@@ -16,7 +16,7 @@ from typing import Any, Iterable
 from companion import wire
 
 # One mission file, two readers: each validates its own tables, and a table neither knows is a typo.
-BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee")
+BRIDGE_TABLES = ("home", "clock", "mavlink", "params", "zenoh", "track", "camera", "referee", "faults")
 COMPANION_TABLES = ("link", "camera_feed", "model", "gating", "limits", "failsafe", "logging", "lockstep",
                     "dependability")
 

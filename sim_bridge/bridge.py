@@ -9,6 +9,8 @@ acking, only then: a command lands at a frame boundary, not at whichever physics
 A lockstep companion holds a Zenoh liveliness token (``wire.lockstep_token_key``); when a MAVLink client arms
 the vehicle while none is present (a plain MAVSDK script, a ground station), the clock leaves lockstep for real
 time and says so, since nobody would ever ack a frame.
+The mission's [faults] windows (sim_bridge/faults.py) change the frames published, by sim time from arming;
+each start and end is a "fault" event on the referee topic (so in the companion's .rrd too).
 Zenoh carries the camera, the pose, the referee's events and the bridge's status: "ready" once the links are
 open, then the autopilot's events ("armed", "mode OFFBOARD", ...), which the console shows too.
 """
@@ -25,6 +27,7 @@ from typing import Callable
 from companion import wire
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.camera import Renderer
+from sim_bridge.faults import ImageFault, ImageFaults
 from sim_bridge.mavlink_endpoint import MavlinkEndpoint
 from sim_bridge.mission import BridgeMission
 from sim_bridge.params import Params
@@ -106,6 +109,9 @@ class Bridge:
         self.ack_rejects = wire.Rejects("lockstep: ack", lambda line: self.log(line))
         self._acks: AckInbox | None = None
         self._companions = 0                # lockstep companions present (their liveliness tokens)
+        self.faults = ImageFaults(mission.faults)
+        self._t_arm: float | None = None    # sim time of arming: fault windows count from it
+        self._fault: ImageFault | None = None
         self._unscored: list[tuple[float, object, str | None]] = []     # (sim s, pos_ned, crash reason) per tick
         self._acked_once = False
         self._crash_reported = False
@@ -142,6 +148,8 @@ class Bridge:
         ap = self.autopilot
         ap.step()
         state = ap.state()
+        if self._t_arm is None and ap.armed:
+            self._t_arm = state.time_s
         self._unscored.append((state.time_s, state.pos_ned, ap.crash_reason if ap.crashed else None))
         if self._acks is None:             # with a companion acking, both happen while waiting for it
             self._score()
@@ -202,6 +210,8 @@ class Bridge:
             return seq
         stamp_ns = int(round(state.time_s * 1e9))
         image = self.renderer.render(state.pos_ned, state.quat_wxyz)
+        if self.faults.faults and self._t_arm is not None:
+            image = self._inject(image, state.time_s)
         payload, attachment = wire.encode_frame(seq, stamp_ns, image)
         self._pub_camera.put(payload, attachment=attachment)
         self._last_frame = (payload, attachment)
@@ -209,6 +219,21 @@ class Bridge:
             "stamp_ns": stamp_ns, "pos_ned": [float(x) for x in state.pos_ned],
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
         return seq
+
+    def _inject(self, image, t: float):
+        """The frame as the mission's faults make it at sim time t; a "fault" event when one starts or ends."""
+        active = self.faults.active(t - self._t_arm)
+        if active is not self._fault:
+            self._score()                   # the referee's events before it, in order
+            r = self.referee
+            for f, what in ((self._fault, "end"), (active, "start")):
+                if f is not None:
+                    self._referee_event(RefereeEvent(
+                        t, "fault", r.next_gate, r.gates_passed // r.n_gates + 1,
+                        f"camera {f.kind} {what}s ({f.duration_s:g} s from {f.start_s:g} s after arming)",
+                        {"fault": f.kind, "state": what}))
+            self._fault = active
+        return self.faults(image, t - self._t_arm)
 
     def _publish_track(self) -> None:
         self._pub_track.put(self._track_msg)

@@ -9,6 +9,14 @@ must notice, and what fault campaigns inject).
 | contrast | washed out: pulled 70 % toward mid-grey |
 | occlusion | a grey block over 40 % of the frame (a soiled or blocked lens) |
 | freeze | the frame of the fault's start, repeated |
+
+A mission lists them in its [faults] table; the bridge applies them to the frames it publishes, by sim time
+from arming, and reports each start and end on the referee topic (``faults_from_mission``):
+
+    [[faults.camera]]
+    kind = "blackout"      # one of IMAGE_FAULTS
+    start_s = 12.0         # sim s from arming
+    duration_s = 1.5
 """
 from __future__ import annotations
 
@@ -16,6 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from companion.missionfile import Section
 
 IMAGE_FAULTS = ("blackout", "noise_burst", "brightness", "contrast", "occlusion", "freeze")
 
@@ -94,3 +104,17 @@ class ImageFaults:
                 return out
             return apply_image_fault(image, f.kind, self._rngs[i])
         return image
+
+
+def faults_from_mission(sec: Section, seed: int) -> tuple[ImageFault, ...]:
+    """The [faults] table: ``[[faults.camera]]`` windows, each seeded from the mission's seed and its index."""
+    Section(sec.path, sec.name, sec.table, ("camera",))
+    raw = sec.table.get("camera", [])
+    if not isinstance(raw, list) or not all(isinstance(t, dict) for t in raw):
+        raise sec.error("camera", "must be a list of tables [[faults.camera]]")
+    out = []
+    for i, t in enumerate(raw):
+        f = Section(sec.path, sec._field(f"camera[{i}]"), t, ("kind", "start_s", "duration_s"))
+        out.append(ImageFault(f.choice("kind", "", IMAGE_FAULTS), f.number("start_s", 0.0, 0.0, 1e6),
+                              f.number("duration_s", 1.0, 1e-3, 1e6), seed=int(seed) * 1000 + i))
+    return tuple(out)

@@ -59,6 +59,7 @@ class BridgeMission:
     track: Any = None                # sim_bridge.world.Track
     camera: Any = None               # sim_bridge.camera.CameraConfig
     referee: RefereeConfig = RefereeConfig()
+    faults: tuple = ()               # sim_bridge.faults.ImageFault windows, by sim time from arming
 
     def exposure_warnings(self) -> list[str]:
         """A warning for each address the bridge binds that is not loopback ([mavlink] bind, [zenoh] listen)."""
@@ -108,6 +109,7 @@ def params_from_mission(sec: Section) -> dict[str, float]:
 
 def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission:
     from sim_bridge.camera import camera_from_mission
+    from sim_bridge.faults import faults_from_mission
     from sim_bridge.world import track_from_mission
 
     top = Section(path, "", doc)
@@ -138,10 +140,12 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     vehicle = top.string("vehicle", "f450")
     if not wire.valid_vehicle_name(vehicle):
         raise top.error("vehicle", f"must be letters, digits, '_' or '-' (it names Zenoh keys), got {vehicle!r}")
+    seed = top.integer("seed", 0, 0)
     return BridgeMission(
         path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicle,
-        seed=top.integer("seed", 0, 0), home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
-        track=tables["track"], camera=tables["camera"], referee=referee)
+        seed=seed, home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
+        track=tables["track"], camera=tables["camera"], referee=referee,
+        faults=faults_from_mission(top.sub("faults"), seed))
 
 
 def load_bridge_mission(path: str | Path | None = None, warn: bool = True) -> BridgeMission:

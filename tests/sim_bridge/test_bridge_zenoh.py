@@ -119,3 +119,61 @@ def test_lockstep_waiting_for_companion_keeps_telemetry_flowing(start_bridge):
     finally:
         m.close()
     assert "stopped at sim time 0.00 s" in (bridge.stop(), bridge.output())[1]
+
+
+@pytest.mark.timeout(60)
+def test_a_mission_camera_fault_blacks_out_frames_in_its_window_and_is_reported(start_bridge):
+    """[[faults.camera]]: from arming + start_s for duration_s the published frames are the fault's (here black,
+    where the sky and ground are not), and the referee topic says when it started and ended."""
+    bridge = start_bridge({"faults": {"camera": [{"kind": "blackout", "start_s": 0.5, "duration_s": 0.6}]}})
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        with wire.open_session([bridge.zenoh_endpoint]) as session:
+            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(256))
+            referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
+            status = session.declare_subscriber(wire.bridge_status_key("f450"), zenoh.handlers.FifoChannel(256))
+            time.sleep(0.3)
+            assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED          # arm: the fault clock starts
+            seen, events, t_arm = [], [], None
+            deadline = time.monotonic() + 15
+            while time.monotonic() < deadline and len([e for e in events if e["kind"] == "fault"]) < 2:
+                while (s := status.try_recv()) is not None:
+                    d = wire.decode_status(s.payload.to_bytes())
+                    if d.get("text") == "armed" and t_arm is None:
+                        t_arm = d["stamp_ns"] / 1e9
+                while (s := frames.try_recv()) is not None:
+                    h, img = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
+                    seen.append((h.stamp_ns / 1e9, int(img.max())))
+                while (r := referee.try_recv()) is not None:
+                    events.append(wire.decode_referee(r.payload.to_bytes()))
+                time.sleep(0.01)
+            for _ in range(30):                                              # frames after the window
+                if (s := frames.recv()) is not None:
+                    h, img = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
+                    seen.append((h.stamp_ns / 1e9, int(img.max())))
+    finally:
+        m.close()
+    assert bridge.stop() == 0
+    assert t_arm is not None, bridge.output()
+    faults = [e for e in events if e["kind"] == "fault"]
+    assert [(e["fault"], e["state"]) for e in faults] == [("blackout", "start"), ("blackout", "end")], events
+    assert faults[0]["stamp_ns"] / 1e9 - t_arm == pytest.approx(0.5, abs=0.1)
+    assert faults[1]["stamp_ns"] / 1e9 - t_arm == pytest.approx(1.1, abs=0.1)
+    window = [mx for t, mx in seen if t_arm + 0.55 < t < t_arm + 1.05]
+    outside = [mx for t, mx in seen if t > t_arm + 1.2 or t < t_arm]
+    assert window and all(mx == 0 for mx in window)
+    assert outside and all(mx > 0 for mx in outside)
+
+
+def test_a_bad_fault_table_is_refused_with_its_field(tmp_path):
+    from companion.missionfile import MissionError
+    from sim_bridge.mission import parse_bridge_mission
+
+    with pytest.raises(MissionError, match=r"faults.camera\[0\].kind.*blackout"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"camera": [{"kind": "smoke", "start_s": 1.0}]}})
+    with pytest.raises(MissionError, match=r"faults.camera\[0\].duration_s"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"camera": [{"kind": "freeze", "duration_s": -1}]}})
+    with pytest.raises(MissionError, match=r"faults.wind"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"wind": []}})
