@@ -38,6 +38,7 @@ class CameraFeedConfig:
     listen: tuple[str, ...] = ()
     stale_after_s: float = 0.5      # no new frame for this long: the frame is stale, commands hover
     hold_after_s: float = 2.0       # stale for this long: the camera-loss failsafe fires
+    mode: str = "peer"              # "client": through a Zenoh router (connect = [ROUTER], listen = [])
 
 
 @dataclass(frozen=True)
@@ -217,7 +218,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
                       s.number("health_timeout_s", 30.0, 0.1, 3600.0),
                       s.number("takeoff_altitude_m", 2.5, 0.5, 50.0))
 
-    s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s"])
+    s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s", "mode"])
     key = s.string("key", wire.camera_key(vehicle))
     if not key or any(c in key for c in "*$#?") or key.startswith("/") or key.endswith("/"):
         raise s.error("key", f"must be a plain Zenoh key expression without wildcards, got {key!r}")
@@ -225,11 +226,14 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     listen = s.endpoints("listen", ())
     if not connect and not listen:
         raise s.error("connect", "needs at least one endpoint in camera_feed.connect or camera_feed.listen")
+    mode = s.choice("mode", "peer", wire.SESSION_MODES)
+    if wire.session_problem(mode, connect, listen):
+        raise s.error("mode", wire.session_problem(mode, connect, listen))
     stale = s.number("stale_after_s", 0.5, 0.01, 60.0)
     hold_after = s.number("hold_after_s", 2.0, 0.01, 600.0)
     if hold_after < stale:
         raise s.error("hold_after_s", f"must be >= stale_after_s ({stale}), got {hold_after}")
-    camera = CameraFeedConfig(key, connect, listen, stale, hold_after)
+    camera = CameraFeedConfig(key, connect, listen, stale, hold_after, mode)
 
     s = root.sub("model", ["name", "weights", "seed", "setpoint", "threads"])
     weights = s.string("weights", "")

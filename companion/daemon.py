@@ -92,7 +92,7 @@ class Bus:
         from companion.camera_feed import CameraFeed
 
         c = config.camera_feed
-        self.session = wire.open_session(c.connect, c.listen)
+        self.session = wire.open_session(c.connect, c.listen, c.mode)
         # The companion's config has no camera size: the first frame's size is the flight's, a change is a reject.
         self.feed = CameraFeed(self.session, c.key, lock_size=True)
         self._lock = threading.Lock()

@@ -100,20 +100,55 @@ def endpoint_problem(endpoint: object) -> str:
     return ""
 
 
-def open_session(connect: Iterable[str] = (), listen: Iterable[str] = ()):
-    """A Zenoh peer session on explicit endpoints only (no multicast scouting: nothing joins by accident)."""
+SESSION_MODES = ("peer", "client")
+
+
+def session_problem(mode: str, connect: Iterable[str], listen: Iterable[str]) -> str:
+    """'' when a session of this mode can open on these endpoints, else what is wrong (one rule for both
+    processes' mission readers and for open_session)."""
+    connect, listen = list(connect), list(listen)
+    if mode not in SESSION_MODES:
+        return f"mode must be one of {', '.join(SESSION_MODES)}, got {mode!r}"
+    if mode == "client" and (listen or not connect):
+        return ("mode 'client' (through a Zenoh router, e.g. `sim-bridge router`) listens nowhere and connects "
+                f"to the router: set listen = [] and connect = [ROUTER], got listen {listen}, connect {connect}")
+    if not connect and not listen:
+        return "needs at least one endpoint to connect to or listen on"
+    return next((endpoint_problem(e) for e in connect + listen if endpoint_problem(e)), "")
+
+
+def open_session(connect: Iterable[str] = (), listen: Iterable[str] = (), mode: str = "peer"):
+    """A Zenoh session on explicit endpoints only (no multicast scouting: nothing joins by accident): a peer,
+    or a client of a router (peers connected to a router are not routed to each other; clients are)."""
     import zenoh
 
     connect, listen = list(connect), list(listen)
-    if not connect and not listen:
-        raise ValueError("open_session needs at least one endpoint to connect to or listen on")
-    for e in connect + listen:
+    problem = session_problem(mode, connect, listen)
+    if problem:
+        raise ValueError(f"open_session {problem}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return zenoh.open(conf)
+
+
+def open_router(listen: Iterable[str]):
+    """A Zenoh router (the eclipse-zenoh package's own, in this process) on explicit endpoints: on several hosts
+    the bridge and the companions connect to it and it routes between them (peers do not route for each other)."""
+    import zenoh
+
+    listen = list(listen)
+    if not listen:
+        raise ValueError("a router needs at least one endpoint to listen on, e.g. tcp/0.0.0.0:7447")
+    for e in listen:
         if endpoint_problem(e):
             raise ValueError(endpoint_problem(e))
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", '"router"')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     return zenoh.open(conf)
 

@@ -119,7 +119,7 @@ class Bridge:
         if mission.zenoh.enabled:
             v = mission.vehicle
             try:
-                self.zenoh = wire.open_session(mission.zenoh.connect, mission.zenoh.listen)
+                self.zenoh = wire.open_session(mission.zenoh.connect, mission.zenoh.listen, mission.zenoh.mode)
             except Exception:
                 self.endpoint.close()
                 raise

@@ -60,6 +60,35 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def router(args: argparse.Namespace) -> int:
+    """`sim-bridge router`: a Zenoh router until SIGINT / SIGTERM, for a bridge and companions on other hosts."""
+    import threading
+
+    from companion import wire
+
+    try:
+        session = wire.open_router(args.listen)
+    except ValueError as e:
+        print(f"sim-bridge router: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:                  # noqa: BLE001 - zenoh's error for a port in use
+        print(f"sim-bridge router: cannot listen on {', '.join(args.listen)}: {e}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"sim-bridge router: listening on {', '.join(args.listen)} (connect the bridge's [zenoh] connect and "
+          "the companion's [camera_feed] connect here)", flush=True)
+    stop.wait()
+    session.close()
+    return 0
+
+
+def add_router_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", required=True,
+                        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+
+
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission", help="mission TOML (default missions/default.toml)")
     parser.add_argument("--realtime", action="store_true", help="real time whatever the mission's clock says")
@@ -71,10 +100,15 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    add_run_arguments(sub.add_parser("run", help="run the SITL vehicle until SIGINT/SIGTERM"))
+    p = sub.add_parser("run", help="run the SITL vehicle until SIGINT/SIGTERM")
+    add_run_arguments(p)
+    p.set_defaults(func=run)
+    p = sub.add_parser("router", help="a Zenoh router for a bridge and companions on several hosts")
+    add_router_arguments(p)
+    p.set_defaults(func=router)
     args = parser.parse_args(argv)
     try:
-        return run(args)
+        return args.func(args)
     except MissionError as e:
         print(f"sim-bridge: {e}", file=sys.stderr)
         return 2

@@ -37,6 +37,7 @@ class ZenohConfig:
     enabled: bool = True
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     connect: tuple[str, ...] = ()
+    mode: str = "peer"                    # "client": through a Zenoh router (connect = [ROUTER], listen = [])
 
 
 @dataclass(frozen=True)
@@ -124,9 +125,11 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     m = top.sub("mavlink", ["target", "bind"])
     mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target), _host_port(m, "bind", MavlinkConfig.bind))
     params = params_from_mission(top.sub("params"))
-    z = top.sub("zenoh", ["enabled", "listen", "connect"])
+    z = top.sub("zenoh", ["enabled", "listen", "connect", "mode"])
     zen = ZenohConfig(z.boolean("enabled", True), z.endpoints("listen", ZenohConfig.listen),
-                      z.endpoints("connect", ()))
+                      z.endpoints("connect", ()), z.choice("mode", "peer", wire.SESSION_MODES))
+    if zen.enabled and wire.session_problem(zen.mode, zen.connect, zen.listen):
+        raise z.error("mode", wire.session_problem(zen.mode, zen.connect, zen.listen))
     r = top.sub("referee", ["max_gates", "gate_timeout_s"])
     referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000), r.number("gate_timeout_s", 15.0, 1.0, 3600.0))
     tables = {}

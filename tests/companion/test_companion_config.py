@@ -120,6 +120,8 @@ enabled = true
     ("[camera_feed]\nconnect = ['127.0.0.1:7447']", "camera_feed.connect", "tcp/127.0.0.1:7447"),
     ("[camera_feed]\nconnect = []", "camera_feed.connect", "at least one endpoint"),
     ("[camera_feed]\nkey = 'sim/**'", "camera_feed.key", "without wildcards"),
+    ("[camera_feed]\nmode = 'client'\nlisten = ['tcp/127.0.0.1:7000']", "camera_feed.mode", "listen = []"),
+    ("[camera_feed]\nmode = 'router'", "camera_feed.mode", "peer, client"),
     ("[camera_feed]\nstale_after_s = 1.0\nhold_after_s = 0.5", "camera_feed.hold_after_s", ">= stale_after_s"),
     ("[link]\nurl = 'localhost:14540'", "link.url", "udpin://127.0.0.1:14540"),
     ("[link]\nconnect_timeout_s = true", "link.connect_timeout_s", "finite number"),

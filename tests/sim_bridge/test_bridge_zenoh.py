@@ -46,13 +46,14 @@ def _command(m, cmd: int, *params: float) -> int:
     return ack.result
 
 
-def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0) -> list[dict]:
-    """A scripted lockstep companion: arm, take off, then fly straight at gate 0; returns the referee events."""
+def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0, mode: str = "peer") -> list[dict]:
+    """A scripted lockstep companion: arm, take off, then fly straight at gate 0; returns the referee events.
+    ``mode`` "client": its Zenoh session goes through a router at ``bridge.zenoh_endpoint``."""
     m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
                                    source_component=190)
     try:
         assert m.wait_heartbeat(timeout=10) is not None
-        with wire.open_session([bridge.zenoh_endpoint]) as session:
+        with wire.open_session([bridge.zenoh_endpoint], mode=mode) as session:
             frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
             referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
             acks = session.declare_publisher(wire.ack_key("f450"))
