@@ -136,7 +136,12 @@ def test_a_mission_camera_fault_blacks_out_frames_in_its_window_and_is_reported(
             referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
             status = session.declare_subscriber(wire.bridge_status_key("f450"), zenoh.handlers.FifoChannel(256))
             time.sleep(0.3)
-            assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED          # arm: the fault clock starts
+            for _ in range(3):                  # arm (the fault clock starts); resent as MAVSDK would if unanswered
+                m.mav.command_long_send(1, 1, 400, 0, 1, *[math.nan] * 6)
+                ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+                if ack is not None:
+                    break
+            assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED, (ack, bridge.output()[-3000:])
             seen, events, t_arm = [], [], None
             deadline = time.monotonic() + 15
             while time.monotonic() < deadline and len([e for e in events if e["kind"] == "fault"]) < 2:
