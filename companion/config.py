@@ -227,8 +227,9 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     if not connect and not listen:
         raise s.error("connect", "needs at least one endpoint in camera_feed.connect or camera_feed.listen")
     mode = s.choice("mode", "peer", wire.SESSION_MODES)
-    if wire.session_problem(mode, connect, listen):
-        raise s.error("mode", wire.session_problem(mode, connect, listen))
+    problem = wire.session_problem(mode, connect, listen)
+    if problem:
+        raise s.error("mode", problem)
     stale = s.number("stale_after_s", 0.5, 0.01, 60.0)
     hold_after = s.number("hold_after_s", 2.0, 0.01, 600.0)
     if hold_after < stale:

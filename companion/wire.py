@@ -120,35 +120,32 @@ def session_problem(mode: str, connect: Iterable[str], listen: Iterable[str]) ->
 def open_session(connect: Iterable[str] = (), listen: Iterable[str] = (), mode: str = "peer"):
     """A Zenoh session on explicit endpoints only (no multicast scouting: nothing joins by accident): a peer,
     or a client of a router (peers connected to a router are not routed to each other; clients are)."""
-    import zenoh
-
     connect, listen = list(connect), list(listen)
     problem = session_problem(mode, connect, listen)
     if problem:
         raise ValueError(f"open_session {problem}")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if mode == "peer":
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    return zenoh.open(conf)
+    return _open(mode, connect, listen if mode == "peer" else [])
 
 
 def open_router(listen: Iterable[str]):
     """A Zenoh router (the eclipse-zenoh package's own, in this process) on explicit endpoints: on several hosts
     the bridge and the companions connect to it and it routes between them (peers do not route for each other)."""
-    import zenoh
-
     listen = list(listen)
     if not listen:
         raise ValueError("a router needs at least one endpoint to listen on, e.g. tcp/0.0.0.0:7447")
-    for e in listen:
-        if endpoint_problem(e):
-            raise ValueError(endpoint_problem(e))
+    problem = next((endpoint_problem(e) for e in listen if endpoint_problem(e)), "")
+    if problem:
+        raise ValueError(problem)
+    return _open("router", [], listen)
+
+
+def _open(mode: str, connect: list[str], listen: list[str]):
+    import zenoh
+
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     return zenoh.open(conf)
 

@@ -225,12 +225,10 @@ class Bridge:
         active = self.faults.active(t - self._t_arm)
         if active is not self._fault:
             self._score()                   # the referee's events before it, in order
-            r = self.referee
             for f, what in ((self._fault, "end"), (active, "start")):
                 if f is not None:
-                    self._referee_event(RefereeEvent(
-                        t, "fault", r.next_gate, r.gates_passed // r.n_gates + 1,
-                        f"camera {f.kind} {what}s ({f.duration_s:g} s from {f.start_s:g} s after arming)",
+                    self._referee_event(self.referee.note(
+                        t, "fault", f"camera {f.kind} {what}s ({f.duration_s:g} s from {f.start_s:g} s after arming)",
                         {"fault": f.kind, "state": what}))
             self._fault = active
         return self.faults(image, t - self._t_arm)

@@ -128,8 +128,9 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     z = top.sub("zenoh", ["enabled", "listen", "connect", "mode"])
     zen = ZenohConfig(z.boolean("enabled", True), z.endpoints("listen", ZenohConfig.listen),
                       z.endpoints("connect", ()), z.choice("mode", "peer", wire.SESSION_MODES))
-    if zen.enabled and wire.session_problem(zen.mode, zen.connect, zen.listen):
-        raise z.error("mode", wire.session_problem(zen.mode, zen.connect, zen.listen))
+    problem = wire.session_problem(zen.mode, zen.connect, zen.listen)
+    if zen.enabled and problem:
+        raise z.error("mode", problem)
     r = top.sub("referee", ["max_gates", "gate_timeout_s"])
     referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000), r.number("gate_timeout_s", 15.0, 1.0, 3600.0))
     tables = {}

@@ -103,6 +103,10 @@ class Referee:
     def _lap(self) -> int:
         return self.gates_passed // self.n_gates + 1
 
+    def note(self, t: float, kind: str, detail: str, data: dict | None = None) -> RefereeEvent:
+        """An event from outside the scoring (an injected fault), at the gate and lap the trial is at."""
+        return RefereeEvent(t, kind, self.next_gate, self._lap(), detail, dict(data or {}))
+
     def start(self, t: float) -> None:
         """Start the trial clock (timeouts, time, mean speed) now, if lift-off has not started it."""
         t = _time(t)
