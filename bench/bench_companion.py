@@ -54,22 +54,22 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
 
     bridge = Bridge(load_bridge_mission(mission_path), log=lambda s: print(s, flush=True))
     frames, arrivals, acks = [], [], []
-    publish, setpoint = bridge._publish_frame, bridge.autopilot.set_offboard_setpoint
+    v = bridge.vehicles[0]
+    publish, setpoint = v.publish_frame, v.autopilot.set_offboard_setpoint
 
-    def probed_publish(state):
-        seq = publish(state)
+    def probed_publish(state, seq):
+        publish(state, seq)
         frames.append((seq, time.monotonic()))
-        return seq
 
     def probed_setpoint(*a, **kw):
         r = setpoint(*a, **kw)
-        sp = bridge.autopilot.last_setpoint_body()
+        sp = v.autopilot.last_setpoint_body()
         if sp is not None:
             arrivals.append((time.monotonic(), [float(np.float32(x)) for x in sp]))
         return r
 
-    bridge._publish_frame = probed_publish
-    bridge.autopilot.set_offboard_setpoint = probed_setpoint
+    v.publish_frame = probed_publish
+    v.autopilot.set_offboard_setpoint = probed_setpoint
     sub = bridge.zenoh.declare_subscriber(
         wire.ack_key(bridge.mission.vehicle),
         lambda s: acks.append((time.monotonic(), *wire.decode_ack(s.payload.to_bytes()))))

@@ -18,7 +18,7 @@ DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default
 def _config(args: argparse.Namespace):
     from companion.config import load_config, with_model
 
-    config = load_config(args.mission or DEFAULT_MISSION)
+    config = load_config(args.mission or DEFAULT_MISSION, vehicle=args.vehicle)
     for w in config.exposure_warnings():
         print(f"companion: warning: {w}", file=sys.stderr, flush=True)
     return with_model(config, getattr(args, "model", None))
@@ -56,14 +56,17 @@ def parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command")
     run = sub.add_parser("run", help="fly the mission (see missions/)")
     run.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    run.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
     run.add_argument("--model", choices=MODEL_NAMES, help="navigation model (default: the mission's [model] name)")
     run.set_defaults(func=_run)
     check = sub.add_parser("check", help="validate a mission file and print the resolved config")
     check.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    check.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
     check.add_argument("--model", choices=MODEL_NAMES, help="as for run")
     check.set_defaults(func=_check)
     demo = sub.add_parser("demo", help="a scripted offboard square (no model needed)")
     demo.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    demo.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
     demo.add_argument("--speed", type=float, default=2.0, help="forward speed along each side, m/s")
     demo.add_argument("--side-s", type=float, default=3.0, help="seconds along each side")
     demo.add_argument("--sides", type=int, default=4, help="number of sides (a 90 degree turn after each)")

@@ -15,7 +15,8 @@ from pathlib import Path
 from companion import wire
 from companion.dependability import DependabilityConfig, DependabilityError, missing_files
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
-from companion.missionfile import Section, check_tables, endpoint_host, exposure_warning, load_toml
+from companion.missionfile import (MissionError, Section, VehicleEntry, check_tables, endpoint_host, exposure_warning,
+                                   load_toml, vehicles_from_mission, with_port)
 from companion.pilot import END_ACTIONS, PilotRules
 from models.catalog import MODEL_NAMES
 
@@ -196,16 +197,33 @@ def _bad_placeholder(pattern: str) -> str:
     return ""
 
 
-def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> CompanionConfig:
-    """Read and validate the companion's tables; raises MissionError naming file, field and what is allowed."""
+def _pick_vehicle(path: Path, doc: dict, vehicle: str | None) -> VehicleEntry:
+    entries = vehicles_from_mission(path, doc)
+    names = [e.name for e in entries]
+    if vehicle is None:
+        if len(entries) > 1:
+            raise MissionError(path, "vehicles", f"this mission lists {len(entries)} vehicles ({', '.join(names)}): "
+                                                 "choose one with --vehicle NAME")
+        return entries[0]
+    if vehicle not in names:
+        raise MissionError(path, "vehicles" if "vehicles" in doc else "vehicle",
+                           f"no vehicle {vehicle!r} in this mission (it has {', '.join(names)})")
+    return entries[names.index(vehicle)]
+
+
+def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: str | None = None
+                ) -> CompanionConfig:
+    """Read and validate the companion's tables; raises MissionError naming file, field and what is allowed.
+
+    ``vehicle`` picks one of a [[vehicles]] mission's vehicles (required there): its name keys the Zenoh
+    topics and its mavlink_port replaces the port of [link] url."""
     path = Path(path)
     doc = load_toml(path)
     check_tables(path, doc, other_tables)
     root = Section(path, "", doc)
 
-    vehicle = root.string("vehicle", "f450")        # shared with the bridge: names the Zenoh keys
-    if not wire.valid_vehicle_name(vehicle):
-        raise root.error("vehicle", f"must be a non-empty name of letters, digits, '_' or '-', got {vehicle!r}")
+    entry = _pick_vehicle(path, doc, vehicle)       # shared with the bridge: names the Zenoh keys
+    vehicle = entry.name
     mission = root.string("name", path.stem)
     seed = root.integer("seed", 0, 0, 2**32 - 1)
 
@@ -214,6 +232,10 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     scheme, sep, rest = url.partition("://")
     if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial") or not rest:
         raise s.error("url", f"must be a MAVSDK connection URL like 'udpin://127.0.0.1:14540', got {url!r}")
+    if "vehicles" in doc:
+        if scheme == "serial":
+            raise s.error("url", "a [[vehicles]] mission gives each vehicle a MAVLink port: use a udp or tcp URL")
+        url = with_port(url, entry.mavlink_port)
     link = LinkConfig(url, s.number("connect_timeout_s", 30.0, 0.1, 3600.0),
                       s.number("health_timeout_s", 30.0, 0.1, 3600.0),
                       s.number("takeoff_altitude_m", 2.5, 0.5, 50.0))
@@ -285,7 +307,11 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = ()) -> Compani
     app_id = s.string("app_id", LoggingConfig.app_id)
     if not app_id:
         raise s.error("app_id", "must not be empty")
-    logging_ = LoggingConfig(_rrd_pattern(s, "rrd", LoggingConfig.rrd), live, app_id,
+    rrd = _rrd_pattern(s, "rrd", LoggingConfig.rrd)
+    if rrd and len(doc.get("vehicles") or ()) > 1 and "{vehicle}" not in rrd:
+        raise s.error("rrd", f"must contain {{vehicle}} in a mission of several vehicles (each companion writes its "
+                             f"own log), got {rrd!r}")
+    logging_ = LoggingConfig(rrd, live, app_id,
                              s.integer("jpeg_quality", 80, 1, 100))
 
     s = root.sub("lockstep", ["enabled", "ack_key"])

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -157,6 +158,67 @@ class Section:
         return [float(x) for x in v]
 
 
+MAVLINK_BASE_PORT = 14540       # PX4 SITL: instance i's offboard API port is 14540 + i
+MAX_VEHICLES = 16
+
+
+@dataclass(frozen=True)
+class VehicleEntry:
+    """One vehicle of a mission's world: its name (the Zenoh keys sim/<name>/..., companion/<name>/...), the
+    track's gate it flies first (it starts before that gate, as a one-vehicle mission starts before gate 0),
+    and its MAVLink port (the bridge's [mavlink] target and the companion's [link] url, on their hosts)."""
+    name: str
+    first_gate: int = 0
+    mavlink_port: int = MAVLINK_BASE_PORT
+
+
+def vehicles_from_mission(path: str | Path, doc: dict[str, Any], default_port: int = MAVLINK_BASE_PORT
+                          ) -> tuple[VehicleEntry, ...]:
+    """The mission's vehicles: its [[vehicles]] list, or the one top-level ``vehicle`` (default "f450") on
+    ``default_port``. Both processes read this, so that both agree on names and ports."""
+    root = Section(path, "", doc)
+    raw = doc.get("vehicles")
+    if raw is None:
+        name = root.string("vehicle", "f450")
+        if not wire.valid_vehicle_name(name):
+            raise root.error("vehicle", f"must be a non-empty name of letters, digits, '_' or '-' (it names Zenoh "
+                                        f"keys), got {name!r}")
+        return (VehicleEntry(name, 0, default_port),)
+    if "vehicle" in doc:
+        raise root.error("vehicle", "give either vehicle or a [[vehicles]] list, not both")
+    if not isinstance(raw, list) or not raw or not all(isinstance(t, dict) for t in raw):
+        raise root.error("vehicles", "must be a non-empty list of tables [[vehicles]] (name, first_gate, "
+                                     "mavlink_port)")
+    if len(raw) > MAX_VEHICLES:
+        raise root.error("vehicles", f"at most {MAX_VEHICLES} vehicles, got {len(raw)}")
+    out: list[VehicleEntry] = []
+    for i, t in enumerate(raw):
+        s = Section(path, f"vehicles[{i}]", t, ("name", "first_gate", "mavlink_port"))
+        if "name" not in t:
+            raise s.error("name", "is required")
+        name = s.string("name", "")
+        if not wire.valid_vehicle_name(name):
+            raise s.error("name", f"must be a non-empty name of letters, digits, '_' or '-', got {name!r}")
+        entry = VehicleEntry(name, s.integer("first_gate", 0, 0, 10000),
+                             s.integer("mavlink_port", MAVLINK_BASE_PORT + i, 1, 65535))
+        for other in out:
+            if other.name == entry.name:
+                raise s.error("name", f"{name!r} is already vehicles[{out.index(other)}]'s name")
+            if other.mavlink_port == entry.mavlink_port:
+                raise s.error("mavlink_port", f"{entry.mavlink_port} is already {other.name}'s port")
+            if other.first_gate == entry.first_gate:
+                raise s.error("first_gate", f"{entry.first_gate} is already {other.name}'s: both would start at "
+                                            "the same place")
+        out.append(entry)
+    return tuple(out)
+
+
+def with_port(address: str, port: int) -> str:
+    """``address`` ('host:port' or 'scheme://host:port') with its port replaced."""
+    head, sep, _ = address.rpartition(":")
+    return f"{head}:{port}" if sep else f"{address}:{port}"
+
+
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -171,7 +233,15 @@ def _toml_value(v: Any) -> str:
 
 def dump_toml(doc: dict[str, Any]) -> str:
     """TOML text of scalars, lists, tables and arrays of tables: missions written by campaigns and tests."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    def array_of_tables(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict) and not array_of_tables(v)]
+    for k, v in doc.items():
+        if array_of_tables(v):
+            for x in v:
+                lines.append(f"[[{k}]]")
+                lines.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in x.items())
 
     def table(name: str, t: dict) -> None:
         lines.append(f"[{name}]")
@@ -179,7 +249,7 @@ def dump_toml(doc: dict[str, Any]) -> str:
         for k, v in t.items():
             if isinstance(v, dict):
                 subs.append((f"{name}.{k}", v, False))
-            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            elif array_of_tables(v):
                 subs.extend((f"{name}.{k}", x, True) for x in v)
             else:
                 lines.append(f"{k} = {_toml_value(v)}")

@@ -1,16 +1,18 @@
-"""`sim-bridge fly`: the SITL bridge and the companion as two processes, one mission, one summary.
+"""`sim-bridge fly`: the SITL bridge and a companion per vehicle as processes, one mission, a summary per vehicle.
 
 The companion is `companion run` (the mission's model, or --model) when its weights exist, otherwise
 `companion demo` (a scripted offboard square) with a message saying which files are missing. Both processes'
 output is echoed with a prefix for the person watching; what fly decides comes over Zenoh (a
-``FlightRecorder``, to which the bridge connects): the bridge is ready when it says so, and the summary printed
-is the referee's. The .rrd path printed is the one the companion reports on its status topic.
+``FlightRecorder`` per vehicle, to which the bridge connects): the bridge is ready when it says so, and each
+summary printed is the referee's for that vehicle. The .rrd paths printed are the ones the companions report on
+their status topics.
 """
 from __future__ import annotations
 
 import json
 import socket
 import sys
+import time
 from pathlib import Path
 
 from companion.config import load_config, with_model
@@ -22,62 +24,84 @@ from sim_bridge.mission import DEFAULT_MISSION, load_bridge_mission
 BRIDGE_START_TIMEOUT_S = 30.0
 
 
-def companion_command(mission_path: str, model: str | None = None) -> tuple[list[str], str]:
-    """(the companion's `python -m` arguments, a line saying what it will fly and why)."""
+def companion_command(mission_path: str, model: str | None = None, vehicle: str | None = None
+                      ) -> tuple[list[str], str]:
+    """(the companion's `python -m` arguments, a line saying what it will fly and why); ``vehicle`` picks one
+    of a [[vehicles]] mission's vehicles."""
 
-    config = with_model(load_config(mission_path), model)
+    config = with_model(load_config(mission_path, vehicle=vehicle), model)
     name, weights = config.model.name, config.model.weights
+    picked = ["--vehicle", vehicle] if vehicle else []
+    who = f"fly: {vehicle}: " if vehicle else "fly: "
     missing = missing_weights(name, weights)
     if missing:
-        return (["companion", "demo", "--mission", mission_path],
-                f"fly: no weights for {name} in {weights} (missing {', '.join(p.name for p in missing)}): "
+        return (["companion", "demo", "--mission", mission_path, *picked],
+                f"{who}no weights for {name} in {weights} (missing {', '.join(p.name for p in missing)}): "
                 "flying the scripted demo square instead (train the models to fly the gates)")
-    args = ["companion", "run", "--mission", mission_path]
+    args = ["companion", "run", "--mission", mission_path, *picked]
     if model:
         args += ["--model", model]
-    return args, f"fly: companion flies {name} from {weights}"
+    return args, f"{who}companion flies {name} from {weights}"
 
 
 def fly(mission_path: str | None = None, model: str | None = None, realtime: bool = False,
         companion_args: list[str] | None = None, timeout_s: float = 600.0) -> int:
-    """Fly one mission end to end; returns 0 when both processes ended cleanly."""
+    """Fly one mission end to end, one companion per vehicle; returns 0 when every process ended cleanly."""
     mission_path = str(Path(mission_path) if mission_path else DEFAULT_MISSION)
     mission = load_bridge_mission(mission_path)          # fail early, with the file's own error
     if not mission.zenoh.enabled:
         print(f"fly: {mission_path}: [zenoh] enabled = false: the companion would get no camera frames",
               file=sys.stderr)
         return 1
-    if companion_args:
-        comp_args = companion_args
-    else:
-        comp_args, note = companion_command(mission_path, model)
-        print(note, flush=True)
-    listen = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    recorder = FlightRecorder(mission.vehicle, listen)    # before the bridge, which connects to it
-    bridge_args = ["sim_bridge", "run", "--mission", mission_path, "--zenoh-connect", listen]
-    if realtime:
-        bridge_args.append("--realtime")
-    bridge = Process(bridge_args, echo="[bridge]")
-    companion = None
+    names = [v.name for v in mission.vehicles]
+    several = len(names) > 1
+    commands = []
+    for name in names:
+        pick = name if several else None
+        if companion_args:
+            commands.append(companion_args + (["--vehicle", name] if several else []))
+        else:
+            args, note = companion_command(mission_path, model, pick)
+            print(note, flush=True)
+            commands.append(args)
+    recorders: list[FlightRecorder] = []
+    bridge = None
+    companions: list[Process] = []
     try:
-        if not recorder.wait(lambda: recorder.ready, BRIDGE_START_TIMEOUT_S, bridge.running):
+        for name in names:                    # before the bridge, which connects to them
+            recorders.append(FlightRecorder(name, f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"))
+        bridge_args = ["sim_bridge", "run", "--mission", mission_path]
+        for r in recorders:
+            bridge_args += ["--zenoh-connect", r.listen]
+        if realtime:
+            bridge_args.append("--realtime")
+        bridge = Process(bridge_args, echo="[bridge]")
+        ready = all(r.wait(lambda r=r: r.ready, BRIDGE_START_TIMEOUT_S, bridge.running) for r in recorders)
+        if not ready:
             print("fly: sim-bridge did not start", file=sys.stderr)
             return 1
-        companion = Process(comp_args, echo="[companion]")
+        for name, args in zip(names, commands):
+            companions.append(Process(args, echo=f"[{name}]" if several else "[companion]"))
         try:
-            if companion.wait(timeout_s) is None:
-                print(f"fly: companion still running after {timeout_s:.0f} s; stopping it", file=sys.stderr)
+            deadline = time.monotonic() + timeout_s
+            for c in companions:
+                if c.wait(max(0.0, deadline - time.monotonic())) is None:
+                    print(f"fly: a companion is still running after {timeout_s:.0f} s; stopping it",
+                          file=sys.stderr)
         except KeyboardInterrupt:
             pass
-    finally:                                   # both processes end with fly, whatever happened
-        comp_rc = companion.stop() if companion is not None else 1
-        bridge_rc = bridge.stop()
-        summary = recorder.summary()
-        logs = [d for d in recorder.companion_status() if d.get("kind") == "flight_log"]
-        recorder.close()
+    finally:                                   # every process ends with fly, whatever happened
+        comp_rcs = [c.stop() for c in companions] or [1]
+        bridge_rc = bridge.stop() if bridge is not None else 1
+        ends = [(r.vehicle, r.summary(), [d for d in r.companion_status() if d.get("kind") == "flight_log"])
+                for r in recorders]
+        for r in recorders:
+            r.close()
     print(f"fly: mission {mission.name} ({'realtime' if realtime else mission.clock.mode})")
-    print("fly: referee summary: " + (json.dumps(summary) if summary else "none (no trial ended)"))
-    for d in logs:
-        print(f"fly: companion: {d.get('text', '')}")
-    print(f"fly: companion exit {comp_rc}, sim-bridge exit {bridge_rc}")
-    return 0 if comp_rc == 0 and bridge_rc == 0 else 1
+    for name, summary, logs in ends:
+        print("fly: referee summary: " + (json.dumps({"vehicle": name, **summary}) if summary
+                                          else f"none (no trial ended for {name})"))
+        for d in logs:
+            print(f"fly: companion{f' {name}' if several else ''}: {d.get('text', '')}")
+    print(f"fly: companion exit {', '.join(map(str, comp_rcs))}, sim-bridge exit {bridge_rc}")
+    return 0 if all(rc == 0 for rc in comp_rcs) and bridge_rc == 0 else 1

@@ -30,6 +30,7 @@ class FlightRecorder:
     """Subscribes on ``vehicle``'s topics at ``listen`` (an endpoint such as 'tcp/127.0.0.1:7450')."""
 
     def __init__(self, vehicle: str, listen: str, trajectory: bool = False):
+        self.vehicle, self.listen = vehicle, listen
         self._lock = threading.Lock()
         self._ready = False
         self._vehicle: list[tuple[float, str]] = []

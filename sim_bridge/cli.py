@@ -47,16 +47,16 @@ def run(args: argparse.Namespace) -> int:
               f"{mission.mavlink.bind[1]}, [zenoh] listen {', '.join(mission.zenoh.listen)}): {e}",
               file=sys.stderr)
         return 1
-    ep = bridge.endpoint
-    print(f"sim-bridge: mission {mission.path} ({mission.clock.mode}); MAVLink udp {ep.local_port} -> "
-          f"{mission.mavlink.target[0]}:{mission.mavlink.target[1]}; zenoh "
+    links = ", ".join(f"udp {v.endpoint.local_port} -> {v.endpoint.target[0]}:{v.endpoint.target[1]} ({v.name})"
+                      for v in bridge.vehicles)
+    print(f"sim-bridge: mission {mission.path} ({mission.clock.mode}); MAVLink {links}; zenoh "
           f"{','.join(mission.zenoh.listen) if mission.zenoh.enabled else 'off'}", flush=True)
     print(f"sim-bridge: {bridge.clock_line()}", flush=True)
     try:
         bridge.run(lambda: stop["flag"])
     finally:
         bridge.close()
-    print(f"sim-bridge: stopped at sim time {bridge.vehicle.state().time_s:.2f} s", flush=True)
+    print(f"sim-bridge: stopped at sim time {bridge.time_s:.2f} s", flush=True)
     return 0
 
 

@@ -11,12 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from companion import wire
-from companion.missionfile import (MissionError, Section, check_tables, endpoint_host, exposure_warning,
-                                   load_toml)
+from companion.missionfile import (MissionError, Section, VehicleEntry, check_tables, endpoint_host,
+                                   exposure_warning, load_toml, vehicles_from_mission)
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
-TOP_LEVEL = ("name", "vehicle", "seed")
+TOP_LEVEL = ("name", "vehicle", "seed", "vehicles")
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,15 @@ class BridgeMission:
     camera: Any = None               # sim_bridge.camera.CameraConfig
     referee: RefereeConfig = RefereeConfig()
     faults: tuple = ()               # sim_bridge.faults.ImageFault windows, by sim time from arming
+    vehicles: tuple[VehicleEntry, ...] = ()   # the world's vehicles; () is the one named `vehicle`
+
+    def __post_init__(self):
+        if not self.vehicles:
+            object.__setattr__(self, "vehicles", (VehicleEntry(self.vehicle, 0, self.mavlink.target[1]),))
+
+    def vehicle_target(self, entry: VehicleEntry) -> tuple[str, int]:
+        """Where this vehicle's MAVLink goes: [mavlink] target's host, the vehicle's port."""
+        return self.mavlink.target[0], entry.mavlink_port
 
     def exposure_warnings(self) -> list[str]:
         """A warning for each address the bridge binds that is not loopback ([mavlink] bind, [zenoh] listen)."""
@@ -141,12 +150,14 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
             raise
         except ValueError as e:
             raise MissionError(path, name, str(e)) from None
-    vehicle = top.string("vehicle", "f450")
-    if not wire.valid_vehicle_name(vehicle):
-        raise top.error("vehicle", f"must be letters, digits, '_' or '-' (it names Zenoh keys), got {vehicle!r}")
+    vehicles = vehicles_from_mission(path, doc, default_port=mav.target[1])
+    for i, v in enumerate(vehicles):
+        if v.first_gate >= len(tables["track"]):
+            raise MissionError(path, f"vehicles[{i}].first_gate", f"must be a gate of the track (0-"
+                                                                  f"{len(tables['track']) - 1}), got {v.first_gate}")
     seed = top.integer("seed", 0, 0)
     return BridgeMission(
-        path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicle,
+        path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicles[0].name, vehicles=vehicles,
         seed=seed, home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
         track=tables["track"], camera=tables["camera"], referee=referee,
         faults=faults_from_mission(top.sub("faults"), seed))

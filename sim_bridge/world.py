@@ -104,6 +104,15 @@ class Track:
     def __len__(self) -> int:
         return len(self.gates)
 
+    def starting_at(self, first: int) -> "Track":
+        """The same gates flown from gate ``first`` on (it becomes gate 0), starting before it as any track starts
+        before its gate 0: how a second vehicle flies the same course elsewhere in the world."""
+        if not 0 <= first < len(self.gates):
+            raise ValueError(f"first gate {first} is not a gate of this {len(self.gates)}-gate track")
+        if first == 0:
+            return self
+        return Track(self.gates[first:] + self.gates[:first], self.name)
+
     def translated(self, d_ned) -> "Track":
         """The same track moved by d_ned (e.g. to put the start pose at home)."""
         d = np.asarray(_vec3(d_ned, "translation"))

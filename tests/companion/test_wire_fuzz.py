@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 
 from companion import wire
 from companion.camera_feed import CameraFeed
-from sim_bridge.bridge import AckInbox, Bridge
+from sim_bridge.bridge import Bridge
+from sim_bridge.sim_vehicle import AckInbox, SimVehicle
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 INT_LO, INT_HI = wire.INT_RANGE
@@ -228,20 +229,24 @@ def test_camera_feed_locks_on_the_first_size_and_counts_holes():
 
 
 def fake_bridge(samples) -> Bridge:
-    """Just what Bridge._wait_for_ack reads: no physics, no sockets."""
+    """Just what Bridge._wait_for_acks reads of one vehicle: no physics, no sockets."""
     b = Bridge.__new__(Bridge)
     lines: list[str] = []
     b.log = lines.append
     b.lines = lines
     b.mission = SimpleNamespace(clock=SimpleNamespace(lockstep_timeout_s=5.0))
-    b._acks = AckInbox()
+    v = SimVehicle.__new__(SimVehicle)
+    v.name, v.tag, v.log = "f450", "", b.log
+    v.acks = AckInbox()
     for s in samples:
-        b._acks.on_sample(s)
-    b._acked_once = True
-    b._unscored = []
+        v.acks.on_sample(s)
+    v._unscored = []
+    v.companions, v.companion_seen = 1, True
+    v.ack_rejects = wire.Rejects("lockstep: ack", b.log)
+    v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0])
+    b.vehicles, b.ack_rejects, b._acks = [v], v.ack_rejects, v.acks
+    b._acked_once, b._left = True, set()
     b.lockstep_timeouts = 0
-    b.ack_rejects = wire.Rejects("lockstep: ack", b.log)
-    b.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0])
     b._serve_mavlink = lambda timeout_s, *fds: None
     return b
 
@@ -252,7 +257,7 @@ def test_bridge_ack_handling_never_raises(bad):
     b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(4, 0, [0, 0, 0, 0]))])
     calls = iter(range(10**6))
     t0 = time.monotonic()
-    b._wait_for_ack(4, lambda: next(calls) > 3)
+    b._wait_for_acks(4, lambda: next(calls) > 3)
     assert b.lockstep_timeouts == 0 and time.monotonic() - t0 < 5.0
     assert b._acks.take() is None           # everything drained: the good ack after the bad ones was seen
     assert b.ack_rejects.total <= len(bad)
@@ -261,7 +266,7 @@ def test_bridge_ack_handling_never_raises(bad):
 def test_bridge_ack_flood_logs_one_line_per_reason():
     bad = [b'{"seq": 1e999, "stamp_ns": 0}', b"[" * 200_000, b"[" * 3000, b"\xff\xfe"] * 250
     b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(9, 0))])
-    b._wait_for_ack(9, lambda: False)
+    b._wait_for_acks(9, lambda: False)
     assert b.ack_rejects.counts == {"range": 250, "size": 250, "depth": 250, "json": 250}
     assert len(b.lines) == 4
 

@@ -129,3 +129,37 @@ def test_the_daemon_runs_the_dependability_framework_in_sitl(tmp_path):
     assert min(commanded) in seen[ENTITIES["behaviour"]], "the behaviour lane starts with the first tick"
     assert commanded <= flown_frames(seen), "the framework ticks on frames with a prediction"
     assert len(commanded) >= 30, "it ticked on every commanded frame of the flight to gate 2"
+
+
+def summaries(out: str) -> dict[str, dict]:
+    found = [json.loads(m) for m in re.findall(r"^fly: referee summary: (\{.*\})$", out, re.M)]
+    return {s["vehicle"]: s for s in found}
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(bool(missing_weights(FLYING_MODEL, DEFAULT_WEIGHTS)),
+                    reason=f"no shipped {FLYING_MODEL} weights in {DEFAULT_WEIGHTS.name}/")
+def test_two_vehicles_fly_one_world_each_with_its_companion(tmp_path):
+    """missions/multi.toml (free ports): a companion per vehicle, one summary line each; both pass 8 gates, and
+    the first flies exactly as it does alone in lockstep (the other does not change its frames or its clock)."""
+    doc = tomllib.loads((ROOT / "missions" / "multi.toml").read_text())
+    zen = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    for v in doc["vehicles"]:
+        v["mavlink_port"] = free_port(socket.SOCK_DGRAM)
+    doc.update(zenoh={"listen": [zen]}, camera_feed={"connect": [zen]},
+               referee={**doc["referee"], "max_gates": 8},
+               logging={"rrd": str(tmp_path / "runs" / "{mission}-{vehicle}.rrd")})
+    r = run_fly(write_mission(tmp_path / "multi.toml", doc), timeout=580)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-4000:]
+    both = summaries(out)
+    assert sorted(both) == ["f450a", "f450b"], out[-4000:]
+    for name, s in both.items():
+        assert s["gates_passed"] >= 8, (name, s)
+        assert (tmp_path / "runs" / f"multi-{name}.rrd").is_file()
+    assert "lockstep: timeout" not in out.split("companion left")[0], "every frame acked by both"
+    alone = dict(doc, vehicles=doc["vehicles"][:1])
+    r = run_fly(write_mission(tmp_path / "alone.toml", alone), timeout=580)
+    solo = summaries(r.stdout + r.stderr)["f450a"]
+    assert {k: solo[k] for k in ("stamp_ns", "gates_passed", "path_m")} == \
+           {k: both["f450a"][k] for k in ("stamp_ns", "gates_passed", "path_m")}
