@@ -34,6 +34,7 @@ from companion.pilot import OFFBOARD_AFTER_S, Command, MissionPilot, PilotRules,
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import CameraConfig, Randomization, Renderer
 from sim_bridge.expert import ExpertPilot
+from sim_bridge.faults import FaultPlan, FlightFaults
 from sim_bridge.params import Params
 from sim_bridge.referee import Referee
 from sim_bridge.setpoints import VelocityBody
@@ -97,6 +98,7 @@ class TrialResult:
     gate_times_s: list[float]
     trajectory: np.ndarray   # [K, 9] every frame from arming, columns TRAJECTORY_COLUMNS (setpoint NaN before
     #                          the OFFBOARD switch)
+    fault_events: list[dict] = field(default_factory=list)   # each fault's start and end, as the bridge reports
 
 
 def _seed_int(*parts: int) -> int:
@@ -153,10 +155,12 @@ def takeoff_altitude(track: Track, config: FlightConfig) -> float:
 def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightConfig(),
               perturb: Perturbation = Perturbation(),
               frame_filter: Callable[[np.ndarray, float], np.ndarray] | None = None,
-              on_frame: Callable[[float, VehicleState, Step], None] | None = None) -> TrialResult:
-    """Fly one trial in-process and score it (see the module doc for the sequence). ``frame_filter(image, t)``
-    changes each rendered frame (camera faults, t in sim s from arming); ``on_frame(t, state, step)`` sees every
-    frame's pilot step (data collection)."""
+              on_frame: Callable[[float, VehicleState, Step], None] | None = None,
+              faults: FaultPlan = FaultPlan()) -> TrialResult:
+    """Fly one trial in-process and score it (see the module doc for the sequence). ``faults``: a mission's
+    [faults] (camera, wind, moved gates, by sim time from arming), run as the bridge runs them;
+    ``frame_filter(image, t)`` changes each rendered frame (t in sim s from arming); ``on_frame(t, state, step)``
+    sees every frame's pilot step (data collection)."""
     validate_track(track)
     if not isinstance(pilot, MissionPilot):
         raise ValueError(f"pilot must be a companion.pilot.MissionPilot, got {type(pilot).__name__}")
@@ -167,6 +171,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     ap = Autopilot(vehicle, Params(config.params))
     renderer = Renderer(track, noise_camera(config.camera, perturb.image_noise_std), seed=perturb.seed)
     referee = Referee(track, max_gates=config.max_gates)
+    world_faults = FlightFaults(faults, track) if faults else None
+    fault_events: list[dict] = []
     if hasattr(pilot.decide, "bind"):
         pilot.decide.bind(ap.state)
 
@@ -193,6 +199,14 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     while not referee.done:
         ap.step()
         t = vehicle.time_s
+        if world_faults is not None and t_arm != math.inf:
+            changes = world_faults.tick(t - t_arm)
+            if changes.wind_ned is not None:
+                vehicle.set_wind_ned(changes.wind_ned)
+            if changes.track is not None:
+                renderer.set_track(changes.track)
+                referee.set_track(changes.track)
+            fault_events += [referee.note(t, "fault", detail, data).to_dict() for detail, data in changes.events]
         n, e, d = vehicle.raw()[:3]
         for ev in referee.update(t, (n, e, d)):
             if ev.kind == "gate_passed":
@@ -214,6 +228,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             # Every frame is rendered and decided from the first one on, as the bridge and the companion do:
             # the renderer's noise and the model's sampling then stay in step with SITL.
             image = renderer.render(s.pos_ned, s.quat_wxyz)
+            if world_faults is not None and world_faults.image.faults:
+                image = world_faults.image(image, t - t_arm)
             if frame_filter is not None:
                 image = frame_filter(image, t - t_arm)
             step = pilot.frame(image, t, -float(s.pos_ned[2]))
@@ -240,7 +256,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
         mean_speed_mps=float(summ["mean_speed_mps"]),
         lap_time_s=_lap_time(gate_times, float(t_start), len(track.gates)),
         reason=str(summ["reason"]), detail=str(summ["reason_detail"]), sim_time_s=float(t - t_arm),
-        frames=frames, gate_times_s=gate_times, trajectory=traj)
+        frames=frames, gate_times_s=gate_times, trajectory=traj, fault_events=fault_events)
 
 
 def trajectory_difference(a: np.ndarray, b: np.ndarray, tol_s: float = 1e-3) -> float:

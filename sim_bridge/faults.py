@@ -17,6 +17,23 @@ from arming, and reports each start and end on the referee topic (``faults_from_
     kind = "blackout"      # one of IMAGE_FAULTS
     start_s = 12.0         # sim s from arming
     duration_s = 1.5
+
+World faults, applied by the bridge and the in-process loop alike (``FlightFaults``, ticked every physics step):
+
+    [[faults.wind]]        # a gust: JSBSim's atmosphere wind, a 1 - cos profile up to the peak and back
+    start_s = 10.0
+    duration_s = 2.0
+    north_mps = 6.0        # peak wind, NED (m/s)
+    east_mps = 0.0
+    down_mps = 0.0
+
+    [[faults.gate]]        # a gate moved during the flight (for good: the track changes under the pilot)
+    gate = 3               # the mission track's gate index
+    start_s = 20.0
+    north_m = 0.0          # offset of its centre, NED (m)
+    east_m = 1.0
+    down_m = 0.0
+    yaw_deg = 0.0          # turn about the vertical
 """
 from __future__ import annotations
 
@@ -26,6 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.missionfile import Section
+from sim_bridge.control import wrap_pi
+from sim_bridge.world import Gate, Track, validate_track
 
 IMAGE_FAULTS = ("blackout", "noise_burst", "brightness", "contrast", "occlusion", "freeze")
 
@@ -106,15 +125,145 @@ class ImageFaults:
         return image
 
 
-def faults_from_mission(sec: Section, seed: int) -> tuple[ImageFault, ...]:
-    """The [faults] table: ``[[faults.camera]]`` windows, each seeded from the mission's seed and its index."""
-    Section(sec.path, sec.name, sec.table, ("camera",))
-    raw = sec.table.get("camera", [])
-    if not isinstance(raw, list) or not all(isinstance(t, dict) for t in raw):
-        raise sec.error("camera", "must be a list of tables [[faults.camera]]")
-    out = []
-    for i, t in enumerate(raw):
+def _window(kind: str, start_s: float, duration_s: float) -> None:
+    for k, v in (("start_s", start_s), ("duration_s", duration_s)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"{kind} {k} must be a finite number >= 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class WindGust:
+    start_s: float           # sim time from arming
+    duration_s: float
+    peak_ned: tuple[float, float, float]   # m/s at the middle of the window
+
+    def __post_init__(self) -> None:
+        _window("wind gust", self.start_s, self.duration_s)
+        if len(self.peak_ned) != 3 or not all(math.isfinite(x) for x in self.peak_ned):
+            raise ValueError(f"wind gust peak_ned must be 3 finite numbers, got {self.peak_ned!r}")
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.start_s + self.duration_s
+
+    def wind_ned(self, t: float) -> np.ndarray:
+        """The gust at t: 0 outside the window, (1 - cos) / 2 of the peak inside (the classic discrete gust)."""
+        if not self.active(t) or self.duration_s == 0:
+            return np.zeros(3)
+        return np.asarray(self.peak_ned) * 0.5 * (1.0 - math.cos(2 * math.pi * (t - self.start_s) / self.duration_s))
+
+
+@dataclass(frozen=True)
+class GateMove:
+    gate: int                # index in the mission's track
+    start_s: float           # sim time from arming
+    offset_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        _window("gate move", self.start_s, 0.0)
+        if not all(math.isfinite(x) for x in (*self.offset_ned, self.yaw_deg)):
+            raise ValueError(f"gate move offset and yaw must be finite, got {self.offset_ned!r}, {self.yaw_deg!r}")
+
+    def moved(self, track: Track) -> Track:
+        """The track with this gate moved (the start pose stays)."""
+        if not 0 <= self.gate < len(track.gates):
+            raise ValueError(f"gate move: gate {self.gate} is not a gate of this {len(track.gates)}-gate track")
+        g = track.gates[self.gate]
+        new = Gate(tuple(np.asarray(g.center_ned) + np.asarray(self.offset_ned)),
+                   wrap_pi(g.yaw_rad + math.radians(self.yaw_deg)))
+        gates = track.gates[:self.gate] + (new,) + track.gates[self.gate + 1:]
+        moved = Track(gates, track.name, track.start_ned, track.start_yaw_rad)
+        validate_track(moved)
+        return moved
+
+
+@dataclass(frozen=True)
+class FaultPlan:
+    """A mission's [faults] table: what goes wrong in a flight and when (sim s from arming)."""
+    camera: tuple[ImageFault, ...] = ()
+    wind: tuple[WindGust, ...] = ()
+    gates: tuple[GateMove, ...] = ()
+
+    def __bool__(self) -> bool:
+        return bool(self.camera or self.wind or self.gates)
+
+
+@dataclass
+class FaultChanges:
+    """What one tick changed: fault events (referee notes: detail, data), the wind to set, a moved track."""
+    events: list[tuple[str, dict]]
+    wind_ned: np.ndarray | None         # None: no wind faults in the plan
+    track: Track | None                 # the whole track after a gate moved this tick
+
+
+class FlightFaults:
+    """One flight's faults: ``image`` filters frames; ``tick(t)`` (t: sim s from arming, every physics step)
+    says which faults started or ended, the wind now and the track after a gate moved. The bridge and the
+    in-process loop both run it, so a fault is the same in SITL and in a campaign."""
+
+    def __init__(self, plan: FaultPlan, track: Track):
+        self.plan, self.track = plan, track
+        self.image = ImageFaults(plan.camera)
+        self._on: set[tuple[str, int]] = set()
+        self._moves = sorted(plan.gates, key=lambda m: m.start_s)
+        for m in self._moves:                    # a bad move fails at start, not mid-flight
+            track = m.moved(track)
+
+    def tick(self, t: float) -> FaultChanges:
+        events: list[tuple[str, dict]] = []
+        for group, faults in (("camera", self.plan.camera), ("wind", self.plan.wind)):
+            for i, f in enumerate(faults):
+                on, was = f.active(t), (group, i) in self._on
+                if on == was:
+                    continue
+                what = "start" if on else "end"
+                (self._on.add if on else self._on.discard)((group, i))
+                name = f.kind if group == "camera" else "wind_gust"
+                label = f"camera {f.kind}" if group == "camera" else \
+                    "wind gust (peak N/E/D " + "/".join(f"{x:g}" for x in f.peak_ned) + " m/s)"
+                events.append((f"{label} {what}s ({f.duration_s:g} s from {f.start_s:g} s after arming)",
+                               {"fault": name, "state": what}))
+        track = None
+        while self._moves and self._moves[0].start_s <= t:
+            m = self._moves.pop(0)
+            self.track = track = m.moved(self.track)
+            n, e, d = m.offset_ned
+            events.append((f"gate {m.gate} moved by N/E/D {n:g}/{e:g}/{d:g} m, yaw {m.yaw_deg:g} deg "
+                           f"({m.start_s:g} s after arming)", {"fault": "gate_moved", "state": "start",
+                                                                "moved_gate": m.gate}))
+        wind = sum((g.wind_ned(t) for g in self.plan.wind), np.zeros(3)) if self.plan.wind else None
+        return FaultChanges(events, wind, track)
+
+
+def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
+    """The [faults] table: ``[[faults.camera]]``, ``[[faults.wind]]``, ``[[faults.gate]]`` lists; camera faults
+    seeded from the mission's seed and their index."""
+    Section(sec.path, sec.name, sec.table, ("camera", "wind", "gate"))
+
+    def tables(key: str) -> list[tuple[int, dict]]:
+        raw = sec.table.get(key, [])
+        if not isinstance(raw, list) or not all(isinstance(t, dict) for t in raw):
+            raise sec.error(key, f"must be a list of tables [[faults.{key}]]")
+        return list(enumerate(raw))
+
+    camera = []
+    for i, t in tables("camera"):
         f = Section(sec.path, sec._field(f"camera[{i}]"), t, ("kind", "start_s", "duration_s"))
-        out.append(ImageFault(f.choice("kind", "", IMAGE_FAULTS), f.number("start_s", 0.0, 0.0, 1e6),
-                              f.number("duration_s", 1.0, 1e-3, 1e6), seed=int(seed) * 1000 + i))
-    return tuple(out)
+        camera.append(ImageFault(f.choice("kind", "", IMAGE_FAULTS), f.number("start_s", 0.0, 0.0, 1e6),
+                                 f.number("duration_s", 1.0, 1e-3, 1e6), seed=int(seed) * 1000 + i))
+    wind = []
+    for i, t in tables("wind"):
+        f = Section(sec.path, sec._field(f"wind[{i}]"), t, ("start_s", "duration_s", "north_mps", "east_mps",
+                                                             "down_mps"))
+        wind.append(WindGust(f.number("start_s", 0.0, 0.0, 1e6), f.number("duration_s", 2.0, 1e-3, 1e6),
+                             tuple(f.number(k, 0.0, -30.0, 30.0) for k in ("north_mps", "east_mps", "down_mps"))))
+    gates = []
+    for i, t in tables("gate"):
+        f = Section(sec.path, sec._field(f"gate[{i}]"), t, ("gate", "start_s", "north_m", "east_m", "down_m",
+                                                             "yaw_deg"))
+        if "gate" not in t:
+            raise f.error("gate", "is required (the index of the gate that moves)")
+        gates.append(GateMove(f.integer("gate", 0, 0, 10000), f.number("start_s", 0.0, 0.0, 1e6),
+                              tuple(f.number(k, 0.0, -50.0, 50.0) for k in ("north_m", "east_m", "down_m")),
+                              f.number("yaw_deg", 0.0, -360.0, 360.0)))
+    return FaultPlan(tuple(camera), tuple(wind), tuple(gates))

@@ -60,10 +60,14 @@ class BridgeMission:
     track: Any = None                # sim_bridge.world.Track
     camera: Any = None               # sim_bridge.camera.CameraConfig
     referee: RefereeConfig = RefereeConfig()
-    faults: tuple = ()               # sim_bridge.faults.ImageFault windows, by sim time from arming
+    faults: Any = None               # sim_bridge.faults.FaultPlan: camera, wind, gate faults by sim time from arming
     vehicles: tuple[VehicleEntry, ...] = ()   # the world's vehicles; () is the one named `vehicle`
 
     def __post_init__(self):
+        if self.faults is None:
+            from sim_bridge.faults import FaultPlan
+
+            object.__setattr__(self, "faults", FaultPlan())
         if not self.vehicles:
             object.__setattr__(self, "vehicles", (VehicleEntry(self.vehicle, 0, self.mavlink.target[1]),))
 
@@ -119,7 +123,7 @@ def params_from_mission(sec: Section) -> dict[str, float]:
 
 def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission:
     from sim_bridge.camera import camera_from_mission
-    from sim_bridge.faults import faults_from_mission
+    from sim_bridge.faults import FlightFaults, faults_from_mission
     from sim_bridge.world import track_from_mission
 
     top = Section(path, "", doc)
@@ -156,11 +160,16 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
             raise MissionError(path, f"vehicles[{i}].first_gate", f"must be a gate of the track (0-"
                                                                   f"{len(tables['track']) - 1}), got {v.first_gate}")
     seed = top.integer("seed", 0, 0)
+    faults = faults_from_mission(top.sub("faults"), seed)
+    try:
+        FlightFaults(faults, tables["track"])
+    except ValueError as e:
+        raise MissionError(path, "faults.gate", str(e)) from None
     return BridgeMission(
         path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicles[0].name, vehicles=vehicles,
         seed=seed, home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
         track=tables["track"], camera=tables["camera"], referee=referee,
-        faults=faults_from_mission(top.sub("faults"), seed))
+        faults=faults)
 
 
 def load_bridge_mission(path: str | Path | None = None, warn: bool = True) -> BridgeMission:

@@ -96,6 +96,18 @@ class Referee:
         self._final: RefereeEvent | None = None
         self._end_detail = ""
 
+    def set_track(self, track: Track) -> None:
+        """The same gates, some of them moved (a fault during the flight): scored against from the next update."""
+        validate_track(track)
+        if len(track.gates) != self.n_gates:
+            raise ValueError(f"set_track needs the same {self.n_gates} gates, got {len(track.gates)}")
+        self.track = track
+        self._ta = track_arrays(track)
+        self._plane_offsets = np.einsum("ij,ij->i", self._ta.centers, self._ta.normals)
+        self._centers_t = [tuple(float(x) for x in c) for c in self._ta.centers]
+        if self._last is not None:
+            self._s_last = self._ta.normals @ self._last - self._plane_offsets
+
     @property
     def n_gates(self) -> int:
         return len(self.track.gates)

@@ -20,7 +20,7 @@ from companion import wire
 from companion.missionfile import VehicleEntry
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.camera import Renderer
-from sim_bridge.faults import ImageFault, ImageFaults
+from sim_bridge.faults import FlightFaults
 from sim_bridge.mavlink_endpoint import MavlinkEndpoint
 from sim_bridge.mission import BridgeMission
 from sim_bridge.params import Params
@@ -100,9 +100,10 @@ class SimVehicle:
         self.renderer = Renderer(track, mission.camera, seed=renderer_seed(mission.seed, index))
         self.referee = Referee(track, max_gates=mission.referee.max_gates,
                                gate_timeout_s=mission.referee.gate_timeout_s)
-        self.faults = ImageFaults(mission.faults)
+        self.first_gate = entry.first_gate
+        self.faults = FlightFaults(mission.faults, mission.track)      # gate moves: the mission track's numbers
+        self._faulty = bool(mission.faults)
         self._t_arm: float | None = None    # sim time of arming: fault windows count from it
-        self._fault: ImageFault | None = None
         self._unscored: list[tuple[float, object, str | None]] = []     # (sim s, pos_ned, crash reason) per tick
         self._crash_reported = False
         self._summary_sent = False
@@ -122,11 +123,15 @@ class SimVehicle:
         self._pub_referee = zenoh.declare_publisher(wire.referee_key(v))
         self._pub_status = zenoh.declare_publisher(wire.bridge_status_key(v))
         self._pub_track = zenoh.declare_publisher(wire.track_key(v))
-        cam = mission.camera
-        self._track_msg = wire.encode_track(
+        self._camera = mission.camera
+        self._track_msg = self._track_message(track)
+        self._track_due = 0.0
+
+    def _track_message(self, track) -> bytes:
+        cam = self._camera
+        return wire.encode_track(
             track.name, [(g.center_ned, g.yaw_rad) for g in track.gates], GATE_INNER_M, GATE_OUTER_M,
             {"width": cam.width, "height": cam.height, "hfov_deg": cam.hfov_deg})
-        self._track_due = 0.0
 
     def listen_for_lockstep(self) -> None:
         """Subscribe to the companion's acks and its lockstep token."""
@@ -167,7 +172,27 @@ class SimVehicle:
         state = ap.state()
         if self._t_arm is None and ap.armed:
             self._t_arm = state.time_s
+        if self._faulty and self._t_arm is not None:
+            self._apply_faults(state.time_s)
         return state
+
+    def _apply_faults(self, t: float) -> None:
+        """This tick's world faults: the wind set for the next step, a moved gate drawn, scored and published,
+        each start and end a "fault" event after the referee's events before it."""
+        changes = self.faults.tick(t - self._t_arm)
+        if changes.wind_ned is not None:
+            self.vehicle.set_wind_ned(changes.wind_ned)
+        if changes.events or changes.track is not None:
+            self.score()
+        if changes.track is not None:
+            self.track = changes.track.starting_at(self.first_gate)
+            self.renderer.set_track(self.track)
+            self.referee.set_track(self.track)
+            if self.zenoh is not None:
+                self._track_msg = self._track_message(self.track)
+                self.publish_track()
+        for detail, data in changes.events:
+            self.referee_event(self.referee.note(t, "fault", detail, data))
 
     def record(self, state, collision: str | None) -> None:
         """This tick for the referee (scored by ``score``), with a crash when the autopilot or the world saw one."""
@@ -204,8 +229,8 @@ class SimVehicle:
             return
         stamp_ns = int(round(state.time_s * 1e9))
         image = self.renderer.render(state.pos_ned, state.quat_wxyz)
-        if self.faults.faults and self._t_arm is not None:
-            image = self._inject(image, state.time_s)
+        if self.faults.image.faults and self._t_arm is not None:
+            image = self.faults.image(image, state.time_s - self._t_arm)
         payload, attachment = wire.encode_frame(seq, stamp_ns, image)
         self._pub_camera.put(payload, attachment=attachment)
         self.last_frame = (payload, attachment)
@@ -217,19 +242,6 @@ class SimVehicle:
         """The waiting frame again, for a companion that subscribed late (same seq: a duplicate to skip)."""
         if self.last_frame is not None:
             self._pub_camera.put(self.last_frame[0], attachment=self.last_frame[1])
-
-    def _inject(self, image, t: float):
-        """The frame as the mission's faults make it at sim time t; a "fault" event when one starts or ends."""
-        active = self.faults.active(t - self._t_arm)
-        if active is not self._fault:
-            self.score()                    # the referee's events before it, in order
-            for f, what in ((self._fault, "end"), (active, "start")):
-                if f is not None:
-                    self.referee_event(self.referee.note(
-                        t, "fault", f"camera {f.kind} {what}s ({f.duration_s:g} s from {f.start_s:g} s after arming)",
-                        {"fault": f.kind, "state": what}))
-            self._fault = active
-        return self.faults(image, t - self._t_arm)
 
     def publish_track(self) -> None:
         self._pub_track.put(self._track_msg)

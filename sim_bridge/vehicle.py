@@ -124,6 +124,7 @@ class F450:
         self._set_yaw = put("fcs/rudder-cmd-norm")
         self._set_thr = put("fcs/throttle-cmd-norm")
         self._set_scas = put("fcs/ScasEngage")
+        self._set_wind = tuple(put(f"atmosphere/wind-{a}-fps") for a in ("north", "east", "down"))
         self._first = True
         self.reset(start_ned, start_yaw_rad)
 
@@ -157,6 +158,11 @@ class F450:
         else:
             fdm.reset_to_initial_conditions(0)
         self._set_scas(1.0)
+
+    def set_wind_ned(self, wind_ned) -> None:
+        """The air's velocity, m/s NED (JSBSim's atmosphere): the airframe's drag acts on its speed through it."""
+        for put, w in zip(self._set_wind, _finite3("wind_ned", wind_ned)):
+            put(w / FT)
 
     def set_controls(self, roll_rate: float, pitch_rate: float, yaw_rate: float, throttle: float) -> None:
         """Normalised F450 inputs: body-rate demands in [-1, 1] (x 0.75 rad/s), collective in [0, 1].

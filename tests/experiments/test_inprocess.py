@@ -131,3 +131,33 @@ def test_time_limit_and_untrained_model_pilot(one_torch_thread):
     r = fly_trial(track, strict, cfg, perturbation(0, 0, 0))
     assert r.reason == "uncertain" and strict.verdicts["hold"] == r.frames
     assert 2.9 < r.sim_time_s < 3.2
+
+
+def test_world_faults_fly_in_process_as_the_bridge_runs_them():
+    """A [faults] plan in-process: a gust pushes the vehicle off the no-fault path and back, a gate moved under
+    the expert (which plans on the track it was given) makes the referee score the moved gate, and every start
+    and end is an event stamped in sim time from arming."""
+    from sim_bridge.faults import FaultPlan, GateMove, WindGust
+
+    track = make_track("circle")
+    cfg = FlightConfig(max_gates=4)
+
+    def fly(plan: FaultPlan):
+        return fly_trial(track, expert_pilot(track, flight_rules(track, cfg)), cfg, perturbation(0, 0, 0),
+                         faults=plan)
+
+    calm = fly(FaultPlan())
+    gust = fly(FaultPlan(wind=(WindGust(7.0, 2.0, (0.0, 10.0, 0.0)),)))
+    t0 = calm.trajectory[0, 0]
+    assert calm.gates_passed == gust.gates_passed == 4 and calm.fault_events == []
+    a, b = calm.trajectory, gust.trajectory
+    n = min(len(a), len(b))
+    drift = np.hypot(*(a[:n, 1:3] - b[:n, 1:3]).T)
+    assert np.all(drift[a[:n, 0] < t0 + 7.0] == 0.0), "nothing changes before the gust"
+    assert drift.max() > 0.1, "the gust pushed the vehicle"
+    assert [(e["fault"], e["state"], round(e["stamp_s"] - t0, 2)) for e in gust.fault_events] == \
+           [("wind_gust", "start", 7.0), ("wind_gust", "end", 9.0)]
+    assert np.array_equal(fly(FaultPlan(wind=(WindGust(7.0, 2.0, (0.0, 0.0, 0.0)),))).trajectory, a, equal_nan=True)
+    moved = fly(FaultPlan(gates=(GateMove(1, 1.0, (0.0, 0.0, -2.0)),)))          # gate 1 lifted 2 m
+    assert moved.gates_passed == 1 and moved.reason in ("miss", "crash"), (moved.reason, moved.detail)
+    assert [(e["fault"], e["moved_gate"]) for e in moved.fault_events] == [("gate_moved", 1)]

@@ -123,10 +123,13 @@ def test_lockstep_waiting_for_companion_keeps_telemetry_flowing(start_bridge):
 
 
 @pytest.mark.timeout(60)
-def test_a_mission_camera_fault_blacks_out_frames_in_its_window_and_is_reported(start_bridge):
-    """[[faults.camera]]: from arming + start_s for duration_s the published frames are the fault's (here black,
-    where the sky and ground are not), and the referee topic says when it started and ended."""
-    bridge = start_bridge({"faults": {"camera": [{"kind": "blackout", "start_s": 0.5, "duration_s": 0.6}]}})
+def test_mission_faults_change_frames_wind_and_track_in_their_windows_and_are_reported(start_bridge):
+    """[faults]: from arming + start_s for duration_s the published frames are the camera fault's (here black,
+    where the sky and ground are not); a gust and a moved gate (re-published on the track topic) too; the
+    referee topic says when each started and ended."""
+    bridge = start_bridge({"faults": {"camera": [{"kind": "blackout", "start_s": 0.5, "duration_s": 0.6}],
+                                      "wind": [{"start_s": 0.2, "duration_s": 0.4, "north_mps": 5.0}],
+                                      "gate": [{"gate": 2, "start_s": 0.3, "east_m": 1.0}]}})
     m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
                                    source_component=190)
     try:
@@ -135,6 +138,7 @@ def test_a_mission_camera_fault_blacks_out_frames_in_its_window_and_is_reported(
             frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(256))
             referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
             status = session.declare_subscriber(wire.bridge_status_key("f450"), zenoh.handlers.FifoChannel(256))
+            tracks = session.declare_subscriber(wire.track_key("f450"), zenoh.handlers.FifoChannel(256))
             time.sleep(0.3)
             for _ in range(3):                  # arm (the fault clock starts); resent as MAVSDK would if unanswered
                 m.mav.command_long_send(1, 1, 400, 0, 1, *[math.nan] * 6)
@@ -144,7 +148,7 @@ def test_a_mission_camera_fault_blacks_out_frames_in_its_window_and_is_reported(
             assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED, (ack, bridge.output()[-3000:])
             seen, events, t_arm = [], [], None
             deadline = time.monotonic() + 15
-            while time.monotonic() < deadline and len([e for e in events if e["kind"] == "fault"]) < 2:
+            while time.monotonic() < deadline and len([e for e in events if e["kind"] == "fault"]) < 5:
                 while (s := status.try_recv()) is not None:
                     d = wire.decode_status(s.payload.to_bytes())
                     if d.get("text") == "armed" and t_arm is None:
@@ -159,14 +163,16 @@ def test_a_mission_camera_fault_blacks_out_frames_in_its_window_and_is_reported(
                 if (s := frames.recv()) is not None:
                     h, img = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
                     seen.append((h.stamp_ns / 1e9, int(img.max())))
+            published = [wire.decode_track(s.payload.to_bytes()) for s in iter(tracks.try_recv, None)]
     finally:
         m.close()
     assert bridge.stop() == 0
     assert t_arm is not None, bridge.output()
-    faults = [e for e in events if e["kind"] == "fault"]
-    assert [(e["fault"], e["state"]) for e in faults] == [("blackout", "start"), ("blackout", "end")], events
-    assert faults[0]["stamp_ns"] / 1e9 - t_arm == pytest.approx(0.5, abs=0.1)
-    assert faults[1]["stamp_ns"] / 1e9 - t_arm == pytest.approx(1.1, abs=0.1)
+    faults = [(e["fault"], e["state"], round(e["stamp_ns"] / 1e9 - t_arm, 1)) for e in events if e["kind"] == "fault"]
+    assert faults == [("wind_gust", "start", 0.2), ("gate_moved", "start", 0.3), ("blackout", "start", 0.5),
+                      ("wind_gust", "end", 0.6), ("blackout", "end", 1.1)], events
+    before, after = make_track("circle").gates[2].center_ned, published[-1].centers_ned[2]
+    assert np.allclose(np.subtract(after, before), [0.0, 1.0, 0.0], atol=1e-9), published[-1]
     window = [mx for t, mx in seen if t_arm + 0.55 < t < t_arm + 1.05]
     outside = [mx for t, mx in seen if t > t_arm + 1.2 or t < t_arm]
     assert window and all(mx == 0 for mx in window)
@@ -181,5 +187,11 @@ def test_a_bad_fault_table_is_refused_with_its_field(tmp_path):
         parse_bridge_mission(tmp_path / "m.toml", {"faults": {"camera": [{"kind": "smoke", "start_s": 1.0}]}})
     with pytest.raises(MissionError, match=r"faults.camera\[0\].duration_s"):
         parse_bridge_mission(tmp_path / "m.toml", {"faults": {"camera": [{"kind": "freeze", "duration_s": -1}]}})
-    with pytest.raises(MissionError, match=r"faults.wind"):
-        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"wind": []}})
+    with pytest.raises(MissionError, match=r"faults.smoke"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"smoke": []}})
+    with pytest.raises(MissionError, match=r"faults.wind\[0\].north_mps.*-30.0, 30.0"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"wind": [{"north_mps": 99}]}})
+    with pytest.raises(MissionError, match=r"faults.gate\[0\].gate.*required"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"start_s": 3.0}]}})
+    with pytest.raises(MissionError, match=r"faults.gate.*gate 8 is not a gate of this 8-gate track"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"gate": 8, "start_s": 3.0}]}})

@@ -1,0 +1,44 @@
+"""World faults as both loops run them: the gust's profile, a moved gate, and the events in time order."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim_bridge.faults import FaultPlan, FlightFaults, GateMove, ImageFault, WindGust
+from sim_bridge.world import make_track
+
+
+def test_a_gust_rises_to_its_peak_and_back():
+    g = WindGust(1.0, 2.0, (4.0, -2.0, 0.0))
+    assert np.allclose(g.wind_ned(0.99), 0.0) and np.allclose(g.wind_ned(1.0), 0.0)
+    assert np.allclose(g.wind_ned(2.0), [4.0, -2.0, 0.0])
+    assert np.allclose(g.wind_ned(1.5), [2.0, -1.0, 0.0]) and np.allclose(g.wind_ned(3.0), 0.0)
+    with pytest.raises(ValueError, match="peak_ned"):
+        WindGust(0.0, 1.0, (1.0, math.nan, 0.0))
+
+
+def test_a_moved_gate_changes_that_gate_only_and_must_stay_a_valid_track():
+    t = make_track("circle")
+    m = GateMove(3, 0.0, (0.5, -1.0, 0.0), 10.0).moved(t)
+    assert m.gates[:3] == t.gates[:3] and m.gates[4:] == t.gates[4:] and m.start_ned == t.start_ned
+    assert np.allclose(np.subtract(m.gates[3].center_ned, t.gates[3].center_ned), [0.5, -1.0, 0.0])
+    assert math.isclose(m.gates[3].yaw_rad - t.gates[3].yaw_rad, math.radians(10.0))
+    with pytest.raises(ValueError, match="gate 9 is not a gate"):
+        FlightFaults(FaultPlan(gates=(GateMove(9, 1.0),)), t)
+
+
+def test_ticks_report_starts_and_ends_in_order_with_the_wind_and_the_new_track():
+    t = make_track("circle")
+    ff = FlightFaults(FaultPlan(camera=(ImageFault("freeze", 0.5, 0.5),), wind=(WindGust(0.2, 0.6, (3, 0, 0)),),
+                                gates=(GateMove(1, 0.4, (0, 1, 0)),)), t)
+    seen = []
+    for k in range(300):
+        ch = ff.tick(k * 0.004)
+        assert ch.wind_ned is not None
+        seen += [(round(k * 0.004, 3), d["fault"], d["state"], ch.track is not None) for _, d in ch.events]
+    assert seen == [(0.2, "wind_gust", "start", False), (0.4, "gate_moved", "start", True),
+                    (0.5, "freeze", "start", False), (0.8, "wind_gust", "end", False), (1.0, "freeze", "end", False)]
+    assert ff.track.gates[1].center_ned != t.gates[1].center_ned
+    assert FlightFaults(FaultPlan(), t).tick(1.0).wind_ned is None and not FaultPlan()
