@@ -34,7 +34,7 @@ from companion.pilot import OFFBOARD_AFTER_S, Command, MissionPilot, PilotRules,
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import CameraConfig, Randomization, Renderer
 from sim_bridge.expert import ExpertPilot
-from sim_bridge.faults import FaultPlan, FlightFaults
+from sim_bridge.faults import DelayLine, FaultPlan, FlightFaults
 from sim_bridge.params import Params
 from sim_bridge.referee import Referee
 from sim_bridge.setpoints import VelocityBody
@@ -173,6 +173,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     referee = Referee(track, max_gates=config.max_gates)
     world_faults = FlightFaults(faults, track) if faults else None
     fault_events: list[dict] = []
+    up, down = DelayLine(), DelayLine()     # MAVLink in each direction, as the bridge's endpoint runs it
+    altitude_seen: float | None = None      # the companion's telemetry
     if hasattr(pilot.decide, "bind"):
         pilot.decide.bind(ap.state)
 
@@ -188,6 +190,13 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     def command(ok_why: tuple[bool, str]) -> None:
         if not ok_why[0]:
             raise RuntimeError(f"in-process trial: {ok_why[1]}")
+
+    def deliver(items: list) -> None:
+        """Setpoints (and the OFFBOARD switch) reaching the autopilot, in the order they were sent."""
+        for setpoint, start_offboard in items:
+            command(ap.set_offboard_setpoint(VelocityBody(*as_received(setpoint))))
+            if start_offboard:
+                command(ap.set_mode(Mode.OFFBOARD))
 
     period = 1.0 / config.camera.rate_hz
     next_frame_t = 0.0
@@ -232,7 +241,11 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
                 image = world_faults.image(image, t - t_arm)
             if frame_filter is not None:
                 image = frame_filter(image, t - t_arm)
-            step = pilot.frame(image, t, -float(s.pos_ned[2]))
+            link = faults.link_now(t - t_arm, "down") if faults.link else (False, 0.0)
+            arrived = down.send(t, -float(s.pos_ned[2]), *link)
+            altitude_seen = arrived[-1] if arrived else altitude_seen
+            deliver(up.due(t))
+            step = pilot.frame(image, t, altitude_seen)
             if on_frame is not None:
                 on_frame(t - t_arm, s, step)
             frames += step.command is not Command.NONE
@@ -242,9 +255,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             if step.command is Command.NONE:
                 rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *(math.nan,) * 4))
                 continue
-            command(ap.set_offboard_setpoint(VelocityBody(*as_received(step.setpoint))))
-            if step.command is Command.START_OFFBOARD:
-                command(ap.set_mode(Mode.OFFBOARD))
+            link = faults.link_now(t - t_arm, "up") if faults.link else (False, 0.0)
+            deliver(up.send(t, (step.setpoint, step.command is Command.START_OFFBOARD), *link))
             rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *step.setpoint))
 
     final = referee.summary(t)

@@ -27,6 +27,13 @@ World faults, applied by the bridge and the in-process loop alike (``FlightFault
     east_mps = 0.0
     down_mps = 0.0
 
+    [[faults.link]]        # MAVLink between companion and vehicle, by sim time (so the same in lockstep)
+    kind = "loss"          # "loss" (datagrams dropped) | "latency" (held latency_s, in order)
+    direction = "up"       # "up" (companion -> vehicle: setpoints, commands) | "down" (telemetry) | "both"
+    start_s = 15.0
+    duration_s = 2.0
+    latency_s = 0.2        # latency only
+
     [[faults.gate]]        # a gate moved during the flight (for good: the track changes under the pilot)
     gate = 3               # the mission track's gate index
     start_s = 20.0
@@ -37,6 +44,7 @@ World faults, applied by the bridge and the in-process loop alike (``FlightFault
 """
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
@@ -177,15 +185,80 @@ class GateMove:
         return moved
 
 
+LINK_FAULTS = ("loss", "latency")
+LINK_DIRECTIONS = ("up", "down", "both")
+
+
+@dataclass(frozen=True)
+class LinkFault:
+    kind: str                # "loss" | "latency"
+    direction: str           # "up" (companion -> vehicle) | "down" (vehicle -> companion) | "both"
+    start_s: float           # sim time from arming
+    duration_s: float
+    latency_s: float = 0.0   # latency: how long each datagram is held (sim s)
+
+    def __post_init__(self) -> None:
+        if self.kind not in LINK_FAULTS:
+            raise ValueError(f"link fault kind must be one of {LINK_FAULTS}, got {self.kind!r}")
+        if self.direction not in LINK_DIRECTIONS:
+            raise ValueError(f"link fault direction must be one of {LINK_DIRECTIONS}, got {self.direction!r}")
+        _window("link fault", self.start_s, self.duration_s)
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0):
+            raise ValueError(f"link fault latency_s must be a finite number >= 0, got {self.latency_s!r}")
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.start_s + self.duration_s
+
+
+class DelayLine:
+    """One direction of the MAVLink link under faults: items pass, are dropped, or are held (in order) until a
+    sim time. The bridge's endpoint and the in-process loop both send through one, so a fault is the same."""
+
+    def __init__(self):
+        self._held: collections.deque = collections.deque()
+        self.dropped = 0
+
+    def send(self, t: float, item, drop: bool, delay_s: float) -> list:
+        """Offer ``item`` at sim time t; returns what comes out now, oldest first (the item itself when nothing
+        is held and no fault applies)."""
+        if drop:
+            self.dropped += 1
+        elif delay_s > 0 or self._held:
+            self._held.append((t + delay_s, item))
+        else:
+            return [item]
+        return self.due(t)
+
+    def __len__(self) -> int:
+        """Items held."""
+        return len(self._held)
+
+    def due(self, t: float) -> list:
+        out = []
+        while self._held and self._held[0][0] <= t + 1e-9:
+            out.append(self._held.popleft()[1])
+        return out
+
+
 @dataclass(frozen=True)
 class FaultPlan:
     """A mission's [faults] table: what goes wrong in a flight and when (sim s from arming)."""
     camera: tuple[ImageFault, ...] = ()
     wind: tuple[WindGust, ...] = ()
     gates: tuple[GateMove, ...] = ()
+    link: tuple[LinkFault, ...] = ()
 
     def __bool__(self) -> bool:
-        return bool(self.camera or self.wind or self.gates)
+        return bool(self.camera or self.wind or self.gates or self.link)
+
+    def link_now(self, t: float, direction: str) -> tuple[bool, float]:
+        """(drop, delay_s) for a datagram sent at t (sim s from arming) in direction "up" or "down"."""
+        drop, delay = False, 0.0
+        for f in self.link:
+            if f.active(t) and f.direction in (direction, "both"):
+                drop |= f.kind == "loss"
+                delay = max(delay, f.latency_s if f.kind == "latency" else 0.0)
+        return drop, delay
 
 
 @dataclass
@@ -194,6 +267,16 @@ class FaultChanges:
     events: list[tuple[str, dict]]
     wind_ned: np.ndarray | None         # None: no wind faults in the plan
     track: Track | None                 # the whole track after a gate moved this tick
+
+
+def _fault_name(group: str, f) -> tuple[str, str]:
+    """(the event's "fault" field, the words for its detail)."""
+    if group == "camera":
+        return f.kind, f"camera {f.kind}"
+    if group == "wind":
+        return "wind_gust", "wind gust (peak N/E/D " + "/".join(f"{x:g}" for x in f.peak_ned) + " m/s)"
+    extra = f" {f.latency_s:g} s" if f.kind == "latency" else ""
+    return f"link_{f.kind}", f"MAVLink {f.kind}{extra} ({f.direction})"
 
 
 class FlightFaults:
@@ -211,16 +294,14 @@ class FlightFaults:
 
     def tick(self, t: float) -> FaultChanges:
         events: list[tuple[str, dict]] = []
-        for group, faults in (("camera", self.plan.camera), ("wind", self.plan.wind)):
+        for group, faults in (("camera", self.plan.camera), ("wind", self.plan.wind), ("link", self.plan.link)):
             for i, f in enumerate(faults):
                 on, was = f.active(t), (group, i) in self._on
                 if on == was:
                     continue
                 what = "start" if on else "end"
                 (self._on.add if on else self._on.discard)((group, i))
-                name = f.kind if group == "camera" else "wind_gust"
-                label = f"camera {f.kind}" if group == "camera" else \
-                    "wind gust (peak N/E/D " + "/".join(f"{x:g}" for x in f.peak_ned) + " m/s)"
+                name, label = _fault_name(group, f)
                 events.append((f"{label} {what}s ({f.duration_s:g} s from {f.start_s:g} s after arming)",
                                {"fault": name, "state": what}))
         track = None
@@ -236,9 +317,9 @@ class FlightFaults:
 
 
 def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
-    """The [faults] table: ``[[faults.camera]]``, ``[[faults.wind]]``, ``[[faults.gate]]`` lists; camera faults
+    """The [faults] table: ``[[faults.camera]]``, ``[[faults.wind]]``, ``[[faults.gate]]``, ``[[faults.link]]``; camera faults
     seeded from the mission's seed and their index."""
-    Section(sec.path, sec.name, sec.table, ("camera", "wind", "gate"))
+    Section(sec.path, sec.name, sec.table, ("camera", "wind", "gate", "link"))
 
     def tables(key: str) -> list[tuple[int, dict]]:
         raw = sec.table.get(key, [])
@@ -266,4 +347,15 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
         gates.append(GateMove(f.integer("gate", 0, 0, 10000), f.number("start_s", 0.0, 0.0, 1e6),
                               tuple(f.number(k, 0.0, -50.0, 50.0) for k in ("north_m", "east_m", "down_m")),
                               f.number("yaw_deg", 0.0, -360.0, 360.0)))
-    return FaultPlan(tuple(camera), tuple(wind), tuple(gates))
+    link = []
+    for i, t in tables("link"):
+        f = Section(sec.path, sec._field(f"link[{i}]"), t, ("kind", "direction", "start_s", "duration_s",
+                                                             "latency_s"))
+        kind = f.choice("kind", "", LINK_FAULTS)
+        if kind == "latency" and "latency_s" not in t:
+            raise f.error("latency_s", "is required for a latency fault (sim seconds each datagram is held)")
+        if kind == "loss" and "latency_s" in t:
+            raise f.error("latency_s", "only applies to kind = \"latency\"")
+        link.append(LinkFault(kind, f.choice("direction", "both", LINK_DIRECTIONS), f.number("start_s", 0.0, 0.0, 1e6),
+                              f.number("duration_s", 1.0, 1e-3, 1e6), f.number("latency_s", 0.0, 0.0, 10.0)))
+    return FaultPlan(tuple(camera), tuple(wind), tuple(gates), tuple(link))

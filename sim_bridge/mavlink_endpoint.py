@@ -22,6 +22,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.autopilot import Autopilot
+from sim_bridge.faults import DelayLine
 from sim_bridge.mavlink_telemetry import Telemetry
 from sim_bridge.setpoints import Frame, OffboardSetpoint, PositionNed, TrajectorySetpoint, VelocityBody, VelocityNed
 
@@ -114,10 +115,12 @@ class _UdpWriter:
 
     def write(self, buf: bytes) -> None:
         ep = self.endpoint
-        try:
-            ep._sock.sendto(buf, ep.target)
-        except OSError as e:        # nobody listening, buffer full: telemetry is best effort
-            ep._warn("send", f"mavlink: send to {ep.target[0]}:{ep.target[1]} failed: {e}")
+        if ep.link_faults is None:
+            ep._sendto(buf)
+            return
+        t, drop, delay = ep.link_faults("down")
+        for b in ep._down.send(t, buf, drop, delay):
+            ep._sendto(b)
 
 
 class MavlinkEndpoint:
@@ -132,6 +135,9 @@ class MavlinkEndpoint:
         self.target = (str(target[0]), int(target[1]))
         self.sysid, self.compid = sysid, compid
         self.log: Log = log or (lambda s: None)
+        # [faults.link]: direction -> (sim s, drop, delay_s), set by the bridge; None: a perfect link
+        self.link_faults: Callable[[str], tuple[float, bool, float]] | None = None
+        self._up, self._down = DelayLine(), DelayLine()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         self._sock.bind((str(bind[0]), int(bind[1])))
@@ -210,20 +216,48 @@ class MavlinkEndpoint:
             except OSError as e:
                 self._warn("recv", f"mavlink: receive failed: {e}")
                 break
-            try:
-                handled += self._datagram(data)
-            except Exception as e:      # a bug on one message must not take the vehicle down
-                self._warn("internal", f"mavlink: error handling datagram from {addr[0]}:{addr[1]}: "
-                                       f"{type(e).__name__}: {e}")
+            if self.link_faults is None:
+                handled += self._receive(data, addr)
+            else:
+                t, drop, delay = self.link_faults("up")
+                for d in self._up.send(t, (data, addr), drop, delay):
+                    handled += self._receive(*d)
+        if self.link_faults is not None:
+            for d in self._up.due(self.link_faults("up")[0]):
+                handled += self._receive(*d)
         try:
             self._announce_changes()
         except Exception as e:
             self._warn("internal", f"mavlink: error sending heartbeat: {type(e).__name__}: {e}")
         return handled
 
+    def link_busy(self) -> bool:
+        """Datagrams to the vehicle are being dropped or held now (a [faults.link] window, or its backlog)."""
+        if self.link_faults is None:
+            return False
+        _, drop, delay = self.link_faults("up")
+        return drop or delay > 0 or len(self._up) > 0
+
+    def _receive(self, data: bytes, addr) -> int:
+        try:
+            return self._datagram(data)
+        except Exception as e:      # a bug on one message must not take the vehicle down
+            self._warn("internal", f"mavlink: error handling datagram from {addr[0]}:{addr[1]}: "
+                                   f"{type(e).__name__}: {e}")
+            return 0
+
+    def _sendto(self, buf: bytes) -> None:
+        try:
+            self._sock.sendto(buf, self.target)
+        except OSError as e:        # nobody listening, buffer full: telemetry is best effort
+            self._warn("send", f"mavlink: send to {self.target[0]}:{self.target[1]} failed: {e}")
+
     def update(self, wall_time_s: float) -> None:
         """Send what is due. Called every physics tick, so the nothing-due path is a few comparisons."""
         ap = self.autopilot
+        if self.link_faults is not None:
+            for b in self._down.due(self.link_faults("down")[0]):
+                self._sendto(b)
         if wall_time_s >= self._next_heartbeat:
             nxt = self._next_heartbeat + HEARTBEAT_PERIOD_S
             self._next_heartbeat = nxt if wall_time_s < nxt else wall_time_s + HEARTBEAT_PERIOD_S

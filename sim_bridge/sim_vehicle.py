@@ -103,6 +103,8 @@ class SimVehicle:
         self.first_gate = entry.first_gate
         self.faults = FlightFaults(mission.faults, mission.track)      # gate moves: the mission track's numbers
         self._faulty = bool(mission.faults)
+        if mission.faults.link:
+            self.endpoint.link_faults = self._link_now
         self._t_arm: float | None = None    # sim time of arming: fault windows count from it
         self._unscored: list[tuple[float, object, str | None]] = []     # (sim s, pos_ned, crash reason) per tick
         self._crash_reported = False
@@ -175,6 +177,13 @@ class SimVehicle:
         if self._faulty and self._t_arm is not None:
             self._apply_faults(state.time_s)
         return state
+
+    def _link_now(self, direction: str) -> tuple[float, bool, float]:
+        """(sim s, drop, delay_s) for a MAVLink datagram going ``direction`` now: the endpoint's link faults."""
+        t = self.vehicle.time_s
+        if self._t_arm is None:
+            return t, False, 0.0
+        return (t, *self.faults.plan.link_now(t - self._t_arm, direction))
 
     def _apply_faults(self, t: float) -> None:
         """This tick's world faults: the wind set for the next step, a moved gate drawn, scored and published,
@@ -276,8 +285,10 @@ class SimVehicle:
                 self._acked, self._want_setpoint = True, setpoint
 
     def ack_done(self) -> bool:
-        """Frame acked, and the setpoint the ack names has arrived over MAVLink."""
-        return self._acked and (self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint))
+        """Frame acked, and the setpoint the ack names has arrived over MAVLink (unless a link fault drops or
+        holds it: then the ack alone, and the setpoint lands when the fault lets it)."""
+        return self._acked and (self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
+                                or self.endpoint.link_busy())
 
     def ack_missing(self) -> str:
         """What this vehicle's frame still waits for, for the timeout's log line."""

@@ -161,3 +161,35 @@ def test_world_faults_fly_in_process_as_the_bridge_runs_them():
     moved = fly(FaultPlan(gates=(GateMove(1, 1.0, (0.0, 0.0, -2.0)),)))          # gate 1 lifted 2 m
     assert moved.gates_passed == 1 and moved.reason in ("miss", "crash"), (moved.reason, moved.detail)
     assert [(e["fault"], e["moved_gate"]) for e in moved.fault_events] == [("gate_moved", 1)]
+
+
+def test_link_faults_drop_or_hold_setpoints_in_process_as_the_endpoint_does():
+    """[[faults.link]] in-process: 2 s of lost uplink outlasts COM_OF_LOSS_T (1 s), so the autopilot's failsafe
+    holds and the trial times out on the next gate; 0.3 s of uplink latency flies on, on another path."""
+    from sim_bridge.faults import FaultPlan, LinkFault
+
+    track = make_track("circle")
+    cfg = FlightConfig(max_gates=4)
+
+    def fly(*link: LinkFault):
+        return fly_trial(track, expert_pilot(track, flight_rules(track, cfg)), cfg, perturbation(0, 0, 0),
+                         faults=FaultPlan(link=link))
+
+    calm = fly()
+    lost = fly(LinkFault("loss", "up", 8.0, 2.0))
+    assert calm.gates_passed == 4 and lost.gates_passed < 4 and lost.reason == "miss", (lost.reason, lost.detail)
+    assert [(e["fault"], e["state"]) for e in lost.fault_events] == [("link_loss", "start"), ("link_loss", "end")]
+    late = fly(LinkFault("latency", "up", 8.0, 2.0, 0.3))
+    assert late.gates_passed == 4
+    n = min(len(calm.trajectory), len(late.trajectory))
+    assert not np.allclose(calm.trajectory[:n, 1:3], late.trajectory[:n, 1:3])
+
+
+def test_a_delay_line_passes_drops_or_holds_in_order():
+    from sim_bridge.faults import DelayLine
+
+    line = DelayLine()
+    assert line.send(0.0, "a", False, 0.0) == ["a"] and len(line) == 0
+    assert line.send(0.1, "b", True, 0.0) == [] and line.dropped == 1
+    assert line.send(0.2, "c", False, 0.3) == [] and line.send(0.3, "d", False, 0.0) == []   # behind c, in order
+    assert line.due(0.49) == [] and line.due(0.5) == ["c", "d"] and len(line) == 0

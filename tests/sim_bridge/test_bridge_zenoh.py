@@ -195,3 +195,45 @@ def test_a_bad_fault_table_is_refused_with_its_field(tmp_path):
         parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"start_s": 3.0}]}})
     with pytest.raises(MissionError, match=r"faults.gate.*gate 8 is not a gate of this 8-gate track"):
         parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"gate": 8, "start_s": 3.0}]}})
+
+
+@pytest.mark.timeout(60)
+def test_a_mission_link_loss_silences_the_link_both_ways_in_its_window(start_bridge):
+    """[[faults.link]] loss, both directions, 1.0-2.5 s after arming (real time): no heartbeat reaches the client
+    and a command sent then is never answered; before and after, both flow."""
+    bridge = start_bridge({"faults": {"link": [{"kind": "loss", "direction": "both", "start_s": 1.0,
+                                                "duration_s": 1.5}]}})
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        for _ in range(3):                      # arm: the fault clock starts
+            m.mav.command_long_send(1, 1, 400, 0, 1, *[math.nan] * 6)
+            ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+            if ack is not None:
+                break
+        assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED, bridge.output()[-3000:]
+        t_arm = time.monotonic()
+        beats = []
+        answered_in_window = None
+        while time.monotonic() < t_arm + 4.0:
+            now = time.monotonic() - t_arm
+            if answered_in_window is None and 1.4 < now:
+                m.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)     # sent inside the window
+                answered_in_window = False
+            msg = m.recv_match(blocking=True, timeout=0.05)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT":
+                beats.append(time.monotonic() - t_arm)
+            elif msg.get_type() == "PARAM_VALUE":
+                answered_in_window = True
+        m.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
+        after = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=3)
+    finally:
+        m.close()
+    assert bridge.stop() == 0
+    gaps = np.diff(beats)
+    assert gaps.max() > 1.2 and all(b < 1.25 or b > 2.25 for b in beats), beats
+    assert answered_in_window is False and after is not None and after.param_id == "COM_OF_LOSS_T"
+    assert "MAVLink loss (both) starts" in bridge.output() and "MAVLink loss (both) ends" in bridge.output()
