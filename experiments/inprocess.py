@@ -175,6 +175,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     fault_events: list[dict] = []
     up, down = DelayLine(), DelayLine()     # MAVLink in each direction, as the bridge's endpoint runs it
     altitude_seen: float | None = None      # the companion's telemetry
+    last_frame_t = 0.0                      # stamp of the last frame the companion got
+    last_setpoint: list[float] | None = None
     if hasattr(pilot.decide, "bind"):
         pilot.decide.bind(ap.state)
 
@@ -190,6 +192,9 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     def command(ok_why: tuple[bool, str]) -> None:
         if not ok_why[0]:
             raise RuntimeError(f"in-process trial: {ok_why[1]}")
+
+    def link_up(t: float) -> tuple[bool, float]:
+        return faults.link_now(t - t_arm, "up") if faults.link else (False, 0.0)
 
     def deliver(items: list) -> None:
         """Setpoints (and the OFFBOARD switch) reaching the autopilot, in the order they were sent."""
@@ -237,15 +242,30 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             # Every frame is rendered and decided from the first one on, as the bridge and the companion do:
             # the renderer's noise and the model's sampling then stay in step with SITL.
             image = renderer.render(s.pos_ned, s.quat_wxyz)
-            if world_faults is not None and world_faults.image.faults:
-                image = world_faults.image(image, t - t_arm)
-            if frame_filter is not None:
-                image = frame_filter(image, t - t_arm)
+            got = world_faults.camera_frame(t - t_arm, t, image) if world_faults is not None else (t, image)
             link = faults.link_now(t - t_arm, "down") if faults.link else (False, 0.0)
             arrived = down.send(t, -float(s.pos_ned[2]), *link)
             altitude_seen = arrived[-1] if arrived else altitude_seen
             deliver(up.due(t))
-            step = pilot.frame(image, t, altitude_seen)
+            if got is None:                     # no frame reaches the companion: its camera timers run
+                step = pilot.no_frame(t - last_frame_t)
+                if step is None or step.command is Command.SETPOINT:       # MAVSDK streams the last setpoint
+                    last_setpoint = step.setpoint if step is not None else last_setpoint
+                    if last_setpoint is not None:
+                        deliver(up.send(t, (last_setpoint, False), *link_up(t)))
+                elif step.command is Command.STOP_OFFBOARD:
+                    command(ap.hold())
+                    last_setpoint = None
+                if step is not None and step.end is not None:
+                    referee.finish(t, step.end.reason)
+                    break
+                rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *(math.nan,) * 4))
+                continue
+            stamp, image = got
+            last_frame_t = stamp
+            if frame_filter is not None:
+                image = frame_filter(image, t - t_arm)
+            step = pilot.frame(image, stamp, altitude_seen)
             if on_frame is not None:
                 on_frame(t - t_arm, s, step)
             frames += step.command is not Command.NONE
@@ -255,8 +275,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             if step.command is Command.NONE:
                 rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *(math.nan,) * 4))
                 continue
-            link = faults.link_now(t - t_arm, "up") if faults.link else (False, 0.0)
-            deliver(up.send(t, (step.setpoint, step.command is Command.START_OFFBOARD), *link))
+            last_setpoint = step.setpoint
+            deliver(up.send(t, (step.setpoint, step.command is Command.START_OFFBOARD), *link_up(t)))
             rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *step.setpoint))
 
     final = referee.summary(t)

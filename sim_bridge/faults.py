@@ -9,12 +9,14 @@ must notice, and what fault campaigns inject).
 | contrast | washed out: pulled 70 % toward mid-grey |
 | occlusion | a grey block over 40 % of the frame (a soiled or blocked lens) |
 | freeze | the frame of the fault's start, repeated |
+| dropped | not delivered at all (the companion's camera timers see the gap) |
+| delayed | delivered ``delay_s`` late: the newest frame at least that old, if newer than the last one delivered |
 
 A mission lists them in its [faults] table; the bridge applies them to the frames it publishes, by sim time
 from arming, and reports each start and end on the referee topic (``faults_from_mission``):
 
     [[faults.camera]]
-    kind = "blackout"      # one of IMAGE_FAULTS
+    kind = "blackout"      # one of CAMERA_FAULTS (delay_s for "delayed")
     start_s = 12.0         # sim s from arming
     duration_s = 1.5
 
@@ -55,6 +57,8 @@ from sim_bridge.control import wrap_pi
 from sim_bridge.world import Gate, Track, validate_track
 
 IMAGE_FAULTS = ("blackout", "noise_burst", "brightness", "contrast", "occlusion", "freeze")
+FRAME_FAULTS = ("dropped", "delayed")          # what reaches the companion, and when, rather than what it shows
+CAMERA_FAULTS = IMAGE_FAULTS + FRAME_FAULTS
 
 
 @dataclass(frozen=True)
@@ -63,10 +67,13 @@ class ImageFault:
     start_s: float          # sim time from arming
     duration_s: float
     seed: int = 0
+    delay_s: float = 0.0    # "delayed" only
 
     def __post_init__(self) -> None:
-        if self.kind not in IMAGE_FAULTS:
-            raise ValueError(f"image fault kind must be one of {IMAGE_FAULTS}, got {self.kind!r}")
+        if self.kind not in CAMERA_FAULTS:
+            raise ValueError(f"camera fault kind must be one of {CAMERA_FAULTS}, got {self.kind!r}")
+        if not (math.isfinite(self.delay_s) and self.delay_s >= 0):
+            raise ValueError(f"camera fault delay_s must be a finite number >= 0, got {self.delay_s!r}")
         for k in ("start_s", "duration_s"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -118,7 +125,7 @@ class ImageFaults:
 
     def __call__(self, image: np.ndarray, t: float) -> np.ndarray:
         for i, f in enumerate(self.faults):
-            if not f.active(t):
+            if not f.active(t) or f.kind in FRAME_FAULTS:
                 continue
             if f.kind == "freeze":
                 frozen = self._frozen.setdefault(i, np.array(image, copy=True))
@@ -287,10 +294,34 @@ class FlightFaults:
     def __init__(self, plan: FaultPlan, track: Track):
         self.plan, self.track = plan, track
         self.image = ImageFaults(plan.camera)
+        self._frame_faults = [f for f in plan.camera if f.kind in FRAME_FAULTS]
+        self._keep_s = max((f.delay_s for f in self._frame_faults), default=0.0) + 0.5
+        self._recent: collections.deque = collections.deque()        # (t, stamp, image) of the last _keep_s
+        self._last_stamp = -math.inf
         self._on: set[tuple[str, int]] = set()
         self._moves = sorted(plan.gates, key=lambda m: m.start_s)
         for m in self._moves:                    # a bad move fails at start, not mid-flight
             track = m.moved(track)
+
+    def camera_frame(self, t: float, stamp, image: np.ndarray):
+        """The frame rendered at t (sim s from arming; ``stamp`` its sim time) as the companion gets it:
+        (stamp, image) with the image faults applied, an older one while frames are delayed, or None (dropped,
+        or nothing newer than the last one delivered yet)."""
+        image = self.image(image, t)
+        if not self._frame_faults:
+            return stamp, image
+        self._recent.append((t, stamp, image))
+        while self._recent[0][0] < t - self._keep_s:
+            self._recent.popleft()
+        drop = any(f.kind == "dropped" and f.active(t) for f in self._frame_faults)
+        delay = max((f.delay_s for f in self._frame_faults if f.kind == "delayed" and f.active(t)), default=0.0)
+        if drop:
+            return None
+        frame = next(((s_, im) for t_, s_, im in reversed(self._recent) if t_ <= t - delay + 1e-9), None)
+        if frame is None or frame[0] <= self._last_stamp:
+            return None
+        self._last_stamp = frame[0]
+        return frame
 
     def tick(self, t: float) -> FaultChanges:
         events: list[tuple[str, dict]] = []
@@ -329,9 +360,14 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
 
     camera = []
     for i, t in tables("camera"):
-        f = Section(sec.path, sec._field(f"camera[{i}]"), t, ("kind", "start_s", "duration_s"))
-        camera.append(ImageFault(f.choice("kind", "", IMAGE_FAULTS), f.number("start_s", 0.0, 0.0, 1e6),
-                                 f.number("duration_s", 1.0, 1e-3, 1e6), seed=int(seed) * 1000 + i))
+        f = Section(sec.path, sec._field(f"camera[{i}]"), t, ("kind", "start_s", "duration_s", "delay_s"))
+        kind = f.choice("kind", "", CAMERA_FAULTS)
+        if (kind == "delayed") != ("delay_s" in t):
+            raise f.error("delay_s", "is required for kind = \"delayed\" (sim seconds each frame comes late)"
+                          if kind == "delayed" else "only applies to kind = \"delayed\"")
+        camera.append(ImageFault(kind, f.number("start_s", 0.0, 0.0, 1e6), f.number("duration_s", 1.0, 1e-3, 1e6),
+                                 seed=int(seed) * 1000 + i,
+                                 delay_s=f.number("delay_s", 0.0, 1e-3, 10.0) if kind == "delayed" else 0.0))
     wind = []
     for i, t in tables("wind"):
         f = Section(sec.path, sec._field(f"wind[{i}]"), t, ("start_s", "duration_s", "north_mps", "east_mps",

@@ -116,6 +116,9 @@ class SimVehicle:
         self._acked = False
         self._want_setpoint: list | None = None
         self.last_frame: tuple | None = None
+        self._published = False
+        self._free_at: float | None = None
+        self._frame_period = 1.0 / mission.camera.rate_hz
         self.zenoh = zenoh
         if zenoh is None:
             return
@@ -234,17 +237,21 @@ class SimVehicle:
         self._unscored.clear()
 
     def publish_frame(self, state, seq: int) -> None:
+        """The camera frame at this state (as the mission's camera faults deliver it), then the true pose."""
+        self._published = False
         if self.zenoh is None:
             return
-        stamp_ns = int(round(state.time_s * 1e9))
-        image = self.renderer.render(state.pos_ned, state.quat_wxyz)
-        if self.faults.image.faults and self._t_arm is not None:
-            image = self.faults.image(image, state.time_s - self._t_arm)
-        payload, attachment = wire.encode_frame(seq, stamp_ns, image)
-        self._pub_camera.put(payload, attachment=attachment)
-        self.last_frame = (payload, attachment)
+        stamp, image = state.time_s, self.renderer.render(state.pos_ned, state.quat_wxyz)
+        got = (stamp, image)
+        if self._faulty and self._t_arm is not None:
+            got = self.faults.camera_frame(state.time_s - self._t_arm, stamp, image)
+        if got is not None:                 # None: dropped, nothing to ack; the clock paces the gap in real time
+            payload, attachment = wire.encode_frame(seq, int(round(got[0] * 1e9)), got[1])
+            self._pub_camera.put(payload, attachment=attachment)
+            self.last_frame = (payload, attachment)
+            self._published = True
         self._pub_pose.put(wire.encode_json({
-            "stamp_ns": stamp_ns, "pos_ned": [float(x) for x in state.pos_ned],
+            "stamp_ns": int(round(stamp * 1e9)), "pos_ned": [float(x) for x in state.pos_ned],
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
 
     def republish_frame(self) -> None:
@@ -271,6 +278,9 @@ class SimVehicle:
     # --- lockstep: this vehicle's ack of the frame just published -----------------------------------
     def expect_ack(self) -> None:
         self._acked, self._want_setpoint = False, None
+        # A frame that was not published (a dropped-frames fault) is "acked" one frame period of wall time later:
+        # the companion's camera timers, on wall time, then see the gap as long as it is.
+        self._free_at = None if self._published else time.monotonic() + self._frame_period
 
     def take_acks(self, seq: int) -> None:
         """Decode the acks that came in; one of frame ``seq`` (with the setpoint it names) counts."""
@@ -287,6 +297,8 @@ class SimVehicle:
     def ack_done(self) -> bool:
         """Frame acked, and the setpoint the ack names has arrived over MAVLink (unless a link fault drops or
         holds it: then the ack alone, and the setpoint lands when the fault lets it)."""
+        if self._free_at is not None:
+            return time.monotonic() >= self._free_at
         return self._acked and (self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
                                 or self.endpoint.link_busy())
 

@@ -193,3 +193,19 @@ def test_a_delay_line_passes_drops_or_holds_in_order():
     assert line.send(0.1, "b", True, 0.0) == [] and line.dropped == 1
     assert line.send(0.2, "c", False, 0.3) == [] and line.send(0.3, "d", False, 0.0) == []   # behind c, in order
     assert line.due(0.49) == [] and line.due(0.5) == ["c", "d"] and len(line) == 0
+
+
+def test_dropped_frames_in_process_run_the_companions_camera_timers():
+    """Frames dropped for 2.5 s: the pilot hovers once its camera is stale (0.5 s), the camera-lost failsafe
+    (2 s, hold) stops offboard, and with the camera back it starts offboard again and flies on, later."""
+    from sim_bridge.faults import FaultPlan, ImageFault
+
+    track = make_track("circle")
+    cfg = FlightConfig(max_gates=4)
+    calm = fly_trial(track, expert_pilot(track, flight_rules(track, cfg)), cfg, perturbation(0, 0, 0))
+    r = fly_trial(track, expert_pilot(track, flight_rules(track, cfg)), cfg, perturbation(0, 0, 0),
+                  faults=FaultPlan(camera=(ImageFault("dropped", 8.0, 2.5),)))
+    assert r.gates_passed == 4 and r.time_s > calm.time_s + 1.0, (r.gates_passed, r.reason, r.time_s, calm.time_s)
+    t0 = r.trajectory[0, 0]
+    v = np.hypot(*np.diff(r.trajectory[:, 1:3], axis=0).T) * 15
+    assert v[(r.trajectory[1:, 0] - t0 > 10.0) & (r.trajectory[1:, 0] - t0 < 10.5)].max() < 0.5, "hovering"

@@ -42,3 +42,20 @@ def test_ticks_report_starts_and_ends_in_order_with_the_wind_and_the_new_track()
                     (0.5, "freeze", "start", False), (0.8, "wind_gust", "end", False), (1.0, "freeze", "end", False)]
     assert ff.track.gates[1].center_ned != t.gates[1].center_ned
     assert FlightFaults(FaultPlan(), t).tick(1.0).wind_ned is None and not FaultPlan()
+
+
+def test_camera_frames_dropped_or_delayed_never_go_back_in_time():
+    ff = FlightFaults(FaultPlan(camera=(ImageFault("dropped", 1.0, 0.5), ImageFault("delayed", 2.0, 1.0, delay_s=0.3))),
+                      make_track("circle"))
+    image = np.zeros((4, 4, 3), np.uint8)
+    out = {}
+    for k in range(60):
+        t = k / 15
+        got = ff.camera_frame(t, t, image)
+        out[round(t, 3)] = None if got is None else round(got[0], 3)
+    delivered = [v for v in out.values() if v is not None]
+    assert delivered == sorted(set(delivered))
+    assert all(out[t] is None for t in out if 1.0 <= t < 1.5)
+    assert all(out[t] == t for t in out if t < 1.0 or 1.5 <= t < 2.0 or t >= 3.0)
+    assert all(out[t] is None for t in out if 2.0 <= t < 2.3)        # nothing newer than 1.933 s yet
+    assert all(math.isclose(out[t], t - 0.3, abs_tol=0.07) for t in out if 2.3 <= t < 3.0)
