@@ -236,6 +236,11 @@ class Daemon:
             for s, h in old.items():
                 signal.signal(s, h)
 
+    def _log_failed(self, text: str) -> None:
+        """The flight log gave up (a sink failed, its disk is filling): said at once, to the console and systemd."""
+        self.out(text)
+        notify.status(text)
+
     def _run(self) -> int:
         from companion.flight_log import FlightLog
         from companion.vehicle_link import LinkError, VehicleLink
@@ -251,7 +256,7 @@ class Daemon:
                  f"{'lockstep' if cfg.lockstep.enabled else 'real time'}")
         path = cfg.rrd_path()
         self.flog = FlightLog(path, cfg.logging.app_id, cfg.logging.live_url or None, cfg.logging.jpeg_quality,
-                              on_error=lambda m: self.out(m))
+                              on_error=self._log_failed)
         self.bus = Bus(cfg)
         factory = self._link_factory or VehicleLink
         self.link = factory(cfg.link.url, on_event=self.event)

@@ -1,7 +1,8 @@
 """One Rerun .rrd per flight: what the vehicle saw, believed, decided and did, frame by frame.
 
 Logging is a passenger: a log that cannot be written (bad path, disk full, viewer gone) is reported once
-and then switched off; input it cannot show is reported once per kind and counted; it never raises into the
+and then switched off; the file's disk is checked before it opens and every ``BATCH_FRAMES`` frames, and below
+``MIN_FREE_BYTES`` free the file is flushed and closed, so the flight up to then reads back; input it cannot show is reported once per kind and counted; it never raises into the
 flight. The daemon logs after the setpoint went out, and every call costs a bounded amount per frame (the
 path so far is re-logged only every few frames; see ``_PathBuffer``). Rerun's Python side costs about 0.1 ms
 per log call whatever its size, so the per-frame numbers, poses and images are kept as columns and sent every
@@ -16,6 +17,7 @@ into the flight.
 from __future__ import annotations
 
 import logging
+import shutil
 import threading
 import uuid
 from pathlib import Path
@@ -40,6 +42,11 @@ DEFAULT_HFOV_DEG = 90.0                        # the bridge's default camera, un
 PATH_EVERY_MIN = 5                             # frames between re-logs of the whole path, at least
 PATH_EVERY_FRACTION = 32                       # ... and at least 1/32 of its length: O(32 n) points in all
 BATCH_FRAMES = 20                              # per-frame entities: each sent once per this many frames
+MIN_FREE_BYTES = 32 * 2**20                    # the file log stops, complete, before its disk has less free
+
+
+def disk_free_bytes(folder: Path) -> int:
+    return shutil.disk_usage(folder).free
 _LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN}
 
 
@@ -78,8 +85,10 @@ class FlightLog:
     """
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,
-                 jpeg_quality: int = 80, on_error: Callable[[str], None] | None = None):
+                 jpeg_quality: int = 80, on_error: Callable[[str], None] | None = None,
+                 free_bytes: Callable[[Path], int] = disk_free_bytes):
         self.path = None if path is None else Path(path)
+        self._free_bytes = free_bytes
         self.jpeg_quality = jpeg_quality
         self.failed: str | None = None         # the first error, once the log gave up
         self.rejected: dict[str, int] = {}     # input that could not be shown, by kind
@@ -110,6 +119,9 @@ class FlightLog:
         if self.path is not None:
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
+                low = self._disk_low()
+                if low:
+                    raise OSError(low)
                 rec = rr.RecordingStream(app_id, recording_id=recording_id)
                 rec.save(str(self.path), default_blueprint=default_blueprint())
                 self._recs["file"] = rec
@@ -139,6 +151,31 @@ class FlightLog:
             _let_go(rec)
 
     # -- plumbing ---------------------------------------------------------------------------------------
+    def _disk_low(self) -> str:
+        """'' while the file log's disk has room, else why it must stop."""
+        try:
+            free = self._free_bytes(self.path.parent)
+        except OSError as e:
+            return f"cannot read the free space of {self.path.parent}: {e}"
+        if free < MIN_FREE_BYTES:
+            return (f"only {free / 2**20:.1f} MiB free on the disk of {self.path.parent} (it stops below "
+                    f"{MIN_FREE_BYTES // 2**20} MiB)")
+        return ""
+
+    def _check_disk(self) -> None:
+        """Stop the file log, flushed and closed so that what it holds reads back, while the disk has room."""
+        low = self._disk_low()
+        rec = self._recs.get("file") if low else None
+        if rec is None:
+            return
+        self._send_columns()                   # the buffered frames too
+        try:
+            rec.flush(timeout_sec=5.0)
+            rec.disconnect()
+        except Exception:                      # noqa: BLE001 -- it is being given up anyway
+            pass
+        self._fail("file", OSError(low))
+
     def _fail(self, sink: str, e: BaseException) -> None:
         self._recs.pop(sink, None)
         where = self.path if sink == "file" else "live viewer"
@@ -215,6 +252,8 @@ class FlightLog:
         self._pred = None
         frame, sim_time_s = int(frame), float(sim_time_s)
         self._frames_set += 1
+        if self._frames_set % BATCH_FRAMES == 0 and "file" in self._recs:
+            self._check_disk()
         self._send_columns(self._frames_set % BATCH_FRAMES)
         self._now = (frame, sim_time_s)
         for sink, rec in list(self._recs.items()):

@@ -404,3 +404,68 @@ def test_no_sink_is_a_quiet_no_op():
     fl.close()
     assert fl.failed is None and not fl.enabled and fl.rejected == {}
 
+
+
+def _fly_frames(fl: FlightLog, frames: range, on_frame=lambda i: None) -> None:
+    for i in frames:
+        on_frame(i)
+        fl.set_time(i, 0.05 * i)
+        fl.log_image(np.full((8, 8, 3), i % 255, np.uint8))
+        fl.log_decision(Decision(np.zeros(4), "pass"), "offboard")
+        fl.log_telemetry([0.1 * i, 0, -2], [0, 0, 0], "OFFBOARD", True)
+        fl.log_truth([0.1 * i, 0, -2])
+
+
+def test_a_disk_filling_mid_flight_stops_the_file_complete_and_says_so_at_once(tmp_path):
+    """Free space (from a stand-in for the disk's statvfs, since this test cannot fill a real disk safely)
+    drops below MIN_FREE_BYTES at frame 50: reported at that check, never raised; frames up to it read back."""
+    from companion.flight_log import BATCH_FRAMES, MIN_FREE_BYTES
+
+    errors, at = [], {"frame": 0}
+    fl = FlightLog(tmp_path / "f.rrd", "gatepilot-test", on_error=errors.append,
+                   free_bytes=lambda _: 10 * MIN_FREE_BYTES if at["frame"] < 50 else MIN_FREE_BYTES - 1)
+    _fly_frames(fl, range(100), lambda i: at.update(frame=i))
+    assert len(errors) == 1 and "MiB free" in errors[0] and not fl.enabled, errors
+    reported_at = 60                           # the first check (every BATCH_FRAMES frames) after frame 50
+    assert reported_at % BATCH_FRAMES == 0
+    fl.close()
+    seen = frames_by_entity(tmp_path / "f.rrd")
+    images = seen[ENTITIES["image"]]
+    assert set(range(reported_at - 1)) <= images and max(images) < reported_at, sorted(images)[-5:]
+
+
+def test_a_log_disk_with_too_little_room_is_refused_before_the_flight(tmp_path):
+    from companion.flight_log import MIN_FREE_BYTES
+
+    errors = []
+    fl = FlightLog(tmp_path / "f.rrd", "gatepilot-test", on_error=errors.append, free_bytes=lambda _: MIN_FREE_BYTES // 2)
+    _fly_frames(fl, range(5))
+    fl.close()
+    assert len(errors) == 1 and "16.0 MiB free" in errors[0] and not (tmp_path / "f.rrd").exists()
+
+
+def test_a_real_tmpfs_filled_by_another_writer_mid_flight(tmp_path):
+    """The same on a real, small file system (tmpfs, needs mount rights; skipped where there are none)."""
+    import subprocess
+
+    from companion.flight_log import MIN_FREE_BYTES
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={MIN_FREE_BYTES + 8 * 2**20}", "tmpfs", str(disk)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        errors = []
+        fl = FlightLog(disk / "f.rrd", "gatepilot-test", on_error=errors.append)
+
+        def filler(i: int) -> None:
+            if i == 30:                        # another process takes most of the room
+                (disk / "filler").write_bytes(b"\0" * (12 * 2**20))
+        _fly_frames(fl, range(80), filler)
+        fl.close()
+        assert len(errors) == 1 and "MiB free" in errors[0], errors
+        images = frames_by_entity(disk / "f.rrd")[ENTITIES["image"]]
+        assert set(range(30)) <= images and max(images) < 40
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
