@@ -2,8 +2,9 @@
 
 The layout is models/datasets.py's (which reads it); sub-sets hold 200 frames each.
 Chunk i is drawn from numpy.random.default_rng([seed, i]) alone, so chunks are made by a pool of processes
-(one per core by default), an interrupted run resumes where it stopped, and the files are the same for any
-number of workers; meta.json in each folder refuses a resume with another config or generator version.
+(one per core by default) or by Ray tasks (engine "ray", experiments/pool.py), an interrupted run resumes where
+it stopped, and the files are the same for any number of workers and either engine; meta.json in each folder
+refuses a resume with another config or generator version.
 
 D_p sampling (reference sampler): drone height U[2, 3] m, yaw U[-pi, pi), roll and pitch U[-18, 18] deg; gate at
 r U[0.1, 20] m, theta U[-a, a], psi U[pi/2 - a, pi/2 + a] in the body frame (x = r cos(theta) sin(psi),
@@ -97,23 +98,25 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _write_chunk(job: tuple) -> int:
+def _make_chunk(job: tuple) -> tuple[Path, dict[str, np.ndarray]]:
     make_chunk, cfg, seed, i, n, path = job
-    _save_npz(path, **make_chunk(cfg, seed, i, n))
-    return n
+    return path, make_chunk(cfg, seed, i, n)
 
 
-def _generate(folder: Path, make_chunk, cfg, seed: int, desc: str, progress: bool, workers: int | None) -> None:
-    """Every missing chunk of folder, over a pool of processes: chunk i depends on (cfg, seed, i) alone, so
-    the files are the same for any number of workers, and a run cut off resumes with the chunks it lacks."""
+def _generate(folder: Path, make_chunk, cfg, seed: int, desc: str, progress: bool, workers: int | None,
+              engine: str = "local", address: str | None = None) -> None:
+    """Every missing chunk of folder, made on the engine's processes and written here (so Ray nodes need no
+    shared folder): chunk i depends on (cfg, seed, i) alone, so the files are the same for any number of
+    workers and either engine, and a run cut off resumes with the chunks it lacks."""
     sizes = [min(cfg.chunk, cfg.count - i * cfg.chunk) for i in range(math.ceil(cfg.count / cfg.chunk))]
     jobs = [(make_chunk, cfg, seed, i, n, folder / f"chunk_{i:05d}.npz") for i, n in enumerate(sizes)]
     jobs = [j for j in jobs if not j[-1].is_file()]
     workers = max(1, min(default_workers() if workers is None else workers, len(jobs)))
     with tqdm(total=cfg.count, initial=cfg.count - sum(j[4] for j in jobs), desc=f"{desc} {folder.name}",
               unit="img", disable=not progress, dynamic_ncols=True) as bar:
-        for n in map_unordered(_write_chunk, jobs, workers, threads=1):
-            bar.update(n)
+        for path, arrays in map_unordered(_make_chunk, jobs, workers, threads=1, engine=engine, address=address):
+            _save_npz(path, **arrays)
+            bar.update(len(arrays["images"]))
 
 
 # ---------------------------------------------------------------- geometry
@@ -181,10 +184,12 @@ def perception_chunk(cfg: PerceptionData, seed: int, index: int, n: int) -> dict
 
 
 def generate_perception(data_dir: str | Path = DEFAULT_DIR, cfg: PerceptionData = PerceptionData(), seed: int = 0,
-                        progress: bool = True, workers: int | None = None) -> Path:
+                        progress: bool = True, workers: int | None = None, engine: str = "local",
+                        address: str | None = None) -> Path:
+    """D_p in data_dir/perception, made on ``engine`` ("local" or "ray", at ``address``: experiments/pool.py)."""
     folder = Path(data_dir) / "perception"
     _check_meta(folder, {"kind": "perception", "seed": seed, "format": FORMAT, **asdict(cfg)})
-    _generate(folder, perception_chunk, cfg, seed, "D_p", progress, workers)
+    _generate(folder, perception_chunk, cfg, seed, "D_p", progress, workers, engine, address)
     return folder
 
 
@@ -350,15 +355,17 @@ def control_chunk(cfg: ControlData, seed: int, index: int, n: int) -> dict[str, 
 
 
 def generate_control(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = ControlData(), seed: int = 0,
-                     progress: bool = True, workers: int | None = None) -> Path:
-    """D_c in data_dir/control; with a driver in cfg, that round's DAgger flights in control_dagger<round>."""
+                     progress: bool = True, workers: int | None = None, engine: str = "local",
+                     address: str | None = None) -> Path:
+    """D_c in data_dir/control; with a driver in cfg, that round's DAgger flights in control_dagger<round>;
+    made on ``engine`` as generate_perception's."""
     if cfg.driver and cfg.round < 1:
         raise ValueError(f"a DAgger round must be >= 1, got {cfg.round}")
     folder = Path(data_dir) / (f"{DAGGER}{cfg.round}" if cfg.driver else "control")
     _check_meta(folder, {"kind": "control", "seed": seed, "format": FORMAT, **asdict(cfg)})
     if cfg.driver:
         _driver(cfg)                       # a missing or corrupt model fails here, in one clear line
-    _generate(folder, control_chunk, cfg, seed, "D_c", progress, workers)
+    _generate(folder, control_chunk, cfg, seed, "D_c", progress, workers, engine, address)
     return folder
 
 

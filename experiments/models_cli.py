@@ -1,6 +1,7 @@
 """`python -m models generate|train|evaluate` (models/__main__.py runs this): data sets, training and evaluation of M0-M4.
 
   python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0] [--workers N]
+                            [--engine local|ray] [--address HOST:PORT]   # ray: Ray here, or a cluster's
   python -m models generate dagger --driver M4 --round N   # a shipped model flies, the expert labels
   python -m models train perception [--data-dir data] [--epochs 8] [--seed 0] [--out models/weights]
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
@@ -23,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from experiments import datagen, selection
+from experiments.pool import add_engine_arguments, check_engine
 from models import datasets, evaluate, train
 from models import weights as wt
 
@@ -48,14 +50,16 @@ def _data_cfgs(args):
 
 def cmd_generate(args) -> int:
     pd, cd = _data_cfgs(args)
+    check_engine(args.engine, args.address, ("--engine", "--address"))
+    pool = {"workers": args.workers, "engine": args.engine, "address": args.address}
     t0 = time.perf_counter()
     if args.what == "perception":
-        path = datagen.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
+        path = datagen.generate_perception(args.data_dir, pd, args.seed, **pool)
     elif args.what == "control":
-        path = datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
+        path = datagen.generate_control(args.data_dir, cd, args.seed, **pool)
     elif args.what == "dagger":
         path = datagen.generate_control(args.data_dir, replace(cd, driver=args.driver, driver_p=args.driver_p,
-                                                            round=args.round), args.seed, workers=args.workers)
+                                                            round=args.round), args.seed, **pool)
     else:
         path = datagen.generate_subsets(args.data_dir, cd, args.seed)
     print(f"{args.what} data in {path} ({time.perf_counter() - t0:.0f} s)")
@@ -178,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--driver", default="M4", help="dagger: the model that flies")
     g.add_argument("--driver-p", type=float, default=0.5, help="dagger: fraction of segments it flies")
     g.add_argument("--round", type=int, default=1, help="dagger: the round (each adds data_dir/control_dagger<N>)")
+    add_engine_arguments(g, note="; subsets are made in this process")
     t = sub.add_parser("train", help="train the CMVAE or the policies (resumable)")
     t.add_argument("what", choices=("perception", "control"))
     t.add_argument("--epochs", type=int, default=None)

@@ -8,6 +8,7 @@ from companion.missionfile import MissionError
 from experiments.campaign.config import MODES, PILOTS, UNTRAINED, config_from_args
 from experiments.campaign.report import find_ece
 from experiments.campaign.runner import run_campaign
+from experiments.pool import add_engine_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=MODES, default=None,
                         help="inprocess (one process per trial, fast) or sitl (bridge and companion processes "
                              "in lockstep); default from the config")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes, or the CPUs of a Ray started here (default: one per core)")
+    add_engine_arguments(parser, None, "; default from the config ([campaign] engine, address)")
     parser.add_argument("--weights", default=None, help=f"weights directory, or '{UNTRAINED}'")
     parser.add_argument("--ece", default=None, help="a `models evaluate` ece.csv for the table")
     parser.add_argument("--dependability", choices=("on", "off"), default=None,
@@ -41,8 +44,11 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("sim-bridge campaign: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    where = f"{res['workers']} workers"
+    if cfg.engine == "ray":
+        where = f"Ray at {cfg.address}" if cfg.address else f"{where} on Ray"
     print(f"sim-bridge campaign: {res['flown']} trials flown, {res['skipped']} already done, "
-          f"{res['workers']} workers, {res['wall_s']:.1f} s; results in {cfg.out}: "
+          f"{where}, {res['wall_s']:.1f} s; results in {cfg.out}: "
           + ", ".join(p.name for p in res["paths"]))
     return 0
 

@@ -18,6 +18,7 @@ from companion.dependability import DependabilityConfig, framework_files, missin
 from companion.gating import Limits, Thresholds
 from companion.missionfile import MissionError, Section, load_toml
 from experiments.inprocess import FlightConfig
+from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
 from sim_bridge.camera import camera_from_mission
 from sim_bridge.mission import home_from_mission, params_from_mission
@@ -55,9 +56,12 @@ class CampaignConfig:
     uncertain_for_s: float | None = 3.0   # companion failsafe.uncertain; None when it is "hold"
     threads: int = 1                      # torch threads per trial (a model's samples differ with the count)
     dependability: DependabilityConfig = DependabilityConfig()   # the mission file's [dependability] table
+    engine: str = "local"                 # where trials run (experiments/pool.py ENGINES): not in the fingerprint
+    address: str = ""                     # engine "ray": a cluster's head; "": Ray started on this machine
 
     def fingerprint(self) -> dict:
-        """The settings that change a trial's result (not which trials run, nor where or how fast)."""
+        """The settings that change a trial's result (not which trials run, nor where, on which engine or how
+        fast)."""
         f = self.flight
         return {"mode": self.mode, "weights": self.weights or "shipped", "weights_sha256": weights_digest(self.weights),
                 "threads": self.threads, "sampler": SAMPLER_VERSION,
@@ -145,7 +149,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
             raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
     top = Section(path, "", doc)
     c = top.sub("campaign", ("models", "levels", "seeds", "trials", "mode", "workers", "threads", "weights", "ece",
-                             "out"))
+                             "out", "engine", "address"))
     models = c.table.get("models", list(CampaignConfig.models))
     if not isinstance(models, list):
         raise c.error("models", f"must be a list of names from {', '.join(PILOTS)}, got {models!r}")
@@ -169,6 +173,12 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         weights = str(wp)
     ece = c.string("ece", "")
     out = c.string("out", CampaignConfig.out)
+    engine = c.choice("engine", CampaignConfig.engine, ENGINES)
+    address = c.string("address", CampaignConfig.address)
+    try:
+        check_engine(engine, address)
+    except ValueError as e:
+        raise c.error(*str(e).split(": ", 1)) from None
 
     comp = load_companion(path, TABLES)                      # [model] [gating] [limits] [failsafe], validated
     f = top.sub("flight", ("takeoff_altitude_m", "offboard_after_s", "physics_hz", "time_limit_s"))
@@ -190,7 +200,8 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         str(path), models, levels, seeds, trials, mode, workers, weights, ece, out, flight,
         pt.number("start_position_m", 0.3, 0.0, 2.0), pt.number("start_yaw_deg", 5.0, 0.0, 45.0),
         pt.number("image_noise_std", 4.0, 0.0, 100.0), comp.model.setpoint, comp.gating, comp.limits.command,
-        comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads, comp.dependability)
+        comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads, comp.dependability,
+        engine, address)
 
 
 def config_from_args(args: argparse.Namespace) -> CampaignConfig:
@@ -227,6 +238,11 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
         kw["out"] = args.out
     if getattr(args, "dependability", None) is not None:
         kw["dependability"] = replace(cfg.dependability, enabled=args.dependability == "on")
+    if getattr(args, "engine", None) is not None:
+        kw["engine"], kw["address"] = args.engine, ""          # the file's address goes with the file's engine
+    if getattr(args, "address", None) is not None:
+        kw["address"] = args.address
     cfg = replace(cfg, **kw)
+    check_engine(cfg.engine, cfg.address, ("--engine", "--address"))   # the file's own were checked on reading
     check_dependability(cfg)
     return cfg

@@ -1,5 +1,6 @@
-"""Running a campaign into its results folder: the trials not yet in ``trials.csv`` over a process pool, each
-row appended as it finishes, so an interrupted campaign resumes by skipping the rows already there.
+"""Running a campaign into its results folder: the trials not yet in ``trials.csv`` on the config's engine (a
+process pool here, or Ray: experiments/pool.py), each row appended here as it finishes, so an interrupted
+campaign resumes by skipping the rows already there, whichever engine flew them.
 
 ``campaign.json`` records the settings that change results (``CampaignConfig.fingerprint``); resuming into a
 folder written with other settings is refused, and one campaign at a time writes a folder (``FolderLock``).
@@ -15,7 +16,7 @@ from pathlib import Path
 
 from experiments.campaign.config import CampaignConfig
 from experiments.campaign.report import write_results
-from experiments.campaign.trial import CSV_FIELDS, navigation_model, run_trial
+from experiments.campaign.trial import CSV_FIELDS, fly_campaign_trial, keep_files, navigation_model
 from experiments.pool import check_settings, map_unordered
 from models.navigation import set_threads
 
@@ -68,9 +69,9 @@ def _check_fingerprint(out: Path, cfg: CampaignConfig) -> None:
                          "resume with the same config or choose another --out")
 
 
-def _run_key(args: tuple) -> dict:
+def _run_key(args: tuple) -> tuple[dict, dict]:
     cfg, key = args
-    return run_trial(cfg, *key)
+    return fly_campaign_trial(cfg, *key)
 
 
 def workers_for(cfg: CampaignConfig, todo: int) -> int:
@@ -155,7 +156,9 @@ def _run_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
     t0 = time.perf_counter()
     with open(csv_path, "a", newline="") as f:
         writer = csv.DictWriter(f, CSV_FIELDS)
-        for row in map_unordered(_run_key, [(cfg, k) for k in todo], n_workers, cfg.threads):
+        for row, files in map_unordered(_run_key, [(cfg, k) for k in todo], n_workers, cfg.threads,
+                                        engine=cfg.engine, address=cfg.address or None):
+            keep_files(files)                       # here, whichever process or host flew it; then its row
             writer.writerow(row)
             f.flush()
             bar.set_postfix_str(f"{row['model']} L{row['level']} s{row['seed']} t{row['trial']}: "

@@ -140,11 +140,6 @@ def _save_npy(path: Path, a) -> Path:
     return path
 
 
-def keep_trajectory(out: str | Path, model: str, level: int, seed: int, trial: int, trajectory) -> Path:
-    """Write a trial's trajectory ([K, 9] float32, columns inprocess.TRAJECTORY_COLUMNS) atomically."""
-    return _save_npy(trajectory_path(out, model, level, seed, trial), trajectory)
-
-
 def risk_path(out: str | Path, model: str, level: int, seed: int, trial: int) -> Path:
     """Where a trial's per-frame risk (framework on, in-process) is kept in a results folder."""
     return Path(out) / RISK_DIR / f"{model}_L{int(level)}_s{int(seed)}_t{int(trial)}.npy"
@@ -155,11 +150,14 @@ def keep_risk(out: str | Path, model: str, level: int, seed: int, trial: int, ri
     return _save_npy(risk_path(out, model, level, seed, trial), np.asarray(risk).reshape(-1, len(RISK_COLUMNS)))
 
 
-def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> dict:
-    """Fly one trial (in the configured mode), keep its trajectory in cfg.out/trajectories (and, in-process with
-    the dependability framework on, its per-frame risk in cfg.out/risk) and return its trials.csv row. SITL
-    trials keep no risk file: the companion's .rrd has the framework's every frame."""
+def fly_campaign_trial(cfg: CampaignConfig, model: str, level: int, seed: int,
+                       trial: int) -> tuple[dict, dict[Path, np.ndarray]]:
+    """Fly one trial (in the configured mode): its trials.csv row and the arrays to keep in the results folder
+    by path (its trajectory; in-process with the dependability framework on, its per-frame risk), which the
+    campaign writes where it runs, whichever process or host flew the trial. SITL trials keep no risk file:
+    the companion's .rrd has the framework's every frame."""
     t0 = time.perf_counter()
+    files: dict[Path, np.ndarray] = {}
     if cfg.mode == "sitl":
         from experiments.campaign.sitl import fly_trial_sitl, sitl_workdir
 
@@ -176,14 +174,28 @@ def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int
 
         threads = torch.get_num_threads()         # as set by the runner: cfg.threads
         if fw is not None:
-            keep_risk(cfg.out, model, level, seed, trial, recorder.array())
-    keep_trajectory(cfg.out, model, level, seed, trial, r.trajectory)
-    return {"model": model, "level": level, "seed": seed, "trial": trial, "gates_passed": r.gates_passed,
-            "laps": r.laps, "time_s": f"{r.time_s:.3f}", "mean_speed_mps": f"{r.mean_speed_mps:.3f}",
-            "lap_time_s": "" if math.isnan(r.lap_time_s) else f"{r.lap_time_s:.3f}", "reason": r.reason,
-            "detail": r.detail, "sim_time_s": f"{r.sim_time_s:.3f}", "frames": r.frames,
-            "holds": verdicts.get("hold", ""), "slows": verdicts.get("slow", ""),
-            "interventions": "" if fw is None else fw.interventions,
-            "peak_risk": "" if fw is None else f"{fw.peak_risk:.4f}",
-            "wall_s": f"{time.perf_counter() - t0:.2f}", "threads": threads, "mode": cfg.mode,
-            "weights": cfg.weights or "shipped"}
+            files[risk_path(cfg.out, model, level, seed, trial)] = recorder.array()
+    files[trajectory_path(cfg.out, model, level, seed, trial)] = r.trajectory   # [K, 9], inprocess.TRAJECTORY_COLUMNS
+    row = {"model": model, "level": level, "seed": seed, "trial": trial, "gates_passed": r.gates_passed,
+           "laps": r.laps, "time_s": f"{r.time_s:.3f}", "mean_speed_mps": f"{r.mean_speed_mps:.3f}",
+           "lap_time_s": "" if math.isnan(r.lap_time_s) else f"{r.lap_time_s:.3f}", "reason": r.reason,
+           "detail": r.detail, "sim_time_s": f"{r.sim_time_s:.3f}", "frames": r.frames,
+           "holds": verdicts.get("hold", ""), "slows": verdicts.get("slow", ""),
+           "interventions": "" if fw is None else fw.interventions,
+           "peak_risk": "" if fw is None else f"{fw.peak_risk:.4f}",
+           "wall_s": f"{time.perf_counter() - t0:.2f}", "threads": threads, "mode": cfg.mode,
+           "weights": cfg.weights or "shipped"}
+    return row, files
+
+
+def keep_files(files: dict[Path, np.ndarray]) -> None:
+    """Write a trial's arrays (``fly_campaign_trial``'s) atomically."""
+    for path, a in files.items():
+        _save_npy(path, a)
+
+
+def run_trial(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> dict:
+    """Fly one trial, keep its arrays in cfg.out (``fly_campaign_trial``) and return its trials.csv row."""
+    row, files = fly_campaign_trial(cfg, model, level, seed, trial)
+    keep_files(files)
+    return row

@@ -79,6 +79,55 @@ def test_tiny_campaign_writes_all_files_then_resumes(tmp_path, capsys):
     assert "other settings (threads)" in capsys.readouterr().err
 
 
+def test_a_campaign_on_ray_flies_the_pools_rows_and_resumes(tmp_path, monkeypatch, capsys):
+    ray = pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    cfg_path = tiny(tmp_path, trials=2)
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    assert cp.main(["--config", cfg_path, "--out", str(local), "--workers", "2", "--no-progress"]) == 0
+    want = rows_of(local / "trials.csv")
+    on_ray.mkdir()                                  # a campaign cut off after its first row: the rest is flown
+    with open(local / "trials.csv") as f:
+        (on_ray / "trials.csv").write_text("".join(f.readlines()[:2]))
+    capsys.readouterr()
+    assert cp.main(["--config", cfg_path, "--out", str(on_ray), "--workers", "2", "--engine", "ray",
+                    "--no-progress"]) == 0
+    assert "3 trials flown, 1 already done, 2 workers on Ray" in capsys.readouterr().out
+    assert not ray.is_initialized(), "the Ray started for the campaign is shut down"
+    got = rows_of(on_ray / "trials.csv")
+
+    def same(rows):                                 # all but the wall-clock column, in key order
+        return sorted(tuple(v for k, v in r.items() if k != "wall_s") for r in rows)
+
+    assert len(got) == 4 and same(got) == same(want)
+    flown = os.listdir(on_ray / "trajectories")                      # written by this process, as the rows
+    assert len(flown) == 3 and all(np.array_equal(np.load(local / "trajectories" / name),
+                                                  np.load(on_ray / "trajectories" / name), equal_nan=True)
+                                   for name in flown)
+
+
+def test_the_engine_is_a_setting_of_where_trials_run_not_of_their_results(tmp_path):
+    parser = argparse.ArgumentParser()
+    cp.add_arguments(parser)
+    local = cp.load_campaign(tiny(tmp_path))
+    ray = cp.load_campaign(tiny(tmp_path, engine="ray", address="head:6379"))
+    assert (ray.engine, ray.address) == ("ray", "head:6379") and local.engine == "local"
+    assert ray.fingerprint() == local.fingerprint(), "a folder may be resumed on the other engine"
+    cfg = cp.config_from_args(parser.parse_args(["--config", tiny(tmp_path, engine="ray", address="head:6379"),
+                                                 "--engine", "local"]))
+    assert (cfg.engine, cfg.address) == ("local", ""), "the file's address goes with the file's engine"
+    cfg = cp.config_from_args(parser.parse_args(["--config", tiny(tmp_path), "--engine", "ray"]))
+    assert (cfg.engine, cfg.address) == ("ray", "")
+    with pytest.raises(ValueError, match="--address: 'head:6379' is a Ray cluster's address; it needs engine 'ray'"):
+        cp.config_from_args(parser.parse_args(["--config", tiny(tmp_path), "--address", "head:6379"]))
+    with pytest.raises(MissionError, match=r"\[campaign.engine\] must be one of local, ray; got 'spark'"):
+        cp.load_campaign(tiny(tmp_path, engine="spark"))
+    with pytest.raises(MissionError, match=r"\[campaign.address\] 'head:6379' is a Ray cluster's address"):
+        cp.load_campaign(tiny(tmp_path, address="head:6379"))
+    with pytest.raises(MissionError, match=r"\[campaign.address\] 'head' is not HOST:PORT"):
+        cp.load_campaign(tiny(tmp_path, engine="ray", address="head"))
+
+
 def test_a_folder_is_not_resumed_with_other_weights(tmp_path, capsys):
     import json
     import shutil
