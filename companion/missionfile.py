@@ -170,6 +170,8 @@ class VehicleEntry:
     name: str
     first_gate: int = 0
     mavlink_port: int = MAVLINK_BASE_PORT
+    start: tuple[float, float, float] | None = None     # (north m, east m, yaw deg) on the ground; None: before
+    #                                                     its first gate
 
 
 def vehicles_from_mission(path: str | Path, doc: dict[str, Any], default_port: int = MAVLINK_BASE_PORT
@@ -193,22 +195,29 @@ def vehicles_from_mission(path: str | Path, doc: dict[str, Any], default_port: i
         raise root.error("vehicles", f"at most {MAX_VEHICLES} vehicles, got {len(raw)}")
     out: list[VehicleEntry] = []
     for i, t in enumerate(raw):
-        s = Section(path, f"vehicles[{i}]", t, ("name", "first_gate", "mavlink_port"))
+        s = Section(path, f"vehicles[{i}]", t, ("name", "first_gate", "mavlink_port", "start"))
         if "name" not in t:
             raise s.error("name", "is required")
         name = s.string("name", "")
         if not wire.valid_vehicle_name(name):
             raise s.error("name", f"must be a non-empty name of letters, digits, '_' or '-', got {name!r}")
+        start = None
+        if "start" in t:
+            st = s.sub("start", ("north", "east", "yaw_deg"))
+            if not {"north", "east"} <= set(st.table):
+                raise st.error("north", "a start needs north and east (m; yaw_deg optional, 0 = north)")
+            start = (st.number("north", 0.0, -1e4, 1e4), st.number("east", 0.0, -1e4, 1e4),
+                     st.number("yaw_deg", 0.0, -360.0, 360.0))
         entry = VehicleEntry(name, s.integer("first_gate", 0, 0, 10000),
-                             s.integer("mavlink_port", MAVLINK_BASE_PORT + i, 1, 65535))
+                             s.integer("mavlink_port", MAVLINK_BASE_PORT + i, 1, 65535), start)
         for other in out:
             if other.name == entry.name:
                 raise s.error("name", f"{name!r} is already vehicles[{out.index(other)}]'s name")
             if other.mavlink_port == entry.mavlink_port:
                 raise s.error("mavlink_port", f"{entry.mavlink_port} is already {other.name}'s port")
-            if other.first_gate == entry.first_gate:
+            if other.first_gate == entry.first_gate and other.start == entry.start:
                 raise s.error("first_gate", f"{entry.first_gate} is already {other.name}'s: both would start at "
-                                            "the same place")
+                                            "the same place (give one a start)")
         out.append(entry)
     return tuple(out)
 
@@ -228,6 +237,8 @@ def _toml_value(v: Any) -> str:
         return json.dumps(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):                   # an inline table (inside an array of tables)
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 

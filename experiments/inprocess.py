@@ -99,6 +99,7 @@ class TrialResult:
     trajectory: np.ndarray   # [K, 9] every frame from arming, columns TRAJECTORY_COLUMNS (setpoint NaN before
     #                          the OFFBOARD switch)
     fault_events: list[dict] = field(default_factory=list)   # each fault's start and end, as the bridge reports
+    vehicle_events: list[tuple[float, str]] = field(default_factory=list)   # the autopilot's (sim s, text)
 
 
 def _seed_int(*parts: int) -> int:
@@ -288,7 +289,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
         mean_speed_mps=float(summ["mean_speed_mps"]),
         lap_time_s=_lap_time(gate_times, float(t_start), len(track.gates)),
         reason=str(summ["reason"]), detail=str(summ["reason_detail"]), sim_time_s=float(t - t_arm),
-        frames=frames, gate_times_s=gate_times, trajectory=traj, fault_events=fault_events)
+        frames=frames, gate_times_s=gate_times, trajectory=traj, fault_events=fault_events,
+        vehicle_events=list(ap.events))
 
 
 def trajectory_difference(a: np.ndarray, b: np.ndarray, tol_s: float = 1e-3) -> float:

@@ -47,6 +47,7 @@ World faults, applied by the bridge and the in-process loop alike (``FlightFault
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -366,7 +367,6 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
             raise f.error("delay_s", "is required for kind = \"delayed\" (sim seconds each frame comes late)"
                           if kind == "delayed" else "only applies to kind = \"delayed\"")
         camera.append(ImageFault(kind, f.number("start_s", 0.0, 0.0, 1e6), f.number("duration_s", 1.0, 1e-3, 1e6),
-                                 seed=int(seed) * 1000 + i,
                                  delay_s=f.number("delay_s", 0.0, 1e-3, 10.0) if kind == "delayed" else 0.0))
     wind = []
     for i, t in tables("wind"):
@@ -394,4 +394,29 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
             raise f.error("latency_s", "only applies to kind = \"latency\"")
         link.append(LinkFault(kind, f.choice("direction", "both", LINK_DIRECTIONS), f.number("start_s", 0.0, 0.0, 1e6),
                               f.number("duration_s", 1.0, 1e-3, 1e6), f.number("latency_s", 0.0, 0.0, 10.0)))
-    return FaultPlan(tuple(camera), tuple(wind), tuple(gates), tuple(link))
+    return seeded(FaultPlan(tuple(camera), tuple(wind), tuple(gates), tuple(link)), seed)
+
+
+def seeded(plan: FaultPlan, seed: int) -> FaultPlan:
+    """The plan of a flight with this mission seed: camera fault i draws from seed * 1000 + i (the bridge reads
+    a mission so; a campaign's in-process trial seeds its plan so, and both fly the same faulty frames)."""
+    return dataclasses.replace(plan, camera=tuple(dataclasses.replace(f, seed=int(seed) * 1000 + i)
+                                                  for i, f in enumerate(plan.camera)))
+
+
+def faults_table(plan: FaultPlan) -> dict:
+    """The [faults] table that ``faults_from_mission`` reads back as ``plan`` (missions written by campaigns)."""
+    out: dict[str, list] = {}
+    if plan.camera:
+        out["camera"] = [{"kind": f.kind, "start_s": f.start_s, "duration_s": f.duration_s,
+                          **({"delay_s": f.delay_s} if f.kind == "delayed" else {})} for f in plan.camera]
+    if plan.wind:
+        out["wind"] = [{"start_s": g.start_s, "duration_s": g.duration_s,
+                        **dict(zip(("north_mps", "east_mps", "down_mps"), g.peak_ned))} for g in plan.wind]
+    if plan.gates:
+        out["gate"] = [{"gate": m.gate, "start_s": m.start_s, "yaw_deg": m.yaw_deg,
+                        **dict(zip(("north_m", "east_m", "down_m"), m.offset_ned))} for m in plan.gates]
+    if plan.link:
+        out["link"] = [{"kind": f.kind, "direction": f.direction, "start_s": f.start_s, "duration_s": f.duration_s,
+                        **({"latency_s": f.latency_s} if f.kind == "latency" else {})} for f in plan.link]
+    return out

@@ -91,7 +91,7 @@ class SimVehicle:
     def __init__(self, mission: BridgeMission, entry: VehicleEntry, index: int, zenoh, log: Log, tag: str = ""):
         self.name, self.log, self.tag = entry.name, log, tag
         self.zenoh = None                   # before the autopilot, whose events vehicle_event reports
-        self.track = track = mission.track.starting_at(entry.first_gate)
+        self.track = track = mission.track.starting_at(entry.first_gate, entry.start)
         self.vehicle = F450(mission.home, mission.clock.physics_hz, track.start_ned, track.start_yaw_rad)
         self.autopilot = Autopilot(self.vehicle, Params(mission.params), on_event=self.vehicle_event)
         # PX4 SITL instance i: MAVLink system id 1 + i on port 14540 + i
@@ -100,7 +100,7 @@ class SimVehicle:
         self.renderer = Renderer(track, mission.camera, seed=renderer_seed(mission.seed, index))
         self.referee = Referee(track, max_gates=mission.referee.max_gates,
                                gate_timeout_s=mission.referee.gate_timeout_s)
-        self.first_gate = entry.first_gate
+        self._entry = entry
         self.faults = FlightFaults(mission.faults, mission.track)      # gate moves: the mission track's numbers
         self._faulty = bool(mission.faults)
         if mission.faults.link:
@@ -197,7 +197,7 @@ class SimVehicle:
         if changes.events or changes.track is not None:
             self.score()
         if changes.track is not None:
-            self.track = changes.track.starting_at(self.first_gate)
+            self.track = changes.track.starting_at(self._entry.first_gate, self._entry.start)
             self.renderer.set_track(self.track)
             self.referee.set_track(self.track)
             if self.zenoh is not None:

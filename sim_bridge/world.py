@@ -104,11 +104,15 @@ class Track:
     def __len__(self) -> int:
         return len(self.gates)
 
-    def starting_at(self, first: int) -> "Track":
-        """The same gates flown from gate ``first`` on (it becomes gate 0), starting before it as any track starts
-        before its gate 0: how a second vehicle flies the same course elsewhere in the world."""
+    def starting_at(self, first: int, start: tuple[float, float, float] | None = None) -> "Track":
+        """The same gates flown from gate ``first`` on (it becomes gate 0), starting at ``start`` (north m, east m,
+        yaw deg, on the ground) or, without one, before that gate as any track starts before its gate 0: how a
+        second vehicle flies the same course elsewhere in the world."""
         if not 0 <= first < len(self.gates):
             raise ValueError(f"first gate {first} is not a gate of this {len(self.gates)}-gate track")
+        if start is not None:
+            n, e, yaw_deg = start
+            return Track(self.gates[first:] + self.gates[:first], self.name, (n, e, 0.0), math.radians(yaw_deg))
         if first == 0:
             return self
         return Track(self.gates[first:] + self.gates[:first], self.name)

@@ -59,3 +59,14 @@ def test_camera_frames_dropped_or_delayed_never_go_back_in_time():
     assert all(out[t] == t for t in out if t < 1.0 or 1.5 <= t < 2.0 or t >= 3.0)
     assert all(out[t] is None for t in out if 2.0 <= t < 2.3)        # nothing newer than 1.933 s yet
     assert all(math.isclose(out[t], t - 0.3, abs_tol=0.07) for t in out if 2.3 <= t < 3.0)
+
+
+def test_the_faults_table_reads_back_as_the_plan(tmp_path):
+    from companion.missionfile import Section
+    from sim_bridge.faults import LinkFault, faults_from_mission, faults_table
+
+    plan = FaultPlan(camera=(ImageFault("occlusion", 3.0, 1.0, seed=7000), ImageFault("delayed", 5.0, 2.0, 7001, 0.25)),
+                     wind=(WindGust(4.0, 2.0, (1.0, -2.0, 0.5)),), gates=(GateMove(2, 6.0, (0.0, 1.0, 0.0), 5.0),),
+                     link=(LinkFault("latency", "up", 1.0, 2.0, 0.2), LinkFault("loss", "both", 9.0, 0.5)))
+    assert faults_from_mission(Section(tmp_path / "m.toml", "faults", faults_table(plan)), seed=7) == plan
+    assert faults_table(FaultPlan()) == {}

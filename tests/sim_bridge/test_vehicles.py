@@ -107,3 +107,18 @@ def test_vehicles_that_touch_both_crash_naming_each_other(tmp_path):
         assert not c.referee.done
     finally:
         bridge.close()
+
+
+def test_a_vehicle_may_start_where_its_table_says(tmp_path):
+    bridge = _bridge(tmp_path, [{"name": "a"}, {"name": "b", "first_gate": 2,
+                                                "start": {"north": 1.0, "east": -2.0, "yaw_deg": 90.0}}])
+    try:
+        b = bridge.vehicles[1]
+        assert np.allclose(b.vehicle.state().pos_ned[:2], [1.0, -2.0], atol=1e-6)
+        assert math.isclose(b.vehicle.state().euler_rpy[2], math.pi / 2, abs_tol=1e-6)
+        assert b.referee.track.gates[0] == bridge.vehicles[0].referee.track.gates[2]
+    finally:
+        bridge.close()
+    with pytest.raises(MissionError, match=r"vehicles\[1\].start.north.*needs north and east"):
+        load_bridge_mission(write_mission(tmp_path / "bad.toml", {"vehicles": [
+            {"name": "a"}, {"name": "b", "first_gate": 1, "start": {"east": 1.0}}]}))
