@@ -178,7 +178,8 @@ class Daemon:
         self._phase: Phase | None = None    # the last phase published
         self.end_reason = ""                # why the mission ends: a pilot End's reason, or "signal"
         self._end_by: End | None = None
-        self._stamp_ns = 0
+        self._stamp_ns = 0                  # sim time of what the companion reports now
+        self._frame_ns = 0                  # the last frame's stamp
         self._next_watchdog = 0.0
         self._watchdog_s = notify.watchdog_interval_s()
         self._referee_pending: list[dict] = []
@@ -190,10 +191,13 @@ class Daemon:
 
     # -- reporting ---------------------------------------------------------------------------------------
     def event(self, text: str, level: str = "INFO") -> None:
-        """Print now; into the flight log from the loop's thread (Rerun's frame time is per thread)."""
+        """Print now; into the flight log from the loop's thread (Rerun's frame time is per thread); a WARN or
+        ERROR also on the status topic (kind "event"), where a campaign sees what noticed a fault."""
         self.out(text)
         with self._plock:
             self._pending.append((text, level))
+        if level in ("WARN", "ERROR") and self.bus is not None:
+            self.bus.status(self._stamp_ns, "event", text, level=level)
 
     def _flush_events(self) -> None:
         """Log what happened since the last frame, on that frame's time (call after set_time)."""
@@ -318,8 +322,12 @@ class Daemon:
                 break
             frame = self.bus.feed.latest(0.05)
             if frame is None:
-                step = self.pilot.no_frame(self.bus.feed.seconds_since_frame())
+                age = self.bus.feed.seconds_since_frame()
+                step = self.pilot.no_frame(age)
                 if step is not None:
+                    # stamped when it happens: the last frame's sim time plus the gap (wall s; the lockstep
+                    # bridge runs a gap in the frames at real time)
+                    self._stamp_ns = self._frame_ns + int(age * 1e9)
                     self._apply(step)
                 self._beat()
                 continue
@@ -333,7 +341,7 @@ class Daemon:
     def _frame(self, header: wire.FrameHeader, image: np.ndarray, t: float) -> None:
         tel = self.link.telemetry()
         self.stats.seen(header.seq)
-        self._stamp_ns = header.stamp_ns
+        self._stamp_ns = self._frame_ns = header.stamp_ns
         try:
             step = self.pilot.frame(image, t, tel.altitude_m, tel.connected, tel.flight_mode)
         except PilotError as e:

@@ -30,7 +30,8 @@ from typing import Callable
 import numpy as np
 
 from companion.gating import Decision, Limits, Thresholds
-from companion.pilot import OFFBOARD_AFTER_S, Command, MissionPilot, PilotRules, Step, as_received, model_decider
+from companion.pilot import (OFFBOARD_AFTER_S, Command, MissionPilot, Phase, PilotRules, Step, as_received,
+                             model_decider)
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import CameraConfig, Randomization, Renderer
 from sim_bridge.expert import ExpertPilot
@@ -100,6 +101,9 @@ class TrialResult:
     #                          the OFFBOARD switch)
     fault_events: list[dict] = field(default_factory=list)   # each fault's start and end, as the bridge reports
     vehicle_events: list[tuple[float, str]] = field(default_factory=list)   # the autopilot's (sim s, text)
+    reactions: list[tuple[float, str]] = field(default_factory=list)   # (sim s, text): the companion's WARN and
+    #                                  ERROR events and its uncertain phase ("gating hold"): a fault's detection
+    log: str = ""                      # SITL: "ok" when the companion's .rrd reads back, else what is wrong
 
 
 def _seed_int(*parts: int) -> int:
@@ -194,6 +198,17 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
         if not ok_why[0]:
             raise RuntimeError(f"in-process trial: {ok_why[1]}")
 
+    reactions: list[tuple[float, str]] = []
+
+    def react(t: float, step: Step) -> None:
+        """What the companion reports (its WARN / ERROR events, its uncertain phase: the gating holds), as
+        the SITL companion reports it on its status topic."""
+        text = next((text for text, level in step.events if level in ("WARN", "ERROR")), None)
+        if text is None and step.phase is Phase.UNCERTAIN:
+            text = "gating hold"
+        if text is not None:
+            reactions.append((t, text))
+
     def link_up(t: float) -> tuple[bool, float]:
         return faults.link_now(t - t_arm, "up") if faults.link else (False, 0.0)
 
@@ -250,6 +265,10 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             deliver(up.due(t))
             if got is None:                     # no frame reaches the companion: its camera timers run
                 step = pilot.no_frame(t - last_frame_t)
+                if step is not None:
+                    react(t, step)
+                    if on_frame is not None:
+                        on_frame(t - t_arm, s, step)
                 if step is None or step.command is Command.SETPOINT:       # MAVSDK streams the last setpoint
                     last_setpoint = step.setpoint if step is not None else last_setpoint
                     if last_setpoint is not None:
@@ -267,6 +286,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             if frame_filter is not None:
                 image = frame_filter(image, t - t_arm)
             step = pilot.frame(image, stamp, altitude_seen)
+            react(t, step)
             if on_frame is not None:
                 on_frame(t - t_arm, s, step)
             frames += step.command is not Command.NONE
@@ -290,7 +310,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
         lap_time_s=_lap_time(gate_times, float(t_start), len(track.gates)),
         reason=str(summ["reason"]), detail=str(summ["reason_detail"]), sim_time_s=float(t - t_arm),
         frames=frames, gate_times_s=gate_times, trajectory=traj, fault_events=fault_events,
-        vehicle_events=list(ap.events))
+        vehicle_events=list(ap.events), reactions=reactions)
 
 
 def trajectory_difference(a: np.ndarray, b: np.ndarray, tol_s: float = 1e-3) -> float:

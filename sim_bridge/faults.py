@@ -259,6 +259,12 @@ class FaultPlan:
     def __bool__(self) -> bool:
         return bool(self.camera or self.wind or self.gates or self.link)
 
+    @property
+    def start_s(self) -> float | None:
+        """When the first fault begins (sim s from arming); None for no fault."""
+        starts = [f.start_s for group in (self.camera, self.wind, self.gates, self.link) for f in group]
+        return min(starts) if starts else None
+
     def link_now(self, t: float, direction: str) -> tuple[bool, float]:
         """(drop, delay_s) for a datagram sent at t (sim s from arming) in direction "up" or "down"."""
         drop, delay = False, 0.0

@@ -176,7 +176,7 @@ class SimVehicle:
         ap.step()
         state = ap.state()
         if self._t_arm is None and ap.armed:
-            self._t_arm = state.time_s
+            self._t_arm = state.time_s - self.vehicle.dt     # the command landed before this step, at its start
         if self._faulty and self._t_arm is not None:
             self._apply_faults(state.time_s)
         return state

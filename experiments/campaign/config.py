@@ -21,7 +21,9 @@ from experiments.inprocess import FlightConfig
 from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
 from sim_bridge.camera import camera_from_mission
+from sim_bridge.faults import FaultPlan, faults_from_mission, faults_table
 from sim_bridge.mission import home_from_mission, params_from_mission
+from sim_bridge.world import make_track
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "missions" / "campaign.toml"
 PILOTS = MODEL_NAMES + ("expert",)
@@ -30,7 +32,8 @@ MODES = ("inprocess", "sitl")
 UNTRAINED = "untrained"
 MAX_THREADS = 64
 TABLES = ("campaign", "flight", "perturbation", "model", "gating", "limits", "failsafe", "params", "camera",
-          "home", "link", "camera_feed", "logging", "lockstep", "dependability")
+          "home", "link", "camera_feed", "logging", "lockstep", "dependability", "faults")
+NO_FAULT = "none"                         # a fault campaign's baseline: the same trials without a fault
 TOP_LEVEL = ("name", "vehicle", "seed")
 
 
@@ -58,6 +61,15 @@ class CampaignConfig:
     dependability: DependabilityConfig = DependabilityConfig()   # the mission file's [dependability] table
     engine: str = "local"                 # where trials run (experiments/pool.py ENGINES): not in the fingerprint
     address: str = ""                     # engine "ray": a cluster's head; "": Ray started on this machine
+    faults: tuple[tuple[str, FaultPlan], ...] = ()   # [faults.NAME] tables: a fault campaign, one folder each
+    fault: tuple[str, FaultPlan] | None = None       # the fault every trial of this (sub-)campaign flies
+    fault_start_s: float | None = None    # a fault campaign's first fault start: the baseline's reactions after
+    #                                       it are its false alarms
+
+    def for_fault(self, name: str, plan: FaultPlan, out: str) -> "CampaignConfig":
+        """One fault's campaign of a fault campaign: every trial flies ``plan``, results in ``out``."""
+        starts = [p.start_s for _, p in self.faults if p]
+        return replace(self, faults=(), fault=(name, plan), out=out, fault_start_s=min(starts, default=None))
 
     def fingerprint(self) -> dict:
         """The settings that change a trial's result (not which trials run, nor where, on which engine or how
@@ -74,7 +86,9 @@ class CampaignConfig:
                                  "image_noise_std": self.image_noise_std},
                 "pipeline": {"setpoint": self.setpoint, "thresholds": asdict(self.thresholds),
                              "limits": asdict(self.limits), "uncertain_for_s": self.uncertain_for_s,
-                             "dependability": dependability_fingerprint(self.dependability)}}
+                             "dependability": dependability_fingerprint(self.dependability)},
+                "fault": None if self.fault is None else {"name": self.fault[0], "start_s": self.fault_start_s,
+                                                           **faults_table(self.fault[1])}}
 
 
 def dependability_fingerprint(d: DependabilityConfig) -> dict:
@@ -196,12 +210,34 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     flight = FlightConfig(f.number("physics_hz", 250.0, 250.0, 2000.0), camera, takeoff or None,
                           offboard_after, comp.limits.max_gates, time_limit, params, home)
     pt = top.sub("perturbation", ("start_position_m", "start_yaw_deg", "image_noise_std"))
+    faults = _fault_cases(top.sub("faults"))
     return CampaignConfig(
         str(path), models, levels, seeds, trials, mode, workers, weights, ece, out, flight,
         pt.number("start_position_m", 0.3, 0.0, 2.0), pt.number("start_yaw_deg", 5.0, 0.0, 45.0),
         pt.number("image_noise_std", 4.0, 0.0, 100.0), comp.model.setpoint, comp.gating, comp.limits.command,
         comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads, comp.dependability,
-        engine, address)
+        engine, address, faults)
+
+
+def _fault_cases(sec: Section) -> tuple[tuple[str, FaultPlan], ...]:
+    """[faults.NAME] tables, each a mission's [faults] table (camera, wind, gate, link lists): a fault campaign
+    flies every trial once per case; [faults.none] (empty) is the baseline. Seeded per trial when flown."""
+    cases = []
+    for name, table in sec.table.items():
+        if not isinstance(table, dict):
+            raise sec.error(name, "must be a table [faults.NAME] of camera / wind / gate / link lists")
+        if not name.replace("_", "").replace("-", "").isalnum():
+            raise sec.error(name, "a fault case's name must be letters, digits, '_' or '-' (it names a folder)")
+        plan = faults_from_mission(sec.sub(name), 0)
+        n_gates = len(make_track(LEVELS[0]).gates)           # every level's tracks have as many
+        for m in plan.gates:
+            if m.gate >= n_gates:
+                raise sec.error(f"{name}.gate", f"gate {m.gate} is not a gate of the campaign's {n_gates}-gate "
+                                                "tracks")
+        if name == NO_FAULT and plan:
+            raise sec.error(name, f"[faults.{NO_FAULT}] is the baseline: it must be empty")
+        cases.append((name, plan))
+    return tuple(cases)
 
 
 def config_from_args(args: argparse.Namespace) -> CampaignConfig:

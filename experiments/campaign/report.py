@@ -368,3 +368,37 @@ def write_results(rows: list[dict], out: Path, cfg: CampaignConfig, ece_path: st
     md = out / "results.md"
     md.write_text(results_markdown(rows, ece, cfg, [p.name for p in figures], out))
     return [out / "trials.csv", md, *figures]
+
+
+def _share(n: int, of: int) -> str:
+    return f"{n}/{of}" if of else "-"
+
+
+def fault_markdown(cases: list[tuple[str, list[dict]]], cfg: CampaignConfig) -> str:
+    """The fault campaign's table: per fault case, of its trials, how many survived (no crash: the vehicle ends
+    hovering, holding or landed), were detected (by what first, how long after the fault began), the gates
+    passed, and, in SITL, how many flight logs read back complete."""
+    lines = [f"# Fault campaign: {', '.join(cfg.models)}, levels {', '.join(map(str, cfg.levels))}, "
+             f"seeds {', '.join(map(str, cfg.seeds))}, {cfg.trials} trial(s) each, {cfg.mode}", "",
+             "Each case flies every trial with its [faults.NAME] (sim time from arming); its own results.md is in "
+             "the folder of its name. Survived: no crash. Detected: a WARN/ERROR of the companion, its gating "
+             "holding, or an autopilot failsafe at or after the fault's start; for `none` (no fault) the same "
+             "reactions after the cases' first fault start, i.e. how often the pipeline reacts anyway. Log: the "
+             "companion's .rrd read back (SITL only).", "",
+             "| fault | trials | survived | detected | first noticed by | delay s (median) | gates passed (mean) "
+             "| log complete |", "|---|---|---|---|---|---|---|---|"]
+    for name, rows in cases:
+        n = len(rows)
+        survived = sum(r["reason"] != "crash" for r in rows)
+        hit = [r for r in rows if r.get("detected_by")]
+        by: dict[str, int] = {}
+        for r in hit:
+            by[r["detected_by"]] = by.get(r["detected_by"], 0) + 1
+        first = ", ".join(f"{k} ({v})" for k, v in sorted(by.items(), key=lambda kv: -kv[1])[:3]) or "-"
+        delay = f"{np.median([float(r['detect_s']) for r in hit]):.2f}" if hit else "-"
+        gates = f"{np.mean([int(r['gates_passed']) for r in rows]):.2f}" if rows else "-"
+        logs = [r for r in rows if r.get("log")]
+        log = _share(sum(r["log"] == "ok" for r in logs), len(logs)) if logs else "n/a (in-process)"
+        lines.append(f"| {name} | {n} | {_share(survived, n)} | {_share(len(hit), n)} | {first} | {delay} "
+                     f"| {gates} | {log} |")
+    return "\n".join(lines) + "\n"

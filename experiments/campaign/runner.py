@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from experiments.campaign.config import CampaignConfig
-from experiments.campaign.report import write_results
+from experiments.campaign.report import fault_markdown, write_results
 from experiments.campaign.trial import CSV_FIELDS, fly_campaign_trial, keep_files, navigation_model
 from experiments.pool import check_settings, map_unordered
 from models.navigation import set_threads
@@ -130,10 +130,33 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
     old = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     try:
         with FolderLock(out):
-            return _run_campaign(cfg, out, progress)
+            if not cfg.faults:
+                return _run_campaign(cfg, out, progress)
+            return _run_fault_campaign(cfg, out, progress)
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old)
+
+
+def _run_fault_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
+    """Every [faults.NAME] case as its own campaign in out/NAME (resumable each), then out/results.md: the
+    per-fault table."""
+    total: dict = {"flown": 0, "skipped": 0, "rows": 0, "workers": 0, "wall_s": 0.0, "paths": []}
+    cases = []
+    for name, plan in cfg.faults:
+        sub = cfg.for_fault(name, plan, str(out / name))
+        (out / name).mkdir(exist_ok=True)
+        res = _run_campaign(sub, out / name, progress)
+        for k in ("flown", "skipped", "rows", "wall_s"):
+            total[k] += res[k]
+        total["workers"] = max(total["workers"], res["workers"])
+        cases.append((name, read_trials(out / name / "trials.csv")))
+    md = out / "results.md"
+    tmp = md.with_suffix(".tmp")
+    tmp.write_text(fault_markdown(cases, cfg))
+    os.replace(tmp, md)
+    total["paths"] = [md] + [out / name / "results.md" for name, _ in cfg.faults]
+    return total
 
 
 def _run_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
@@ -151,7 +174,8 @@ def _run_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
     n_workers = workers_for(cfg, len(todo))
     if n_workers == 1:
         set_threads(cfg.threads)                    # the trials run here, as a worker would run them
-    bar = tqdm(total=len(todo), desc="campaign", unit="trial", disable=not progress or not todo,
+    bar = tqdm(total=len(todo), desc=cfg.fault[0] if cfg.fault else "campaign", unit="trial",
+               disable=not progress or not todo,
                file=sys.stderr, dynamic_ncols=True)
     t0 = time.perf_counter()
     with open(csv_path, "a", newline="") as f:

@@ -26,6 +26,7 @@ from experiments.inprocess import TrialResult, _lap_time, noise_camera, perturba
 from experiments.processes import ROOT, Process, free_port
 from experiments.recorder import FlightRecorder
 from sim_bridge.camera import camera_table
+from sim_bridge.faults import faults_table
 from sim_bridge.referee import Referee
 
 SITL_VEHICLE = "f450"
@@ -33,6 +34,7 @@ SITL_LOCKSTEP_TIMEOUT_S = 10.0    # wall s per ack: generous, since a timeout st
 SITL_START_TIMEOUT_S = 60.0       # wall s for the bridge to be ready and the companion to take off
 SETTLE_S = 0.3                    # wall s for the last pose and ack to reach the recorder once decided
 REFEREE_ENDS = ("referee", "max_gates")   # companion mission ends that the referee's summary decides
+PILOT_ENDS = ("uncertain", "safe_stop", "camera_lost")   # companion.pilot End reasons that end a trial early
 
 
 def sitl_workdir(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> Path:
@@ -79,6 +81,8 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
     }
     if cfg.weights and cfg.weights != UNTRAINED:
         doc["model"]["weights"] = cfg.weights
+    if cfg.fault is not None and cfg.fault[1]:
+        doc["faults"] = faults_table(cfg.fault[1])    # seeded by the bridge from the mission seed, as in-process
     return doc
 
 
@@ -152,8 +156,8 @@ def _sitl_end(mission_end: dict | None, summary: dict | None, t_stop: float | No
     why = str(mission_end.get("reason", "")) if mission_end is not None else ""
     if why.startswith("max_duration") or t_stop is None or t_stop >= t_limit:
         return t_limit, "time_limit", ""
-    if why == "uncertain":
-        return t_stop, "uncertain", ""
+    if why in PILOT_ENDS:                               # the companion's own rules, as in-process names them
+        return t_stop, why, ""
     raise RuntimeError(f"SITL trial: the companion ended for {why or 'no stated reason'!r}:\n{comp_out[-3000:]}")
 
 
@@ -190,9 +194,14 @@ def fly_trial_sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial
     try:
         comp_out = _fly_processes(mission, workdir, recorder, timeout_s)
         events, ref, traj = recorder.vehicle_events(), recorder.referee_events(), recorder.trajectory()
-        mission_end, summary = recorder.mission_end(), recorder.summary()
+        mission_end, summary, status = recorder.mission_end(), recorder.summary(), recorder.companion_status()
     finally:
         recorder.close()
+    reactions = [(d["stamp_ns"] / 1e9, str(d.get("text", ""))) for d in status
+                 if d.get("kind") == "event" and not str(d.get("text", "")).startswith("referee:")]   # not its echo
+    reactions += [(d["stamp_ns"] / 1e9, "gating hold") for d in status
+                  if d.get("kind") == "phase" and d.get("phase") == "uncertain"]
+    logs = [d.get("path", "") for d in status if d.get("kind") == "flight_log"]
 
     t_arm = next((t for t, e in events if e == "armed"), None)
     if t_arm is None:
@@ -210,7 +219,20 @@ def fly_trial_sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial
         mean_speed_mps=float(summary["mean_speed_mps"]),
         lap_time_s=_lap_time(gate_times, t_start, len(track.gates)), reason=reason,
         detail=detail or str(summary.get("reason_detail", "")), sim_time_s=t_end - t_arm,
-        frames=int(np.isfinite(traj[:, 5]).sum()), gate_times_s=gate_times, trajectory=traj)
+        frames=int(np.isfinite(traj[:, 5]).sum()), gate_times_s=gate_times, trajectory=traj,
+        fault_events=[e for e in ref if e.get("kind") == "fault"], vehicle_events=events, reactions=reactions,
+        log=log_readable(logs[-1]) if logs else "no log reported")
+
+
+def log_readable(path: str | Path) -> str:
+    """"ok" when the flight's .rrd reads back to its end with frames in it, else what is wrong."""
+    import rerun as rr
+
+    try:
+        chunks = [c for c in rr.chunk.RrdReader(str(path)).stream().to_chunks() if not c.is_static]
+    except Exception as e:                       # noqa: BLE001 - whatever the reader says is the finding
+        return f"unreadable: {type(e).__name__}: {e}"[:200]
+    return "ok" if chunks else "no frames"
 
 
 def _replayed_summary(track, max_gates: int, traj: np.ndarray, t_end: float, reason: str) -> dict:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 from pathlib import Path
 
@@ -18,11 +19,12 @@ from companion.dependability.risk import CRITICAL
 from companion.pilot import PilotRules
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
 from experiments.inprocess import expert_pilot, flight_rules, fly_trial, model_pilot, perturbation
+from sim_bridge.faults import FaultPlan, seeded
 from sim_bridge.world import make_track
 
 CSV_FIELDS = ("model", "level", "seed", "trial", "gates_passed", "laps", "time_s", "mean_speed_mps", "lap_time_s",
               "reason", "detail", "sim_time_s", "frames", "holds", "slows", "interventions", "peak_risk", "wall_s",
-              "threads", "mode", "weights")
+              "threads", "mode", "weights", "fault", "detected_by", "detect_s", "log")
 KEY_FIELDS = ("model", "level", "seed", "trial")
 TRAJECTORY_DIR = "trajectories"           # in the results folder: one .npy per trial, for the top views
 RISK_DIR = "risk"                         # in the results folder: one .npy per in-process trial flown with the
@@ -99,12 +101,19 @@ def framework(config, model: str, rate_hz: float, altitude_band):
     return Dependability(config, loaded.monitors, loaded.risk)
 
 
+def trial_faults(cfg: CampaignConfig, pert_seed: int) -> FaultPlan:
+    """The fault plan a trial flies (none outside a fault campaign), seeded as the SITL bridge seeds its
+    mission's: from the trial's seed."""
+    return seeded(cfg.fault[1], pert_seed) if cfg.fault is not None else FaultPlan()
+
+
 def fly_trial_inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, on_frame=None):
     """(TrialResult, pilot) of one trial flown in this process; ``on_frame`` as ``inprocess.fly_trial``'s."""
 
     pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
     pilot = trial_pilot(cfg, model, level, seed, trial)
-    return fly_trial(trial_track(level, seed), pilot, cfg.flight, pert, on_frame=on_frame), pilot
+    return fly_trial(trial_track(level, seed), pilot, cfg.flight, pert, on_frame=on_frame,
+                     faults=trial_faults(cfg, pert.seed)), pilot
 
 
 class RiskRecorder:
@@ -123,6 +132,29 @@ class RiskRecorder:
 
     def array(self) -> np.ndarray:
         return np.asarray(self.rows, dtype=np.float32).reshape(-1, len(RISK_COLUMNS))
+
+
+def detection(r, nominal_start_s: float | None = None) -> tuple[str, str]:
+    """(what reacted first, seconds after the fault began) from a TrialResult's fault events and reactions
+    (the companion's, the autopilot's failsafes); ("", "") without a reaction after it. Without a fault
+    (a fault campaign's baseline) from ``nominal_start_s`` after arming: a reaction then is a false alarm."""
+    start = next((e["stamp_s"] for e in r.fault_events if e.get("state") == "start"), None)
+    if start is None and nominal_start_s is not None and len(r.trajectory):
+        start = float(r.trajectory[0, 0]) + nominal_start_s       # the first frame: arming
+    if start is None:
+        return "", ""
+    failsafes = [(t, text) for t, text in r.vehicle_events if text.startswith("failsafe")]
+    after = sorted((t, text) for t, text in r.reactions + failsafes if t >= start - 1e-9)
+    if not after:
+        return "", ""
+    t, text = after[0]
+    return _reaction_name(text), f"{t - start:.3f}"
+
+
+def _reaction_name(text: str) -> str:
+    """"camera stale: no valid frame for 0.53 s -> hover" -> "camera stale"; numbers and details dropped."""
+    head = re.split(r":| \(| for | -> ", text, maxsplit=1)[0].strip()
+    return head or text
 
 
 def trajectory_path(out: str | Path, model: str, level: int, seed: int, trial: int) -> Path:
@@ -176,6 +208,8 @@ def fly_campaign_trial(cfg: CampaignConfig, model: str, level: int, seed: int,
         if fw is not None:
             files[risk_path(cfg.out, model, level, seed, trial)] = recorder.array()
     files[trajectory_path(cfg.out, model, level, seed, trial)] = r.trajectory   # [K, 9], inprocess.TRAJECTORY_COLUMNS
+    detected_by, detect_s = detection(r, cfg.fault_start_s) if cfg.fault is not None else ("", "")
+    log = r.log if cfg.mode == "sitl" else ""
     row = {"model": model, "level": level, "seed": seed, "trial": trial, "gates_passed": r.gates_passed,
            "laps": r.laps, "time_s": f"{r.time_s:.3f}", "mean_speed_mps": f"{r.mean_speed_mps:.3f}",
            "lap_time_s": "" if math.isnan(r.lap_time_s) else f"{r.lap_time_s:.3f}", "reason": r.reason,
@@ -184,7 +218,8 @@ def fly_campaign_trial(cfg: CampaignConfig, model: str, level: int, seed: int,
            "interventions": "" if fw is None else fw.interventions,
            "peak_risk": "" if fw is None else f"{fw.peak_risk:.4f}",
            "wall_s": f"{time.perf_counter() - t0:.2f}", "threads": threads, "mode": cfg.mode,
-           "weights": cfg.weights or "shipped"}
+           "weights": cfg.weights or "shipped", "fault": cfg.fault[0] if cfg.fault is not None else "",
+           "detected_by": detected_by, "detect_s": detect_s, "log": log}
     return row, files
 
 

@@ -244,6 +244,8 @@ def fake_bridge(samples) -> Bridge:
     v.companions, v.companion_seen = 1, True
     v.ack_rejects = wire.Rejects("lockstep: ack", b.log)
     v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0])
+    v.endpoint = SimpleNamespace(link_busy=lambda: False)
+    v._published, v._frame_period = True, 1 / 15
     b.vehicles, b.ack_rejects, b._acks = [v], v.ack_rejects, v.acks
     b._acked_once, b._left = True, set()
     b.lockstep_timeouts = 0

@@ -291,3 +291,47 @@ def test_mission_table_writers_round_trip_through_the_readers(tmp_path):
     for cam in (CameraConfig(), CameraConfig(96, 72, 75.0, 30.0, noisy), CameraConfig(randomization=Randomization())):
         path = write_mission(tmp_path / "camera.toml", {"camera": camera_table(cam)})
         assert camera_from_mission(Section(path, "camera", load_toml(path)["camera"])) == cam
+
+
+def test_a_fault_campaign_flies_each_case_and_tabulates_survival_and_detection(tmp_path, capsys):
+    """[faults.NAME] cases (in-process, the expert, which sees ground truth, so only what reaches the companion
+    matters): dropped frames are noticed by the camera-stale rule 0.5 s in, a lost uplink by PX4's offboard
+    failsafe after COM_OF_LOSS_T; each case in its own folder, the per-fault table at the top."""
+    doc = {"name": "faults",
+           "campaign": {"models": ["expert"], "levels": [1], "seeds": [0], "trials": 1, "weights": "untrained",
+                        "out": str(tmp_path / "out")},
+           "limits": {"max_gates": 3, "max_duration_s": 30.0},
+           "faults": {"none": {}, "dropped": {"camera": [{"kind": "dropped", "start_s": 8.0, "duration_s": 1.0}]},
+                      "uplink": {"link": [{"kind": "loss", "direction": "up", "start_s": 8.0, "duration_s": 2.0}]}}}
+    path = write_mission(tmp_path / "faults.toml", doc)
+    assert cp.main(["--config", str(path), "--workers", "1", "--no-progress"]) == 0
+    out = tmp_path / "out"
+    rows = {name: rows_of(out / name / "trials.csv")[0] for name in ("none", "dropped", "uplink")}
+    assert rows["none"]["fault"] == "none" and rows["none"]["detected_by"] == "" and rows["none"]["gates_passed"] == "3"
+    assert rows["dropped"]["detected_by"] == "camera stale"
+    assert 0.45 <= float(rows["dropped"]["detect_s"]) <= 0.6, rows["dropped"]
+    assert rows["uplink"]["detected_by"] == "failsafe" and 0.9 <= float(rows["uplink"]["detect_s"]) <= 1.2
+    md = (out / "results.md").read_text()
+    assert "| fault | trials | survived | detected | first noticed by |" in md
+    assert "| dropped | 1 | 1/1 | 1/1 | camera stale (1) |" in md and "| uplink | 1 |" in md
+    assert (out / "dropped" / "results.md").is_file() and (out / "uplink" / "campaign.json").is_file()
+    capsys.readouterr()
+    assert cp.main(["--config", str(path), "--workers", "1", "--no-progress"]) == 0      # resumes: nothing left
+    assert "0 trials flown, 3 already done" in capsys.readouterr().out
+    with pytest.raises(MissionError, match=r"faults.none.*baseline"):
+        cp.load_campaign(write_mission(tmp_path / "bad.toml", {"faults": {"none": {"wind": [{"north_mps": 3.0}]}}}))
+
+
+def test_the_shipped_fault_campaign_names_every_fault_kind():
+    from pathlib import Path
+
+    from sim_bridge.faults import CAMERA_FAULTS
+
+    cfg = cp.load_campaign(Path(__file__).resolve().parents[2] / "missions" / "faults.toml")
+    plans = dict(cfg.faults)
+    assert next(iter(plans)) == "none" and not plans["none"] and cfg.dependability.enabled
+    kinds = {f.kind for p in plans.values() for f in p.camera} | {f"link_{f.kind}" for p in plans.values()
+                                                                     for f in p.link}
+    assert {"blackout", "freeze", "noise_burst", "occlusion", "dropped", "delayed", "link_loss",
+            "link_latency"} <= kinds and kinds - {"link_loss", "link_latency"} <= set(CAMERA_FAULTS)
+    assert any(p.wind for p in plans.values()) and any(p.gates for p in plans.values())

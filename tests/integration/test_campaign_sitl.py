@@ -130,3 +130,23 @@ def test_sitl_refuses_what_it_cannot_fly_before_flying(tmp_path, capsys):
     cfg = cp.load_campaign(path)
     with pytest.raises(ValueError, match=re.escape("offboard_after_s must be the companion's 6 s")):
         cp.fly_trial_sitl(cfg, MODEL, LEVEL, SEED, TRIAL, tmp_path / "w")
+
+
+@pytest.mark.timeout(240)
+def test_world_and_camera_faults_fly_alike_in_process_and_in_sitl(tmp_path, one_torch_thread):
+    """A fault case (a noise burst on the camera, a gust, a moved gate) flown in both modes: the same fault
+    events at the same sim times, and the same flight within the agreement tolerance."""
+    from sim_bridge.faults import FaultPlan, GateMove, ImageFault, WindGust
+
+    plan = FaultPlan(camera=(ImageFault("noise_burst", 7.0, 1.0),), wind=(WindGust(7.5, 2.0, (0.0, 6.0, 0.0)),),
+                     gates=(GateMove(2, 8.0, (0.0, 0.4, 0.0)),))
+    cfg = cp.load_campaign(campaign_file(tmp_path)).for_fault("mixed", plan, str(tmp_path / "out"))
+    a, _ = cp.fly_trial_inprocess(cfg, MODEL, LEVEL, SEED, TRIAL)
+    b = cp.fly_trial_sitl(cfg, MODEL, LEVEL, SEED, TRIAL, tmp_path / "sitl")
+    seen = [[(e["fault"], e["state"], round(e["stamp_s"], 3)) for e in r.fault_events] for r in (a, b)]
+    assert len(seen[0]) == 5 and seen[0] == seen[1], seen
+    assert a.reason == b.reason and abs(a.gates_passed - b.gates_passed) <= 1, (a.reason, b.reason)
+    rms = trajectory_difference(a.trajectory, b.trajectory)
+    print(f"faults: gates {a.gates_passed}/{b.gates_passed}, reason {a.reason}/{b.reason}, RMS {rms:.4f} m")
+    assert rms < TOLERANCE_M, rms
+    assert b.log == "ok"
