@@ -209,8 +209,9 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
         if text is not None:
             reactions.append((t, text))
 
-    def link_up(t: float) -> tuple[bool, float]:
-        return faults.link_now(t - t_arm, "up") if faults.link else (False, 0.0)
+    def link(t: float, direction: str) -> tuple[bool, float]:
+        """(drop, delay_s) of the MAVLink link in ``direction`` at sim time t ([faults.link])."""
+        return faults.link_now(t - t_arm, direction) if faults.link else (False, 0.0)
 
     def deliver(items: list) -> None:
         """Setpoints (and the OFFBOARD switch) reaching the autopilot, in the order they were sent."""
@@ -259,8 +260,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             # the renderer's noise and the model's sampling then stay in step with SITL.
             image = renderer.render(s.pos_ned, s.quat_wxyz)
             got = world_faults.camera_frame(t - t_arm, t, image) if world_faults is not None else (t, image)
-            link = faults.link_now(t - t_arm, "down") if faults.link else (False, 0.0)
-            arrived = down.send(t, -float(s.pos_ned[2]), *link)
+            arrived = down.send(t, -float(s.pos_ned[2]), *link(t, "down"))
             altitude_seen = arrived[-1] if arrived else altitude_seen
             deliver(up.due(t))
             if got is None:                     # no frame reaches the companion: its camera timers run
@@ -272,7 +272,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
                 if step is None or step.command is Command.SETPOINT:       # MAVSDK streams the last setpoint
                     last_setpoint = step.setpoint if step is not None else last_setpoint
                     if last_setpoint is not None:
-                        deliver(up.send(t, (last_setpoint, False), *link_up(t)))
+                        deliver(up.send(t, (last_setpoint, False), *link(t, "up")))
                 elif step.command is Command.STOP_OFFBOARD:
                     command(ap.hold())
                     last_setpoint = None
@@ -297,7 +297,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
                 rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *(math.nan,) * 4))
                 continue
             last_setpoint = step.setpoint
-            deliver(up.send(t, (step.setpoint, step.command is Command.START_OFFBOARD), *link_up(t)))
+            deliver(up.send(t, (step.setpoint, step.command is Command.START_OFFBOARD), *link(t, "up")))
             rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *step.setpoint))
 
     final = referee.summary(t)

@@ -11,8 +11,10 @@ Until every vehicle's companion has acked once, the world waits at t = 0.
 A lockstep companion holds a Zenoh liveliness token (``wire.lockstep_token_key``); when a MAVLink client arms
 a vehicle while none of its own is present (a plain MAVSDK script, a ground station), the clock leaves lockstep
 for real time and says so, since nobody would ever ack that vehicle's frames.
-The mission's [faults] windows (sim_bridge/faults.py) change the frames published, by sim time from arming;
-each start and end is a "fault" event on the referee topic (so in the companion's .rrd too).
+The mission's [faults] (sim_bridge/faults.py: camera, wind, moved gates, MAVLink link) act on each vehicle by
+sim time from arming (sim_vehicle.py); each start and end is a "fault" event on the referee topic (so in the
+companion's .rrd too). While a vehicle's frames are dropped, its "ack" comes a frame period of wall time later,
+so the lockstep clock runs that gap at real time.
 Zenoh carries, per vehicle, the camera, the pose, the referee's events and the bridge's status: "ready" once
 the links are open, then the autopilot's events ("armed", "mode OFFBOARD", ...), which the console shows too.
 """

@@ -75,10 +75,7 @@ class ImageFault:
             raise ValueError(f"camera fault kind must be one of {CAMERA_FAULTS}, got {self.kind!r}")
         if not (math.isfinite(self.delay_s) and self.delay_s >= 0):
             raise ValueError(f"camera fault delay_s must be a finite number >= 0, got {self.delay_s!r}")
-        for k in ("start_s", "duration_s"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"image fault {k} must be a finite number >= 0, got {v!r}")
+        _window("camera fault", self.start_s, self.duration_s)
 
     def active(self, t: float) -> bool:
         return self.start_s <= t < self.start_s + self.duration_s
