@@ -444,6 +444,11 @@ class Daemon:
 
         if self.link is None or not self._commanded:
             return
+        if action == "none":                  # PX4 (a failsafe) or an operator has the vehicle: leave it be
+            if self.deadline is not None:
+                self.deadline.disarm()
+            self.offboard = False
+            return
         try:
             if self.offboard:
                 self._stop_offboard()

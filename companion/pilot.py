@@ -17,7 +17,9 @@ Phases:
   and its failsafe ends the mission (reason "safe_stop"); the gating's uncertain rule still applies.
 - HELD: offboard was stopped (the camera was lost and its failsafe is Hold, or the vehicle left offboard during
   a link loss); the next frame restarts offboard without waiting for the take-off.
-- ENDED: the mission is over; ``Step.end`` said why and what to do (hold, land, return).
+- ENDED: the mission is over; ``Step.end`` said why and what to do (hold, land, return, or "none" when the
+  vehicle left OFFBOARD by itself while the link stayed up: a PX4 failsafe or an operator has it, and the
+  companion does not take it back).
 """
 from __future__ import annotations
 
@@ -86,8 +88,9 @@ class PilotRules:
 
 @dataclass(frozen=True)
 class End:
-    reason: str       # "uncertain" | "safe_stop" | "max_duration" | "max_gates" | "referee" | "camera_lost"
-    action: str       # one of END_ACTIONS
+    reason: str       # "uncertain" | "safe_stop" | "max_duration" | "max_gates" | "referee" | "camera_lost" |
+    #                   "left_offboard"
+    action: str       # one of END_ACTIONS, or "none": the vehicle is not ours to command any more
     text: str
 
 
@@ -149,6 +152,7 @@ class MissionPilot:
         self._uncertain_since: float | None = None
         self._hover_sent = False
         self._link_was_up = True
+        self._seen_offboard = False                # telemetry has shown OFFBOARD since we last started it
         self.gates_passed = 0
         self.verdicts = {"pass": 0, "slow": 0, "hold": 0}
 
@@ -169,6 +173,11 @@ class MissionPilot:
         self._hover_sent = False
         if self.phase is Phase.ENDED:
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, tuple(events))
+        left = self._left_offboard(connected, flight_mode)
+        if left is not None:
+            self.phase = Phase.ENDED
+            return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (left.text, "ERROR")),
+                        left)
         if self.phase in (Phase.TAKEOFF, Phase.HELD):
             if not self._takeoff_done(t, alt):
                 decision = Decision(HOVER.copy(), "hold", ("take-off phase: no setpoint sent",))
@@ -176,6 +185,7 @@ class MissionPilot:
             command = Command.START_OFFBOARD
             events.append((f"{self._why_offboard}: offboard", "INFO"))
             self.phase = Phase.OFFBOARD
+            self._seen_offboard = False
         else:
             command = Command.SETPOINT
         end = self._uncertain(decision, t, events)       # the gating's own rule, framework or not
@@ -258,6 +268,19 @@ class MissionPilot:
             self.phase, self._why_offboard = Phase.HELD, "link back"
             return [(f"link back with the vehicle in {flight_mode}: restarting offboard", "WARN")]
         return []
+
+    def _left_offboard(self, connected: bool, flight_mode: str | None) -> End | None:
+        """The vehicle left OFFBOARD by itself while the link stayed up (a PX4 failsafe, an operator taking
+        over): not ours to take back, so the mission ends and the vehicle stays in what PX4 chose."""
+        if not self.offboard or flight_mode is None or not connected:
+            return None
+        if flight_mode == "OFFBOARD":
+            self._seen_offboard = True
+            return None
+        if not self._seen_offboard:               # not yet in offboard since we started it
+            return None
+        return End("left_offboard", "none", f"vehicle left offboard by itself (now {flight_mode}): mission ends, "
+                                            "the vehicle stays in its mode")
 
     def pipeline_stalled(self) -> None:
         """The daemon's pipeline deadline stopped offboard (Hold) while no decision came: the next frame restarts

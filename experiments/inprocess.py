@@ -42,6 +42,8 @@ from sim_bridge.setpoints import VelocityBody
 from sim_bridge.vehicle import F450, Home, VehicleState
 from sim_bridge.world import Track, validate_track
 
+MAVSDK_MODES = {Mode.AUTO_LOITER: "HOLD", Mode.AUTO_TAKEOFF: "TAKEOFF", Mode.AUTO_LAND: "LAND",   # the names
+                Mode.AUTO_RTL: "RETURN_TO_LAUNCH", Mode.AUTO_READY: "READY", Mode.AUTO_MISSION: "MISSION"}  # it shows
 TRAJECTORY_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "yaw_rad", "vx_sp", "vy_sp", "vz_sp", "yaw_rate_sp")
 
 
@@ -179,7 +181,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     world_faults = FlightFaults(faults, track) if faults else None
     fault_events: list[dict] = []
     up, down = DelayLine(), DelayLine()     # MAVLink in each direction, as the bridge's endpoint runs it
-    altitude_seen: float | None = None      # the companion's telemetry
+    telemetry: tuple[float | None, str | None] = (None, None)    # altitude and flight mode, as the companion has them
     last_frame_t = 0.0                      # stamp of the last frame the companion got
     last_setpoint: list[float] | None = None
     if hasattr(pilot.decide, "bind"):
@@ -260,8 +262,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             # the renderer's noise and the model's sampling then stay in step with SITL.
             image = renderer.render(s.pos_ned, s.quat_wxyz)
             got = world_faults.camera_frame(t - t_arm, t, image) if world_faults is not None else (t, image)
-            arrived = down.send(t, -float(s.pos_ned[2]), *link(t, "down"))
-            altitude_seen = arrived[-1] if arrived else altitude_seen
+            arrived = down.send(t, (-float(s.pos_ned[2]), MAVSDK_MODES.get(ap.mode, ap.mode.name)), *link(t, "down"))
+            telemetry = arrived[-1] if arrived else telemetry
             deliver(up.due(t))
             if got is None:                     # no frame reaches the companion: its camera timers run
                 step = pilot.no_frame(t - last_frame_t)
@@ -285,7 +287,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             last_frame_t = stamp
             if frame_filter is not None:
                 image = frame_filter(image, t - t_arm)
-            step = pilot.frame(image, stamp, altitude_seen)
+            step = pilot.frame(image, stamp, telemetry[0], flight_mode=telemetry[1])
             react(t, step)
             if on_frame is not None:
                 on_frame(t - t_arm, s, step)

@@ -27,6 +27,7 @@ from experiments.campaign.runner import FolderLock, read_trials, run_campaign, t
 from experiments.campaign.sitl import check_sitl, fly_trial_sitl, sitl_workdir, trial_mission
 from experiments.campaign.trial import (
                                          CSV_FIELDS,
+                                         detection,
                                          fly_trial_inprocess,
                                          navigation_model,
                                          run_trial,
@@ -35,7 +36,7 @@ from experiments.campaign.trial import (
 )
 
 __all__ = ["CSV_FIELDS", "LEVELS", "MODES", "PILOTS", "UNTRAINED", "CampaignConfig", "FolderLock", "add_arguments",
-           "check_models", "check_sitl", "config_from_args", "find_ece", "fly_trial_inprocess", "fly_trial_sitl",
+           "check_models", "check_sitl", "config_from_args", "detection", "find_ece", "fly_trial_inprocess", "fly_trial_sitl",
            "gates_png", "load_campaign", "main", "navigation_model", "read_trials", "results_markdown", "run",
            "run_campaign", "run_trial", "sitl_workdir", "summarize", "trial_keys", "trial_mission", "trial_pilot",
            "trial_track", "workers_for", "write_results"]

@@ -140,3 +140,25 @@ def test_rules_are_validated():
         PilotRules(uncertain_action="rtl")
     with pytest.raises(ValueError, match="max_duration_s"):
         PilotRules(max_duration_s=math.inf)
+
+
+def test_a_vehicle_leaving_offboard_by_itself_ends_the_mission_without_commanding_it():
+    """A PX4 failsafe or an operator switching mode while the link is up: the vehicle is not ours to take
+    back. Telemetry that has not shown OFFBOARD yet after our switch (it lags) does not count; a link loss is
+    the link rule's (restart once it is back), not this one's."""
+    p = MissionPilot(PilotRules(takeoff_altitude_m=2.5), Script())
+    t = airborne(p)
+    lagging = p.frame(IMAGE, t + 0.07, 2.5, True, "HOLD")           # still the take-off's mode in telemetry
+    assert lagging.end is None and lagging.command is Command.SETPOINT
+    p.frame(IMAGE, t + 0.13, 2.5, True, "OFFBOARD")
+    gone = p.frame(IMAGE, t + 0.2, 2.5, True, "HOLD")
+    assert gone.end is not None and gone.end.reason == "left_offboard" and gone.end.action == "none"
+    assert gone.command is Command.NONE and gone.phase is Phase.ENDED
+    assert any(level == "ERROR" and "left offboard" in text for text, level in gone.events)
+
+    q = MissionPilot(PilotRules(takeoff_altitude_m=2.5), Script())
+    t = airborne(q)
+    q.frame(IMAGE, t + 0.07, 2.5, True, "OFFBOARD")
+    assert q.frame(IMAGE, t + 0.13, 2.5, False, "HOLD").end is None      # link down: nothing to conclude
+    back = q.frame(IMAGE, t + 0.2, 2.5, True, "HOLD")
+    assert back.end is None and back.command is Command.START_OFFBOARD   # link back: offboard again

@@ -165,7 +165,8 @@ def test_world_faults_fly_in_process_as_the_bridge_runs_them():
 
 def test_link_faults_drop_or_hold_setpoints_in_process_as_the_endpoint_does():
     """[[faults.link]] in-process: 2 s of lost uplink outlasts COM_OF_LOSS_T (1 s), so the autopilot's failsafe
-    holds and the trial times out on the next gate; 0.3 s of uplink latency flies on, on another path."""
+    holds, and the companion, seeing the vehicle leave offboard by itself, ends its mission there; 0.3 s of
+    uplink latency flies on, on another path."""
     from sim_bridge.faults import FaultPlan, LinkFault
 
     track = make_track("circle")
@@ -177,8 +178,11 @@ def test_link_faults_drop_or_hold_setpoints_in_process_as_the_endpoint_does():
 
     calm = fly()
     lost = fly(LinkFault("loss", "up", 8.0, 2.0))
-    assert calm.gates_passed == 4 and lost.gates_passed < 4 and lost.reason == "miss", (lost.reason, lost.detail)
-    assert [(e["fault"], e["state"]) for e in lost.fault_events] == [("link_loss", "start"), ("link_loss", "end")]
+    assert calm.gates_passed == 4 and lost.gates_passed < 4 and lost.reason == "left_offboard", lost.reason
+    failsafe = next(t for t, text in lost.vehicle_events if text.startswith("failsafe"))
+    assert [text.split(" (")[0] for t, text in lost.reactions] == ["vehicle left offboard by itself"]
+    assert 0.0 < lost.reactions[0][0] - failsafe <= 1 / 15 + 1e-6, "noticed on the next frame"
+    assert [(e["fault"], e["state"]) for e in lost.fault_events] == [("link_loss", "start")]   # ended before its end
     late = fly(LinkFault("latency", "up", 8.0, 2.0, 0.3))
     assert late.gates_passed == 4
     n = min(len(calm.trajectory), len(late.trajectory))

@@ -150,3 +150,19 @@ def test_world_and_camera_faults_fly_alike_in_process_and_in_sitl(tmp_path, one_
     print(f"faults: gates {a.gates_passed}/{b.gates_passed}, reason {a.reason}/{b.reason}, RMS {rms:.4f} m")
     assert rms < TOLERANCE_M, rms
     assert b.log == "ok"
+
+
+@pytest.mark.timeout(240)
+def test_a_lost_uplink_ends_the_mission_alike_in_process_and_in_sitl(tmp_path, one_torch_thread):
+    """1.5 s of lost uplink: PX4's offboard failsafe holds after COM_OF_LOSS_T, the companion sees the vehicle
+    leave offboard by itself and ends its mission without commanding it, in both modes at about the same time."""
+    from sim_bridge.faults import FaultPlan, LinkFault
+
+    plan = FaultPlan(link=(LinkFault("loss", "up", 7.0, 1.5),))
+    cfg = cp.load_campaign(campaign_file(tmp_path)).for_fault("uplink", plan, str(tmp_path / "out"))
+    a, _ = cp.fly_trial_inprocess(cfg, MODEL, LEVEL, SEED, TRIAL)
+    b = cp.fly_trial_sitl(cfg, MODEL, LEVEL, SEED, TRIAL, tmp_path / "sitl")
+    assert a.reason == b.reason == "left_offboard", (a.reason, b.reason, b.detail)
+    assert abs(a.sim_time_s - b.sim_time_s) <= END_TOLERANCE_S, (a.sim_time_s, b.sim_time_s)
+    assert [cp.detection(r)[0] for r in (a, b)] == ["failsafe", "failsafe"]
+    assert "mission end (vehicle left offboard by itself" in (tmp_path / "sitl" / "companion.log").read_text()
