@@ -50,23 +50,25 @@ def _demo(args: argparse.Namespace) -> int:
     return demo.run(_config(args), speed=args.speed, side_s=args.side_s, sides=args.sides)
 
 
+def _mission_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    p.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command")
     run = sub.add_parser("run", help="fly the mission (see missions/)")
-    run.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    run.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
+    _mission_arguments(run)
     run.add_argument("--model", choices=MODEL_NAMES, help="navigation model (default: the mission's [model] name)")
     run.set_defaults(func=_run)
     check = sub.add_parser("check", help="validate a mission file and print the resolved config")
-    check.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    check.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
+    _mission_arguments(check)
     check.add_argument("--model", choices=MODEL_NAMES, help="as for run")
     check.set_defaults(func=_check)
     demo = sub.add_parser("demo", help="a scripted offboard square (no model needed)")
-    demo.add_argument("--mission", help="mission TOML (default missions/default.toml)")
-    demo.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
+    _mission_arguments(demo)
     demo.add_argument("--speed", type=float, default=2.0, help="forward speed along each side, m/s")
     demo.add_argument("--side-s", type=float, default=3.0, help="seconds along each side")
     demo.add_argument("--sides", type=int, default=4, help="number of sides (a 90 degree turn after each)")

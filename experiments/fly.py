@@ -59,7 +59,7 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
     for name in names:
         pick = name if several else None
         if companion_args:
-            commands.append(companion_args + (["--vehicle", name] if several else []))
+            commands.append(companion_args + (["--vehicle", pick] if pick else []))
         else:
             args, note = companion_command(mission_path, model, pick)
             print(note, flush=True)

@@ -68,7 +68,7 @@ class Bridge:
 
     @property
     def time_s(self) -> float:
-        return self.vehicles[0].vehicle.state().time_s
+        return self.vehicles[0].vehicle.time_s          # every vehicle steps together
 
     # --- one physics tick ----------------------------------------------------------------------
     def tick(self) -> int | None:

@@ -21,7 +21,7 @@ from experiments.inprocess import FlightConfig
 from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
 from sim_bridge.camera import camera_from_mission
-from sim_bridge.faults import FaultPlan, faults_from_mission, faults_table
+from sim_bridge.faults import FaultPlan, FlightFaults, faults_from_mission, faults_table
 from sim_bridge.mission import home_from_mission, params_from_mission
 from sim_bridge.world import make_track
 
@@ -223,17 +223,17 @@ def _fault_cases(sec: Section) -> tuple[tuple[str, FaultPlan], ...]:
     """[faults.NAME] tables, each a mission's [faults] table (camera, wind, gate, link lists): a fault campaign
     flies every trial once per case; [faults.none] (empty) is the baseline. Seeded per trial when flown."""
     cases = []
+    track = make_track(LEVELS[0])                  # every level's tracks have as many gates
     for name, table in sec.table.items():
         if not isinstance(table, dict):
             raise sec.error(name, "must be a table [faults.NAME] of camera / wind / gate / link lists")
         if not name.replace("_", "").replace("-", "").isalnum():
             raise sec.error(name, "a fault case's name must be letters, digits, '_' or '-' (it names a folder)")
         plan = faults_from_mission(sec.sub(name), 0)
-        n_gates = len(make_track(LEVELS[0]).gates)           # every level's tracks have as many
-        for m in plan.gates:
-            if m.gate >= n_gates:
-                raise sec.error(f"{name}.gate", f"gate {m.gate} is not a gate of the campaign's {n_gates}-gate "
-                                                "tracks")
+        try:
+            FlightFaults(plan, track)                # the bridge's own check of its moves
+        except ValueError as e:
+            raise sec.error(f"{name}.gate", str(e)) from None
         if name == NO_FAULT and plan:
             raise sec.error(name, f"[faults.{NO_FAULT}] is the baseline: it must be empty")
         cases.append((name, plan))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import Counter
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -391,10 +392,8 @@ def fault_markdown(cases: list[tuple[str, list[dict]]], cfg: CampaignConfig) -> 
         n = len(rows)
         survived = sum(r["reason"] != "crash" for r in rows)
         hit = [r for r in rows if r.get("detected_by")]
-        by: dict[str, int] = {}
-        for r in hit:
-            by[r["detected_by"]] = by.get(r["detected_by"], 0) + 1
-        first = ", ".join(f"{k} ({v})" for k, v in sorted(by.items(), key=lambda kv: -kv[1])[:3]) or "-"
+        by = Counter(r["detected_by"] for r in hit).most_common(3)
+        first = ", ".join(f"{k} ({v})" for k, v in by) or "-"
         delay = f"{np.median([float(r['detect_s']) for r in hit]):.2f}" if hit else "-"
         gates = f"{np.mean([int(r['gates_passed']) for r in rows]):.2f}" if rows else "-"
         logs = [r for r in rows if r.get("log")]
