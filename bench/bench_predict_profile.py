@@ -286,19 +286,19 @@ def main() -> int:
         print(f"  {k:50}" + "".join(f" {tables[th][k]:8.3f}" for th in args.threads) + f"  {trunks.err[k]:.1e}")
 
     print("\n4. predict() p50 ms per backend; 'before' is the eager pipeline of part 1")
-    backends = ["onnx", "torch"] if nav.onnxruntime_available() else ["torch"]
+    kinds = ["onnx", "torch"] if nav.onnxruntime_available() else ["torch"]
     for th in args.threads:
         nav.set_threads(th)
-        print(f"  {th} thread(s): {'model':6}" + "".join(f" {b:>8}" for b in backends) + f" {'before':>8}"
+        print(f"  {th} thread(s): {'model':6}" + "".join(f" {b:>8}" for b in kinds) + f" {'before':>8}"
               + "  before/fastest")
         for name in nav.MODEL_NAMES:
-            models = {b: nav.build_model(name, *nets, backend=b) for b in backends}
-            old = Before(models[backends[-1]])
+            models = {b: nav.build_model(name, *nets, backend=b) for b in kinds}
+            old = Before(models[kinds[-1]])
             fns = {b: (lambda mb=mb: mb.predict(image)) for b, mb in models.items()}
             fns["before"] = lambda: old.predict(image)
             r = measure(fns, args.frames)
-            best = min(r[b] for b in backends)
-            line = f"  {'':12} {name:6}" + "".join(f" {r[b]:8.3f}" for b in backends) + f" {r['before']:8.3f}"
+            best = min(r[b] for b in kinds)
+            line = f"  {'':12} {name:6}" + "".join(f" {r[b]:8.3f}" for b in kinds) + f" {r['before']:8.3f}"
             print(line + f"  {r['before'] / best:6.1f}x")
         if trunks.graph is not None:         # the target, timed alone: M0 against the encoder pass, alternating
             sess = backends.ort_session(trunks.graph, th)

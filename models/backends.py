@@ -464,8 +464,8 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
                         g.op("Log", g.op("Add", g.op("Exp", g.op("Neg", g.op("Abs", raw))), g.const(1.0))))
         else:
             soft = g.op("Softplus", raw)
-        var = g.op("Add", soft, g.const(nw.VARIANCE_FLOOR))
-        variances = g.op("Mul", var, g.const(f.scale2))
+        var = g.op("Add", soft, g.const(nw.VARIANCE_FLOOR))       # scale tiled: ORT's [4] broadcast is slow
+        variances = g.op("Mul", var, g.const(np.tile(f.scale2, (1, cfg.control_samples, 1))))
     centre = g.op("ReduceMean", means, axes=[1], keepdims=1)                               # [B, 1, 4]
     dev = g.op("Sub", means, centre)
     epistemic = g.op("ReduceMean", g.op("Mul", dev, dev), axes=[1], keepdims=0)
@@ -512,26 +512,28 @@ def ort_session(graph: bytes, threads: int, profile: str | None = None):
 
 
 class _OnnxRunner:
-    """One ONNX Runtime session per model, on torch's thread count (rebuilt when it changes), no spinning."""
+    """ONNX Runtime sessions of one model, no spinning: a single frame runs on one intra-op thread, a batch on
+    torch's thread count (each session made when first needed). At batch 1 a second thread that must be woken
+    for every node costs more than it saves (bench/bench_models.py times both), and one thread leaves the other
+    core to the bridge; a flight's predictions so do not depend on the thread count."""
 
     def __init__(self, cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]):
         with torch.no_grad():
             self.graph = onnx_graph(cfg, cmvae, policy, sites)
         self.feeds = ["image", *(f"bits_{s}" for s in sites)] + (["eps"] if cfg.sample_latent else [])
-        self.threads = 0
-        self.session = None
-        self._session()
+        self.sessions: dict[int, object] = {}
+        self.session(1)
 
-    def __getstate__(self):                # picklable: the session is made again where it is used
-        return {**self.__dict__, "session": None, "threads": 0}
+    def __getstate__(self):                # picklable: the sessions are made again where they are used
+        return {**self.__dict__, "sessions": {}}
 
-    def _session(self):
-        threads = torch.get_num_threads()
-        if threads != self.threads:
-            self.session, self.threads = ort_session(self.graph, threads), threads
-        return self.session
+    def session(self, batch: int):
+        threads = 1 if batch == 1 else torch.get_num_threads()
+        if threads not in self.sessions:
+            self.sessions[threads] = ort_session(self.graph, threads)
+        return self.sessions[threads]
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
         feeds = dict(zip(self.feeds, (np.ascontiguousarray(batch), *noise)))
-        *arrays, finite = self._session().run(None, feeds)
+        *arrays, finite = self.session(batch.shape[0]).run(None, feeds)
         return arrays, sum(finite.tolist())

@@ -22,8 +22,9 @@ B*M*width random int32 per active dropout site (trunk, then head; an element is 
 Backends (`load_model(..., backend=)`, `build_model(..., backend=)`), chosen once when the model is built:
 
 - "onnx": the whole frame-to-mixture graph (pixel scaling, conv trunk, dropout heads, sampling, policy, mixture
-  moments, gate head) as one ONNX Runtime session on `torch.get_num_threads()` intra-op threads (rebuilt when
-  that count changes), thread spinning off. Needs only the `onnxruntime` package (the graph is written here).
+  moments, gate head) as one ONNX Runtime graph, thread spinning off: a single frame on one intra-op thread
+  (faster at batch 1, and the same numbers on any thread count), a batch on `torch.get_num_threads()`. Needs
+  only the `onnxruntime` package (the graph is written here).
 - "torch": the same computation in eager torch, the trunk's batch norms folded into the convolutions they
   follow, channels-last memory. bench/bench_predict_profile.py times the variants: frozen TorchScript of this
   trunk is faster still, but torch 2.13 deprecates torch.jit and tracing takes seconds per model; torch.compile
@@ -195,8 +196,8 @@ def build_model(name: str, cmvae: nw.CMVAE, ensemble: nw.EnsemblePolicy, probabi
 def set_threads(n: int) -> None:
     """Torch threads for inference in this process (the ONNX Runtime sessions follow), and OpenCV's pool: on
     64x64 frames its workers cost more CPU than they save, spinning on cores that another process needs. The
-    kernels, and so the last bits of every prediction, depend on it: flights that must agree (SITL and
-    in-process) run on the same count."""
+    kernels, and so the last bits of the torch backend's predictions and of batched ones, depend on it (the
+    onnx backend runs single frames on one thread whatever the count)."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"threads must be a positive integer, got {n!r}")
     import cv2

@@ -108,12 +108,36 @@ def _finite(*xs: float) -> bool:
 
 
 class _UdpWriter:
-    """The ``file`` pymavlink's encoder writes to: one datagram per message, to the target."""
+    """The ``file`` pymavlink's encoder writes to: one datagram per message, except that between ``hold()``
+    and ``flush()`` (a tick's due streams) the messages share datagrams, as PX4 packs its UDP stream (MAVSDK
+    and pymavlink parse every message of a datagram): a send call costs more than the packing."""
+
+    MAX_DATAGRAM = 1200          # bytes held before they go: under any Ethernet MTU
 
     def __init__(self, endpoint: "MavlinkEndpoint"):
         self.endpoint = endpoint
+        self._held: list[bytes] | None = None
+        self._size = 0
+
+    def hold(self) -> None:
+        self._held, self._size = [], 0
+
+    def flush(self) -> None:
+        held, self._held = self._held, None
+        if held:
+            self._send(b"".join(held))
 
     def write(self, buf: bytes) -> None:
+        if self._held is None:
+            self._send(buf)
+            return
+        self._held.append(buf)
+        self._size += len(buf)
+        if self._size >= self.MAX_DATAGRAM:
+            self.flush()
+            self.hold()
+
+    def _send(self, buf: bytes) -> None:
         ep = self.endpoint
         if ep.link_faults is None:
             ep._sendto(buf)
@@ -142,7 +166,8 @@ class MavlinkEndpoint:
         self._sock.setblocking(False)
         self._sock.bind((str(bind[0]), int(bind[1])))
         self.local_port: int = self._sock.getsockname()[1]
-        self._mav = mavlink.MAVLink(_UdpWriter(self), srcSystem=sysid, srcComponent=compid)
+        self._writer = _UdpWriter(self)
+        self._mav = mavlink.MAVLink(self._writer, srcSystem=sysid, srcComponent=compid)
         self._telemetry = tm = Telemetry(self._mav, autopilot, sysid)
         self._parser = self._new_parser()
         self.setpoints_received = 0
@@ -283,11 +308,15 @@ class MavlinkEndpoint:
         if t < self._earliest_due:
             return
         state = ap.state()
-        for mid, due in self._next_due.items():
-            if t >= due:
-                interval = self._intervals[mid]
-                self._next_due[mid] = due + interval if t < due + interval else t + interval
-                self._mav.send(self._producers[mid](state))
+        self._writer.hold()
+        try:
+            for mid, due in self._next_due.items():
+                if t >= due:
+                    interval = self._intervals[mid]
+                    self._next_due[mid] = due + interval if t < due + interval else t + interval
+                    self._mav.send(self._producers[mid](state))
+        finally:
+            self._writer.flush()
         self._earliest_due = min(self._next_due.values())
 
     def close(self) -> None:

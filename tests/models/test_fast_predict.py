@@ -147,18 +147,19 @@ def test_inputs_the_camera_and_the_evaluation_send(backend, nets, frames):
 
 
 @pytest.mark.skipif("onnx" not in BACKENDS, reason="onnxruntime not installed")
-def test_the_onnx_session_follows_the_thread_count(nets, frames):
+def test_one_frame_runs_on_one_thread_and_a_batch_on_the_thread_count(nets, frames):
     before = torch.get_num_threads()
     try:
         nav.set_threads(1)
         m = nav.build_model("M0", *nets, seed=3, backend="onnx")
         one = m.predict(frames[0])
-        assert m._runner.threads == 1
         nav.set_threads(2)
         m.reseed(3)
         two = m.predict(frames[0])
-        assert m._runner.threads == 2
-        np.testing.assert_allclose(two.means, one.means, atol=ATOL, rtol=RTOL)
+        assert set(m._runner.sessions) == {1}
+        np.testing.assert_array_equal(two.means, one.means)          # a flight does not depend on the count
+        assert m.predict(frames).means.shape == (len(frames), 160, 4)
+        assert set(m._runner.sessions) == {1, 2}
     finally:
         torch.set_num_threads(before)
 

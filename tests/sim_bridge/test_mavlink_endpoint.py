@@ -42,6 +42,7 @@ class Peer:
         self._parser.robust_parsing = True
         self.dest: tuple[str, int] | None = None
         self.received: list[tuple[float, object]] = []
+        self.datagrams = 0
         self._lock = threading.Lock()
         self._stop = False
         self._thread = threading.Thread(target=self._recv_loop, daemon=True)
@@ -56,6 +57,7 @@ class Peer:
             except OSError:
                 return
             now = time.monotonic()
+            self.datagrams += 1
             for m in self._parser.parse_buffer(data) or []:
                 with self._lock:
                     self.received.append((now, m))
@@ -211,6 +213,17 @@ def test_heartbeat_and_streams_content_and_rate(link):
     assert abs(q.q1 ** 2 + q.q2 ** 2 + q.q3 ** 2 + q.q4 ** 2 - 1.0) < 1e-4
     lp = peer.messages("LOCAL_POSITION_NED", t0, t1)[-1]
     assert math.hypot(lp.x, lp.y) < 0.05 and abs(lp.z) < 0.05
+
+
+def test_streams_due_at_one_tick_share_a_datagram_and_all_arrive(link):
+    _, peer = link
+    time.sleep(1.0)
+    with peer._lock:
+        seqs = [m.get_seq() for _, m in peer.received]
+        datagrams = peer.datagrams
+    assert len(seqs) >= 200                                     # four streams at 50 Hz and the slow ones
+    assert datagrams <= len(seqs) / 2
+    assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))    # every message of a datagram parsed
 
 
 def test_set_message_interval_changes_a_rate(link):
