@@ -12,8 +12,9 @@ matched frame's time is split: Zenoh delivery, hand-off to the frame loop, the p
 dependability framework when on), the MAVSDK call, MAVLink to the bridge's read, and the logging after the
 ack (off the critical path while it ends before the next frame).
 
-Baseline measured in the same run: the model's own predict() time on this machine, so latency - predict says
-what the pipeline (Zenoh, gating, MAVSDK, UDP) adds. Targets with M0: p50 at most predict() + 1 ms, p99 at most
+Baseline measured in the same run: the model's own predict() time on this machine, back to back and paced
+(one call per frame period, idle between, as in flight), so latency - paced predict says what the pipeline
+(Zenoh, gating, MAVSDK, UDP) adds. Targets with M0: p50 at most predict() + 1 ms, p99 at most
 2x p50, no frame dropped. Uses the shipped weights when present, random weights otherwise (the latency does
 not depend on the weights' values).
 
@@ -237,17 +238,26 @@ def stage_profile(probe: dict, latency: dict[int, float]) -> list[tuple[str, np.
     return [(n, a[:, i]) for i, n in enumerate(names)]
 
 
-def predict_baseline(model: str, weights: Path, threads: int, n: int = 30) -> float:
+def predict_baseline(model: str, weights: Path, threads: int, n: int = 30) -> tuple[float, float]:
+    """predict() p50 in s: called back to back (hot), and once per frame period with the process idle between
+    (paced, as in flight: on this machine a call after an idle gap takes about twice as long)."""
     from models.navigation import load_model, set_threads
 
     set_threads(threads)
     m = load_model(model, weights, seed=0)
     img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     m.predict(img)
-    t = time.perf_counter()
+    hot, paced = [], []
     for _ in range(n):
+        t = time.perf_counter()
         m.predict(img)
-    return (time.perf_counter() - t) / n
+        hot.append(time.perf_counter() - t)
+    for _ in range(n):
+        time.sleep(1.0 / RATE_HZ)
+        t = time.perf_counter()
+        m.predict(img)
+        paced.append(time.perf_counter() - t)
+    return float(np.median(hot)), float(np.median(paced))
 
 
 def weights_for(model: str, tmp: Path) -> tuple[Path, str]:
@@ -277,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(d)
         for model in args.models:
             weights, kind = weights_for(model, tmp)
-            base = predict_baseline(model, weights, args.threads)
+            hot, base = predict_baseline(model, weights, args.threads)
             probe = fly(tmp, model, weights, args.seconds, args.threads)
             by_seq, dropped, ambiguous = latencies(probe)
             lat = np.array(list(by_seq.values()))
@@ -287,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
             p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
             print(f"{model} ({kind} weights): frame->setpoint p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms "
                   f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
-                  f"predict() alone {base * 1e3:.1f} ms: p50 - predict {(p50 - base) * 1e3:.2f} ms (target <= 1), "
+                  f"predict() alone {hot * 1e3:.2f} ms back to back, {base * 1e3:.2f} ms paced at {RATE_HZ:g} Hz: "
+                  f"p50 - paced predict {(p50 - base) * 1e3:.2f} ms (target <= 1), "
                   f"p99/p50 {p99 / p50:.2f} (target <= 2), p99/frame period {p99 / period:.2f}")
             for name, ms in stage_profile(probe, by_seq):
                 print(f"  {name:<36} p50 {np.percentile(ms, 50) * 1e3:6.2f} ms   p99 {np.percentile(ms, 99) * 1e3:6.2f} ms")

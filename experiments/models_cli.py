@@ -3,16 +3,17 @@
   python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0] [--workers N]
                             [--engine local|ray] [--address HOST:PORT]   # ray: Ray here, or a cluster's
   python -m models generate dagger --driver M4 --round N   # a shipped model flies, the expert labels
-  python -m models train perception [--data-dir data] [--epochs 8] [--seed 0] [--out models/weights]
+  python -m models train perception [--data-dir data] [--count 30000] [--epochs 8] [--seed 0] [--out models/weights]
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
                             [--dump-predictions FILE.npz]
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
 Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
-The shipped weights: train perception; train control; then generate dagger --round 1 (driver M4), train control,
-generate dagger --round 2 (M4), train control, generate dagger --round 3 --driver M0, train control, generate
-dagger --round 4 --driver M0, train control (control trains on D_c plus every DAgger round found).
+The shipped weights (about 40 minutes on 2 CPU cores): train perception --count 60000 --epochs 16; generate
+dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers: the weights shipped
+before these); train control (on D_c plus every DAgger round found). The recipe was chosen on validation tracks
+only (README "Training recipe").
 """
 from __future__ import annotations
 

@@ -57,7 +57,7 @@ class CampaignConfig:
     thresholds: Thresholds | None = None
     limits: Limits | None = None
     uncertain_for_s: float | None = 3.0   # companion failsafe.uncertain; None when it is "hold"
-    threads: int = 1                      # torch threads per trial (a model's samples differ with the count)
+    threads: int = 1                      # torch threads per trial (the torch backend's samples differ with it)
     dependability: DependabilityConfig = DependabilityConfig()   # the mission file's [dependability] table
     engine: str = "local"                 # where trials run (experiments/pool.py ENGINES): not in the fingerprint
     address: str = ""                     # engine "ray": a cluster's head; "": Ray started on this machine
