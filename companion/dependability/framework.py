@@ -112,6 +112,7 @@ class Dependability:
         self.risk = risk
         self.arbiter = Arbiter(config.tree_params())
         self._t_prev: float | None = None
+        self._interval_prev: float | None = None
         self._stopped_since: float | None = None   # since when the vehicle hovers or searches
         self._behaviour = "fly"
         self._last_stop = -math.inf
@@ -123,8 +124,9 @@ class Dependability:
     def tick(self, t: float, decision: Decision, prediction, connected: bool = True,
              altitude_m: float | None = None) -> Tick:
         interval = None if self._t_prev is None else t - self._t_prev
-        self._t_prev = t
-        readout = self.monitors.read(prediction, SystemState(interval, connected, altitude_m))
+        late = interval if self._interval_prev is None else min(interval, self._interval_prev)
+        self._t_prev, self._interval_prev = t, interval
+        readout = self.monitors.read(prediction, SystemState(late, connected, altitude_m))
         risk = self.risk.assess(readout)
         sp = np.asarray(decision.setpoint, dtype=float)
         if readout.p["no_gate"] < 0.5 and abs(sp[3]) > 0.05:

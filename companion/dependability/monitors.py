@@ -95,7 +95,10 @@ def frame_features(prediction) -> np.ndarray:
 @dataclass(frozen=True)
 class SystemState:
     """What the system monitor reads, from the pilot's own clock and telemetry."""
-    frame_interval_s: float | None      # since the previous frame (sim s); None for the first
+    frame_interval_s: float | None      # the shorter of the last two frame intervals (sim s); None for the first
+    #                                     frame. One late frame is a stream that came back (the pilot's own
+    #                                     no-frame rules held the vehicle through the gap); late twice running,
+    #                                     a stream that stays slow.
     connected: bool = True              # the MAVLink link is up
     altitude_m: float | None = None     # above home, None when unknown
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from companion.missionfile import MissionError
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         where = f"Ray at {cfg.address}" if cfg.address else f"{where} on Ray"
     print(f"sim-bridge campaign: {res['flown']} trials flown, {res['skipped']} already done, "
           f"{where}, {res['wall_s']:.1f} s; results in {cfg.out}: "
-          + ", ".join(p.name for p in res["paths"]))
+          + ", ".join(os.path.relpath(p, cfg.out) for p in res["paths"]))
     return 0
 
 

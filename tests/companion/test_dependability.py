@@ -230,6 +230,27 @@ class FixedMonitors:
         return readout(no_gate=0.0)
 
 
+class SystemOnly:
+    """The real system monitor (frame lateness, link, altitude band); every other monitor silent."""
+    camera_period_s, altitude_band = 1.0 / 15.0, (0.5, 10.0)
+
+    def read(self, prediction, system):
+        return readout(no_gate=0.0, system=Monitors.system_p(self, system)[0])
+
+
+def test_a_frame_after_a_gap_resumes_the_flight_and_frames_late_twice_running_fail_safe():
+    """A camera gap is the pilot's no-frame rules' to hold through; the first frame after it shows the stream is
+    back, so it must not end the mission as an unresponsive vehicle (it did: a 1 s drop-out ended every flight
+    with a safe stop). Frames that keep arriving late are a stream that stays slow: that fails safe."""
+    fw = Dependability(CFG, SystemOnly(), RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED})))
+    dec = Decision(SP.copy(), "pass")
+    times = [i / 15 for i in range(15)] + [2.0 + i / 15 for i in range(15)]          # 1 s without a frame
+    ticks = [fw.tick(t, dec, None) for t in times]
+    assert [t.behaviour for t in ticks] == ["fly"] * len(times)
+    ends = [fw.tick(3.5 + 0.5 * i, dec, None).end for i in range(2)]                # 0.5 s apart, twice
+    assert ends == [None, "land"]
+
+
 def test_framework_counts_interventions_and_fails_safe_after_failsafe_after_s():
     risks = [0.0, 0.7, 0.7, 0.0] + [0.35] * 30 + [0.7] * 40
     fw = Dependability(CFG, FixedMonitors(), FixedRisk(risks))

@@ -317,7 +317,9 @@ def test_a_fault_campaign_flies_each_case_and_tabulates_survival_and_detection(t
     assert (out / "dropped" / "results.md").is_file() and (out / "uplink" / "campaign.json").is_file()
     capsys.readouterr()
     assert cp.main(["--config", str(path), "--workers", "1", "--no-progress"]) == 0      # resumes: nothing left
-    assert "0 trials flown, 3 already done" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "0 trials flown, 3 already done" in said
+    assert said.rstrip().endswith("results.md, none/results.md, dropped/results.md, uplink/results.md"), said
     with pytest.raises(MissionError, match=r"faults.none.*baseline"):
         cp.load_campaign(write_mission(tmp_path / "bad.toml", {"faults": {"none": {"wind": [{"north_mps": 3.0}]}}}))
 
