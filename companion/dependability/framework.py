@@ -37,16 +37,19 @@ class DependabilityError(ValueError):
 class DependabilityConfig:
     """The ``[dependability]`` table (every threshold is a risk = P x severity, or a probability).
 
-    The defaults were chosen on validation tracks (seeds 300-305, levels 1 and 2, 3 trials, M0; README): slowing
-    down hurt these imitation-trained policies there (x0.6 everywhere: 20.3 -> 12.6 gates at level 1), so
-    cautious_risk = hover_risk and "cautious" never engages by default."""
+    The defaults were chosen on validation tracks (seeds 300-305, levels 1 and 2, M0; README): slowing down hurt
+    these imitation-trained policies there (x0.6 everywhere: 20.3 -> 12.6 gates at level 1), so cautious_risk =
+    hover_risk and "cautious" never engages by default. Searching at once and failing safe after 3 s, re-checked
+    for the current weights over fault-free flights and the fault campaign's cases there, crashed least (18 of
+    168 trials; 50 with the framework off); failing safe after 6 s tied on loss (a crash 1, any other early end
+    0.5) with more gates and more crashes (22), so the default stays."""
     enabled: bool = False
     params_dir: str = ""               # "": models/weights/dependability
     cautious_risk: float = 0.07
     cautious_factor: float = 0.8
     hover_risk: float = 0.07
     search_p: float = 0.6              # P(no gate in view) that, held for search_after_s, starts a search
-    search_after_s: float = 0.0       # 0.3 on validation: 5x fewer interventions, more misses, fewer gates
+    search_after_s: float = 0.0        # later searches (0.3-1.0 s) let the crashes back in (38-40 of 132, not 12)
     search_yaw_rate: float = 0.5       # rad/s
     failsafe_after_s: float = 3.0      # a stop episode (hover / search, until RECOVERED_AFTER_S of flight) this
     #                                    long ends the flight with failsafe_action

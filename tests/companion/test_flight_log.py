@@ -345,7 +345,7 @@ def test_absent_live_viewer_does_not_cut_the_file(tmp_path):
     assert all("live viewer" in e for e in errors)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(90)
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")         # what `rerun --save` writes
 def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
     """`[logging] live_url` beside the file: a viewer (here `rerun --save`, a headless one) sees the same frames
@@ -362,7 +362,7 @@ def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
                 t.join(10)
     finally:
         viewer.send_signal(signal.SIGINT)
-        viewer.wait(20)
+        viewer.wait(45)                # it writes out what it got first: once over 20 s in a full suite here
     assert [r["frame"] for r in read_rrd(path)[1][ENTITIES["cmd_vx"]]] == list(range(FRAMES))
     for rrd in (path, live):
         static, rows = read_rrd(rrd)

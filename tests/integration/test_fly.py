@@ -24,8 +24,10 @@ from rrd_read import read_rrd
 from models.catalog import missing_weights
 
 
-def default_mission_with_free_ports(tmp_path: Path, **tables) -> Path:
+def default_mission_with_free_ports(tmp_path: Path, seed: int | None = None, **tables) -> Path:
     doc = tomllib.loads((ROOT / "missions" / "default.toml").read_text())
+    if seed is not None:
+        doc["seed"] = seed
     mav, zen = free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     over = {"mavlink": {"target": f"127.0.0.1:{mav}"}, "zenoh": {"listen": [zen]},
             "link": {"url": f"udpin://127.0.0.1:{mav}"}, "camera_feed": {"connect": [zen]},
@@ -85,27 +87,31 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
 FLYING_MODEL = "M0"
 
 
+# `make fly` must pass every gate (issue 13): mission seeds 0-9 pass all 32 on 1 and on 2 torch threads where
+# this was measured (README), and the same seeds pass 32 in process with the torch backend instead of ONNX
+# Runtime (other kernels, other last bits), so these two are not on a knife's edge.
 @pytest.mark.timeout(600)
 @pytest.mark.skipif(bool(missing_weights(FLYING_MODEL, DEFAULT_WEIGHTS)),
                     reason=f"no shipped {FLYING_MODEL} weights in {DEFAULT_WEIGHTS.name}/")
-def test_shipped_model_flies_8_gates_of_the_noise_free_track_in_lockstep(tmp_path):
-    mission = default_mission_with_free_ports(tmp_path, referee={"max_gates": 8}, model={"name": FLYING_MODEL})
+@pytest.mark.parametrize("seed, threads", [(0, 1), (7, 2)])
+def test_shipped_model_flies_all_32_gates_of_the_default_mission_in_lockstep(tmp_path, seed, threads):
+    mission = default_mission_with_free_ports(tmp_path, seed=seed, model={"name": FLYING_MODEL, "threads": threads})
     r = run_fly(mission, timeout=580)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
     s = summary(out)
-    assert s["gates_passed"] >= 8, s
+    assert s["gates_passed"] == 32, s
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
     seen = frames_by_entity(rrd_path(out))
     flown = flown_frames(seen)
     for key in PER_FRAME:
         assert flown <= seen[ENTITIES[key]], ENTITIES[key]
-    # frames with referee events: one per gate; the 8th gate and the summary fall on the same frame
-    assert len(seen[ENTITIES["events"]]) >= 8, "every gate and the summary are in the log"
+    # frames with referee events: one per gate; the last gate and the summary fall on the same frame
+    assert len(seen[ENTITIES["events"]]) >= 32, "every gate and the summary are in the log"
     check_world_and_levels(rrd_path(out), mission)
     _, rows = read_rrd(rrd_path(out))
     labels = rows[ENTITIES["markers"]][-1]["Points3D:labels"]
-    assert sum(lbl.startswith("gate_passed") for lbl in labels) >= 8, "a marker where each gate was passed"
+    assert sum(lbl.startswith("gate_passed") for lbl in labels) == 32, "a marker where each gate was passed"
 
 
 @pytest.mark.timeout(400)
