@@ -345,13 +345,13 @@ def test_absent_live_viewer_does_not_cut_the_file(tmp_path):
     assert all("live viewer" in e for e in errors)
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(60)
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")         # what `rerun --save` writes
 def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
     """`[logging] live_url` beside the file: a viewer (here `rerun --save`, a headless one) sees the same frames
     and the static world, which it gets even when it connects after the track was logged."""
     port, live = free_port(), tmp_path / "live.rrd"
-    viewer = subprocess.Popen([_rerun(), "--port", str(port), "--save", str(live)],
+    viewer = subprocess.Popen([_rerun(), "--port", str(port), "--save", str(live)], preexec_fn=_sigint_stops,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         _wait_listening(port)
@@ -362,7 +362,7 @@ def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
                 t.join(10)
     finally:
         viewer.send_signal(signal.SIGINT)
-        viewer.wait(45)                # it writes out what it got first: once over 20 s in a full suite here
+        viewer.wait(20)
     assert [r["frame"] for r in read_rrd(path)[1][ENTITIES["cmd_vx"]]] == list(range(FRAMES))
     for rrd in (path, live):
         static, rows = read_rrd(rrd)
@@ -371,6 +371,12 @@ def test_a_live_viewer_and_the_file_both_get_the_flight(tmp_path):
         assert len(static[ENTITIES["gates"]]["Boxes3D:centers"]) == 4 * GATES, rrd
         assert static[ENTITIES["pinhole"]]["Pinhole:resolution"] == [[64.0, 64.0]], rrd
         assert len(rows[ENTITIES["trajectory"]][-1]["LineStrips3D:strips"][0]) == FRAMES, rrd
+
+
+def _sigint_stops() -> None:
+    """The viewer stops on SIGINT even when the suite runs as a background job (`make test &`), whose children
+    inherit SIGINT ignored (it then never exited)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _rerun() -> str:
