@@ -3,7 +3,7 @@
 Naive: M full encoder passes (dropout on for M0) and a Python loop over the ensemble members, one Gaussian at a
 time, eager torch. Ours: `predict()` on the default backend ("auto": the whole model as one ONNX Runtime graph
 when onnxruntime is installed, else the folded torch path; models/navigation.py), and on the torch backend.
-Floor: one dropout-free pass of the CMVAE encoder in ONNX Runtime (float input, no sampling).
+Floor: one dropout-free pass of the CMVAE encoder in ONNX Runtime on one thread (float input, no sampling).
 Targets: M0 p50 <= 2x the floor; every model faster than its naive reference.
 Timings alternate between the functions in blocks (rounds), so load from other processes hits all alike.
 Run: .venv/bin/python bench/bench_models.py [--threads 1] [--frames 200]
@@ -87,10 +87,12 @@ def main() -> int:
           f"default backend {auto!r}")
     floor = None
     if nav.onnxruntime_available():
-        enc = backends.ort_session(backends.onnx_encoder(cm), args.threads)
+        # The floor on one thread, as predict() runs a single frame whatever the count (a second thread, woken per
+        # node, makes the pass slower at batch 1, which would flatter the ratio on 2 threads).
+        enc = backends.ort_session(backends.onnx_encoder(cm), 1)
         x = nav.images_to_tensor(image[None]).contiguous().numpy()
         floor = measure({"floor": lambda: enc.run(None, {"x": x})}, args.frames)["floor"][0]
-        print(f"floor: one ONNX Runtime encoder pass p50 {floor:.3f} ms")
+        print(f"floor: one ONNX Runtime encoder pass on 1 thread p50 {floor:.3f} ms")
     print(f"{'model':6} {'ours p50':>9} {'p99':>7} {'torch p50':>10} {'naive p50':>10} {'p99':>7} {'speed-up':>9}"
           f" {'/ floor':>8}   (speed-up: naive / ours)")
     ok = True
