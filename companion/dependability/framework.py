@@ -39,10 +39,8 @@ class DependabilityConfig:
 
     The defaults were chosen on validation tracks (seeds 300-305, levels 1 and 2, M0; README): slowing down hurt
     these imitation-trained policies there (x0.6 everywhere: 20.3 -> 12.6 gates at level 1), so cautious_risk =
-    hover_risk and "cautious" never engages by default. Searching at once and failing safe after 3 s, re-checked
-    for the current weights over fault-free flights and the fault campaign's cases there, crashed least (18 of
-    168 trials; 50 with the framework off); failing safe after 6 s tied on loss (a crash 1, any other early end
-    0.5) with more gates and more crashes (22), so the default stays."""
+    hover_risk and "cautious" never engages by default. Searching at once and failing safe after 3 s crashed
+    least when re-checked for the current weights there (README "What it does" has the table)."""
     enabled: bool = False
     params_dir: str = ""               # "": models/weights/dependability
     cautious_risk: float = 0.07
