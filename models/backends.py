@@ -521,6 +521,7 @@ class _OnnxRunner:
         with torch.no_grad():
             self.graph = onnx_graph(cfg, cmvae, policy, sites)
         self.feeds = ["image", *(f"bits_{s}" for s in sites)] + (["eps"] if cfg.sample_latent else [])
+        self.outputs = [*FIELDS, "finite"]
         self.sessions: dict[int, object] = {}
         self.session(1)
 
@@ -528,12 +529,16 @@ class _OnnxRunner:
         return {**self.__dict__, "sessions": {}}
 
     def session(self, batch: int):
+        """The session's run(output names, feeds, options). InferenceSession.run checks the feeds' names against
+        the graph's on every call (about 10 us at batch 1, 3 % of M0's predict); the names here are the graph's
+        own, so the check is skipped where the wrapped session is there to call."""
         threads = 1 if batch == 1 else torch.get_num_threads()
         if threads not in self.sessions:
-            self.sessions[threads] = ort_session(self.graph, threads)
+            session = ort_session(self.graph, threads)
+            self.sessions[threads] = getattr(session, "_sess", session).run
         return self.sessions[threads]
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
         feeds = dict(zip(self.feeds, (np.ascontiguousarray(batch), *noise)))
-        *arrays, finite = self.session(batch.shape[0]).run(None, feeds)
+        *arrays, finite = self.session(batch.shape[0])(self.outputs, feeds, None)
         return arrays, sum(finite.tolist())
