@@ -30,6 +30,7 @@ class LinkConfig:
     connect_timeout_s: float = 30.0
     health_timeout_s: float = 30.0
     takeoff_altitude_m: float = 2.5
+    telemetry_hz: float = 10.0      # position and attitude streams asked of the autopilot; 0: keep its rates
 
 
 @dataclass(frozen=True)
@@ -227,7 +228,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     mission = root.string("name", path.stem)
     seed = root.integer("seed", 0, 0, 2**32 - 1)
 
-    s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m"])
+    s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m", "telemetry_hz"])
     url = s.string("url", LinkConfig.url)
     scheme, sep, rest = url.partition("://")
     if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial") or not rest:
@@ -238,7 +239,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
         url = with_port(url, entry.mavlink_port)
     link = LinkConfig(url, s.number("connect_timeout_s", 30.0, 0.1, 3600.0),
                       s.number("health_timeout_s", 30.0, 0.1, 3600.0),
-                      s.number("takeoff_altitude_m", 2.5, 0.5, 50.0))
+                      s.number("takeoff_altitude_m", 2.5, 0.5, 50.0),
+                      s.number("telemetry_hz", LinkConfig.telemetry_hz, 0.0, 250.0))
 
     s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s", "mode"])
     key = s.string("key", wire.camera_key(vehicle))

@@ -263,7 +263,7 @@ class Daemon:
                               on_error=self._log_failed)
         self.bus = Bus(cfg)
         factory = self._link_factory or VehicleLink
-        self.link = factory(cfg.link.url, on_event=self.event)
+        self.link = factory(cfg.link.url, on_event=self.event, telemetry_hz=cfg.link.telemetry_hz)
         try:
             self.link.connect(cfg.link.connect_timeout_s)
             self.link.wait_healthy(cfg.link.health_timeout_s)

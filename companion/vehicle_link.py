@@ -20,7 +20,7 @@ import numpy as np
 from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
 from mavsdk.plugins.action import Action, ActionError
 from mavsdk.plugins.offboard import Offboard, OffboardError, OffboardResult, VelocityBodyYawspeed
-from mavsdk.plugins.telemetry import Telemetry
+from mavsdk.plugins.telemetry import Telemetry, TelemetryError
 
 log = logging.getLogger(__name__)
 NAN3 = (math.nan, math.nan, math.nan)
@@ -56,8 +56,10 @@ class TelemetrySnapshot:
 class VehicleLink:
     """Call connect() first; every other call needs the autopilot found."""
 
-    def __init__(self, url: str = "udpin://0.0.0.0:14540", on_event: Callable[[str], None] | None = None):
+    def __init__(self, url: str = "udpin://0.0.0.0:14540", on_event: Callable[[str], None] | None = None,
+                 telemetry_hz: float = 0.0):
         self.url = url
+        self.telemetry_hz = telemetry_hz
         self._on_event = on_event or (lambda text: log.info("%s", text))
         self._lock = threading.Lock()
         self._snap = TelemetrySnapshot()
@@ -101,6 +103,7 @@ class VehicleLink:
         self.offboard = Offboard(system)
         self.telemetry_plugin = Telemetry(system)
         self._subscribe()
+        self._set_rates()
         with self._lock:
             self._snap = _replace(self._snap, connected=True)
         self._on_event(f"autopilot found on {self.url} (system {system.get_system_id()})")
@@ -116,6 +119,19 @@ class VehicleLink:
         t.subscribe_flight_mode(lambda m, _ud: self._update("flight_mode", flight_mode=m.name))
         t.subscribe_armed(lambda a, _ud: self._update("armed", armed=bool(a)))
         t.subscribe_in_air(lambda a, _ud: self._update("in_air", in_air=bool(a)))
+
+    def _set_rates(self) -> None:
+        """Ask the autopilot for the position and attitude streams at telemetry_hz (MAV_CMD_SET_MESSAGE_INTERVAL;
+        PX4 sends them at 50 Hz, each a Python callback here, which in lockstep SITL, sim time running several
+        times faster than wall time, took a fifth of the companion's CPU). Refused: the autopilot's rates stay."""
+        if not self.telemetry_hz:
+            return
+        for name in ("position_velocity_ned", "attitude_euler", "attitude_quaternion", "position"):
+            try:
+                getattr(self.telemetry_plugin, f"set_rate_{name}")(self.telemetry_hz)
+            except TelemetryError as e:
+                self._on_event(f"telemetry: {name} at {self.telemetry_hz:g} Hz refused ({e}); "
+                               "keeping the autopilot's rate")
 
     def _update(self, what: str, **values) -> None:
         with self._lock:

@@ -23,7 +23,7 @@ class FakeLink:
     def __init__(self, mode: str, landed_after: int = 5):
         self.mode, self.reads, self.landed_after, self.calls = mode, 0, landed_after, []
 
-    def __call__(self, url, on_event=None):           # the link_factory
+    def __call__(self, url, on_event=None, telemetry_hz=0.0):           # the link_factory
         return self
 
     def connect(self, timeout_s):

@@ -88,3 +88,37 @@ def test_bad_calls_say_what_is_wrong():
         link.send_setpoint([1.0, math.nan, 0.0, 0.0])
     with pytest.raises(LinkError, match="cannot open MAVLink connection 'bogus://x'"):
         VehicleLink("bogus://x").connect(timeout_s=1)
+
+
+class _CountingLink(VehicleLink):
+    """Counts the telemetry callbacks MAVSDK makes, per kind."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.updates: dict[str, int] = {}
+
+    def _update(self, what, **values):
+        self.updates[what] = self.updates.get(what, 0) + 1
+        super()._update(what, **values)
+
+
+def _updates_per_s(url: str, telemetry_hz: float, window_s: float = 2.0) -> dict[str, float]:
+    link = _CountingLink(url, telemetry_hz=telemetry_hz)
+    try:
+        link.connect(timeout_s=20)
+        link.wait_for("position", 10)
+        time.sleep(0.5)                                  # the rate requests acked and in effect
+        before = dict(link.updates)
+        time.sleep(window_s)
+        return {k: (link.updates.get(k, 0) - before.get(k, 0)) / window_s for k in ("position", "attitude")}
+    finally:
+        link.close()
+
+
+def test_the_link_asks_the_autopilot_for_its_telemetry_rate(bridge):
+    """PX4 streams position and attitude at 50 Hz; the companion asks for [link] telemetry_hz (each message is a
+    Python callback, which in lockstep SITL cost a fifth of the companion's CPU), and 0 keeps the autopilot's."""
+    default = _updates_per_s(bridge.mavsdk_url, 0.0)      # first: the bridge keeps a rate it was asked for
+    slow = _updates_per_s(bridge.mavsdk_url, 5.0)
+    assert default["position"] >= 40 and default["attitude"] >= 40, default
+    assert 2 <= slow["position"] <= 15 and 2 <= slow["attitude"] <= 15, slow
