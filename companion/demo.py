@@ -68,7 +68,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     bus = Bus(config)
     clock = FrameClock(bus, config.lockstep.enabled)
     try:
-        with VehicleLink(config.link.url, on_event=say) as link:
+        with VehicleLink(config.link.url, on_event=say, telemetry_hz=config.link.telemetry_hz) as link:
             link.connect(config.link.connect_timeout_s)
             link.wait_healthy(config.link.health_timeout_s)
             if link.vehicle_in_air():

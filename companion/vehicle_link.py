@@ -54,7 +54,8 @@ class TelemetrySnapshot:
 
 
 class VehicleLink:
-    """Call connect() first; every other call needs the autopilot found."""
+    """Call connect() first; every other call needs the autopilot found. telemetry_hz: the position and attitude
+    rate asked of the autopilot on connecting (0: its own rates)."""
 
     def __init__(self, url: str = "udpin://0.0.0.0:14540", on_event: Callable[[str], None] | None = None,
                  telemetry_hz: float = 0.0):

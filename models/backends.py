@@ -8,6 +8,7 @@ import copy
 import math
 import struct
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -522,13 +523,13 @@ class _OnnxRunner:
             self.graph = onnx_graph(cfg, cmvae, policy, sites)
         self.feeds = ["image", *(f"bits_{s}" for s in sites)] + (["eps"] if cfg.sample_latent else [])
         self.outputs = [*FIELDS, "finite"]
-        self.sessions: dict[int, object] = {}
-        self.session(1)
+        self.sessions: dict[int, Callable] = {}      # threads -> the session's run
+        self.run_for(1)
 
     def __getstate__(self):                # picklable: the sessions are made again where they are used
         return {**self.__dict__, "sessions": {}}
 
-    def session(self, batch: int):
+    def run_for(self, batch: int) -> Callable:
         """The session's run(output names, feeds, options). InferenceSession.run checks the feeds' names against
         the graph's on every call (about 10 us at batch 1, 3 % of M0's predict); the names here are the graph's
         own, so the check is skipped where the wrapped session is there to call."""
@@ -540,5 +541,5 @@ class _OnnxRunner:
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
         feeds = dict(zip(self.feeds, (np.ascontiguousarray(batch), *noise)))
-        *arrays, finite = self.session(batch.shape[0])(self.outputs, feeds, None)
+        *arrays, finite = self.run_for(batch.shape[0])(self.outputs, feeds, None)
         return arrays, sum(finite.tolist())

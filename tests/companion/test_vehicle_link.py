@@ -116,8 +116,8 @@ def _updates_per_s(url: str, telemetry_hz: float, window_s: float = 2.0) -> dict
 
 
 def test_the_link_asks_the_autopilot_for_its_telemetry_rate(bridge):
-    """PX4 streams position and attitude at 50 Hz; the companion asks for [link] telemetry_hz (each message is a
-    Python callback, which in lockstep SITL cost a fifth of the companion's CPU), and 0 keeps the autopilot's."""
+    """PX4 streams position and attitude at 50 Hz; the companion asks for [link] telemetry_hz, 0 keeps the
+    autopilot's rates."""
     default = _updates_per_s(bridge.mavsdk_url, 0.0)      # first: the bridge keeps a rate it was asked for
     slow = _updates_per_s(bridge.mavsdk_url, 5.0)
     assert default["position"] >= 40 and default["attitude"] >= 40, default
