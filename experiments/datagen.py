@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments.pool import check_settings, map_unordered
-from models.datasets import DAGGER, DEFAULT_DIR, SUBSETS
+from models.datasets import DAGGER, DEFAULT_DIR, FLIGHT_PERCEPTION, SUBSETS
 from models.navigation import load_model
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import NEAR_M, CameraConfig, Randomization, Renderer
@@ -195,6 +195,30 @@ def generate_perception(data_dir: str | Path = DEFAULT_DIR, cfg: PerceptionData 
 
 # ---------------------------------------------------------------- D_c
 
+FLIGHT_GATE_KEYS = ("gate", "gate_in_view")     # fly()'s next-gate labels: D_p's flight part, not D_c
+FLIGHT_STREAM = 7                               # its tracks are drawn apart from D_c's and DAgger's
+
+
+def gate_label(gate: Gate, pos_ned, quat_wxyz) -> np.ndarray:
+    """D_p's label of ``gate`` seen from this pose: r, theta, psi of its centre in the body frame, phi_rel
+    (its heading - yaw - pi/2, wrapped to [-pi, pi))."""
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    body_to_ned = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    rel = body_to_ned.T @ (np.asarray(gate.center_ned, float) - np.asarray(pos_ned, float))
+    r = float(np.linalg.norm(rel))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    phi = (gate.yaw_rad - yaw - math.pi / 2 + math.pi) % (2 * math.pi) - math.pi
+    return np.array([r, math.atan2(rel[1], rel[0]), math.acos(max(-1.0, min(1.0, rel[2] / max(r, 1e-9)))), phi],
+                    np.float32)
+
+
+def gate_in_range(label: np.ndarray) -> bool:
+    """Inside D_p's sampling ranges (the gate head's normalised outputs stay in [-1, 1])."""
+    r, th, ps, phi = (float(v) for v in label)
+    return 0.1 <= r <= 20.0 and abs(th) <= _A and abs(ps - math.pi / 2) <= _A and -math.pi <= phi <= 0.0
+
 
 class KinematicVehicle:
     """First-order velocity tracking (tau 0.25 s) with tilt from acceleration: a fast stand-in for the F450."""
@@ -284,7 +308,8 @@ def fly(cfg: ControlData, rng: np.random.Generator, frames: int, keep=lambda rec
     """Fly the expert until `frames` frames were kept (or stop()); returns lists of per-frame records."""
     cam = _camera(cfg.randomization, cfg.camera_hz)
     dt = 1.0 / cfg.camera_hz
-    out: dict[str, list] = {k: [] for k in ("images", "commands", "lap", "recovery", "visible", "pose")}
+    out: dict[str, list] = {k: [] for k in ("images", "commands", "lap", "recovery", "visible", "pose", "gate",
+                                            "gate_in_view")}
 
     def new_track():
         g, h = rng.uniform(0, cfg.grn_max), rng.uniform(0, cfg.ghn_max)
@@ -321,9 +346,12 @@ def fly(cfg: ControlData, rng: np.random.Generator, frames: int, keep=lambda rec
                 push = np.array([rng.uniform(-1, 3), rng.uniform(-2.5, 2.5), rng.uniform(-1, 1),
                                  rng.uniform(-1, 1)], np.float32)
             image = ren.render(st.pos_ned, st.quat_wxyz)
+            visible = ren.visible_gates(st.pos_ned, st.quat_wxyz)
+            gate = gate_label(track.gates[expert.next_gate], st.pos_ned, st.quat_wxyz)
             rec = {"images": image, "commands": label, "lap": lap,
-                   "recovery": recover_left > 0, "visible": len(ren.visible_gates(st.pos_ned, st.quat_wxyz)),
-                   "pose": np.concatenate([st.pos_ned, st.quat_wxyz]).astype(np.float32)}
+                   "recovery": recover_left > 0, "visible": len(visible),
+                   "pose": np.concatenate([st.pos_ned, st.quat_wxyz]).astype(np.float32),
+                   "gate": gate, "gate_in_view": expert.next_gate in visible and gate_in_range(gate)}
             if keep(rec):
                 for k, v in rec.items():
                     out[k].append(v)
@@ -348,10 +376,31 @@ def _driver(cfg: ControlData):
 def control_chunk(cfg: ControlData, seed: int, index: int, n: int) -> dict[str, np.ndarray]:
     stream = [seed, index, cfg.round] if cfg.driver else [seed, index]  # each DAgger round draws other tracks
     rec = fly(cfg, np.random.default_rng(stream), n)
-    arrays = {k: np.asarray(v[:n]) for k, v in rec.items()}
+    arrays = {k: np.asarray(v[:n]) for k, v in rec.items() if k not in FLIGHT_GATE_KEYS}
     lap_base = index * 10_000 + 5_000_000 * cfg.round                   # lap ids unique across chunks and folders
     arrays["lap"] = arrays["lap"].astype(np.int64) + lap_base
     return arrays
+
+
+def flight_perception_chunk(cfg: ControlData, seed: int, index: int, n: int) -> dict[str, np.ndarray]:
+    """n frames of the expert's D_c-style flights whose next gate is in view, labelled with its pose (D_p's
+    label): the gate pose as the pilot meets it, other gates in view, at the heights and angles of a track."""
+    rec = fly(cfg, np.random.default_rng([seed, index, FLIGHT_STREAM]), n, keep=lambda r: r["gate_in_view"])
+    return {"images": np.asarray(rec["images"][:n]), "gate": np.asarray(rec["gate"][:n], np.float32),
+            "pose": np.asarray(rec["pose"][:n])}
+
+
+def generate_flight_perception(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = ControlData(), seed: int = 0,
+                               progress: bool = True, workers: int | None = None, engine: str = "local",
+                               address: str | None = None) -> Path:
+    """D_p's flight part in data_dir/perception_flight (``cfg.count`` frames): the expert flies as for D_c,
+    on other tracks (its own random stream), and only frames with the next gate in view are kept."""
+    if cfg.driver:
+        raise ValueError("flight perception frames are flown by the expert alone (no driver)")
+    folder = Path(data_dir) / FLIGHT_PERCEPTION
+    _check_meta(folder, {"kind": "perception_flight", "seed": seed, "format": FORMAT, **asdict(cfg)})
+    _generate(folder, flight_perception_chunk, cfg, seed, "D_p flight", progress, workers, engine, address)
+    return folder
 
 
 def generate_control(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = ControlData(), seed: int = 0,

@@ -3,17 +3,19 @@
   python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0] [--workers N]
                             [--engine local|ray] [--address HOST:PORT]   # ray: Ray here, or a cluster's
   python -m models generate dagger --driver M4 --round N   # a shipped model flies, the expert labels
-  python -m models train perception [--data-dir data] [--count 30000] [--epochs 8] [--seed 0] [--out models/weights]
+  python -m models train perception [--data-dir data] [--count 30000] [--flight-count 0] [--epochs 8] [--seed 0]
+                                   [--out models/weights]   # --flight-count: D_p frames from the expert's flights
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
                             [--dump-predictions FILE.npz]
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
 Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
-The shipped weights (about 40 minutes on 2 CPU cores): train perception --count 60000 --epochs 16; generate
-dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers: the weights shipped
-before these); train control (on D_c plus every DAgger round found). The recipe was chosen on validation tracks
-only (README "Training recipe").
+The shipped weights (about 31 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
+--epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
+pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
+the weights at commit 3eb4bfc); train control (on D_c plus every DAgger round found). The recipe was chosen on
+validation tracks only (README "Training recipe").
 """
 from __future__ import annotations
 
@@ -24,20 +26,26 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from experiments import datagen, selection
 from experiments.pool import add_engine_arguments, check_engine
 from models import datasets, evaluate, train
 from models import weights as wt
 
 
-def _positive(text: str) -> int:
+def _positive(text: str, least: int = 1) -> int:
     try:
         n = int(text)
     except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+        n = least - 1
+    if n < least:
+        raise argparse.ArgumentTypeError(f"must be an integer >= {least}, got {text!r}")
     return n
+
+
+def _count(text: str) -> int:
+    return _positive(text, 0)
 
 
 def _data_cfgs(args):
@@ -56,6 +64,8 @@ def cmd_generate(args) -> int:
     t0 = time.perf_counter()
     if args.what == "perception":
         path = datagen.generate_perception(args.data_dir, pd, args.seed, **pool)
+        if args.flight_count:
+            datagen.generate_flight_perception(args.data_dir, _flight_cfg(args), args.seed, **pool)
     elif args.what == "control":
         path = datagen.generate_control(args.data_dir, cd, args.seed, **pool)
     elif args.what == "dagger":
@@ -65,6 +75,26 @@ def cmd_generate(args) -> int:
         path = datagen.generate_subsets(args.data_dir, cd, args.seed)
     print(f"{args.what} data in {path} ({time.perf_counter() - t0:.0f} s)")
     return 0
+
+
+def _flight_cfg(args) -> datagen.ControlData:
+    """D_p's flight part: D_c's flights (the expert alone), ``--flight-count`` frames."""
+    return replace(_data_cfgs(args)[1], count=args.flight_count)
+
+
+def _perception_data(args) -> tuple[dict, dict]:
+    """D_p's images and gate poses (its flight part after it, when --flight-count asks), made when missing, and
+    what they were made with, for the card."""
+    pd, _ = _data_cfgs(args)
+    datagen.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
+    d = datasets.load_chunks(Path(args.data_dir) / "perception")
+    info = _data_info(Path(args.data_dir) / "perception")
+    if not args.flight_count:
+        return d, info
+    folder = datagen.generate_flight_perception(args.data_dir, _flight_cfg(args), args.seed, workers=args.workers)
+    f = datasets.load_chunks(folder)
+    d = {k: np.concatenate([d[k], f[k]]) for k in ("images", "gate")}
+    return d, {**info, "flight": _data_info(folder)}
 
 
 def _data_info(folder: Path) -> dict:
@@ -77,15 +107,13 @@ def cmd_train(args) -> int:
 
     train.THREADS = args.threads
     torch.set_num_threads(train.THREADS)
-    pd, cd = _data_cfgs(args)
+    _, cd = _data_cfgs(args)
     ckpt = Path(args.ckpt_dir or Path(args.data_dir) / "checkpoints")
     t0 = time.perf_counter()
     if args.what == "perception":
-        datagen.generate_perception(args.data_dir, pd, args.seed, workers=args.workers)
-        d = datasets.load_chunks(Path(args.data_dir) / "perception")
+        d, info = _perception_data(args)
         cfg = train.PerceptionConfig() if args.epochs is None else replace(train.PerceptionConfig(), epochs=args.epochs)
-        card = train.train_perception(d["images"], d["gate"], args.out, ckpt, cfg, args.seed,
-                                      _data_info(Path(args.data_dir) / "perception"))
+        card = train.train_perception(d["images"], d["gate"], args.out, ckpt, cfg, args.seed, info)
         print(f"cmvae: {card['file']} in {args.out}, validation {card['validation']}")
     else:
         datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
@@ -193,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
     for p in (g, t):
         p.add_argument("--count", type=_positive, default=None, help="images to generate")
+        p.add_argument("--flight-count", type=_count, default=0,
+                       help="perception: also this many D_p frames from the expert's flights (next gate's pose)")
         p.add_argument("--vehicle", choices=("jsbsim", "kinematic"), default=None, help="D_c flights")
         p.add_argument("--workers", type=_positive, default=None, help="generation processes (default: one per core)")
     e = sub.add_parser("evaluate", help="ECE table of M0-M4 and figures")

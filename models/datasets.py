@@ -2,6 +2,7 @@
 
 Layout under the data dir (default ./data, never committed):
   perception/chunk_NNNNN.npz  images [n,64,64,3] uint8, gate [n,4] (r m, theta, psi, phi_rel rad), pose [n,7]
+  perception_flight/          the same from the expert's D_c-style flights: gate = the pose of the gate it flies to
   control/chunk_NNNNN.npz     images, commands [n,4] (body vx, vy, vz m/s, yaw_rate rad/s), lap [n], recovery [n],
                               visible [n] (gates in view), pose [n,7] (pos NED, quat wxyz)
   control_dagger<N>/          the same for DAgger round N (a model flies, the expert labels)
@@ -16,6 +17,7 @@ import numpy as np
 DEFAULT_DIR = Path("data")
 SUBSETS = ("one", "none", "several")
 
+FLIGHT_PERCEPTION = "perception_flight"     # D_p's flight part: frames of the expert's flights, next gate's pose
 DAGGER = "control_dagger"      # + round: DAgger flights beside "control": states the policy visits, expert labels
 
 

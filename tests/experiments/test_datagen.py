@@ -72,3 +72,21 @@ def test_subsets_have_the_gate_counts_they_claim(tmp_path):
     for name, want in (("one", lambda v: v == 1), ("none", lambda v: v == 0), ("several", lambda v: v >= 2)):
         z = np.load(tmp_path / "subsets" / f"{name}.npz")
         assert len(z["images"]) == 6 and all(want(v) for v in z["visible"])
+
+
+def test_flight_frames_carry_the_next_gates_pose_as_dp_labels_it():
+    rng = np.random.default_rng(1)                      # gate_label gives D_p's own poses their own labels
+    d = data._perception_draws(data.PerceptionData(), rng, 40)
+    for i in range(40):
+        gate = Gate(tuple(d["center"][i]), d["yaw"][i] + d["phi"][i] + math.pi / 2)
+        want = [d["r"][i], d["th"][i], d["ps"][i], d["phi"][i]]
+        assert np.allclose(data.gate_label(gate, d["pos"][i], d["quat"][i]), want, atol=1e-5)
+    cfg = data.ControlData(vehicle="kinematic")
+    f = data.flight_perception_chunk(cfg, 0, 1, 120)
+    assert set(f) == {"images", "gate", "pose"} and f["images"].shape == (120, 64, 64, 3)
+    assert all(data.gate_in_range(g) for g in f["gate"])          # inside the gate head's ranges
+    assert np.median(f["gate"][:, 0]) < 8.0                       # the gates a pilot meets: near, ahead
+    assert np.array_equal(data.flight_perception_chunk(cfg, 0, 1, 120)["images"], f["images"])
+    assert "gate" not in data.control_chunk(cfg, 0, 1, 20)         # D_c's chunks keep their format
+    with pytest.raises(ValueError, match="expert alone"):
+        data.generate_flight_perception("unused", data.ControlData(driver="M0", driver_p=0.5))

@@ -1,5 +1,6 @@
 """Training on small synthetic data: the loss goes down, checkpoints resume, cards are written, evaluate runs."""
 import csv
+import json
 import math
 
 import numpy as np
@@ -134,3 +135,15 @@ def test_training_refuses_bad_data(tmp_path):
     with pytest.raises(ValueError, match="matching images"):
         train.train_perception(np.zeros((4, 64, 64, 3), np.uint8), np.zeros((3, 4), np.float32), tmp_path,
                                tmp_path, progress=False)
+
+
+def test_cli_trains_perception_on_dp_and_its_flight_part(tmp_path):
+    """--flight-count: D_p's single-gate images and then the expert's flight frames, both recorded on the card."""
+    data, out = tmp_path / "data", tmp_path / "w"
+    rc = main(["train", "perception", "--data-dir", str(data), "--out", str(out), "--count", "24",
+               "--flight-count", "16", "--epochs", "1", "--workers", "1", "--threads", "1"])
+    assert rc == 0
+    card = json.loads((out / "cmvae.json").read_text())
+    assert card["data"]["count"] == 24 and card["data"]["flight"]["count"] == 16
+    assert card["split"]["train"] + card["split"]["val"] == 40
+    assert len(list((data / "perception_flight").glob("chunk_*.npz"))) == 1
