@@ -34,8 +34,8 @@ from experiments.pool import check_settings, map_unordered
 from models.datasets import DAGGER, DEFAULT_DIR, FLIGHT_PERCEPTION, SUBSETS
 from models.navigation import load_model
 from sim_bridge.autopilot import Autopilot, Mode
-from sim_bridge.camera import NEAR_M, CameraConfig, Randomization, Renderer
-from sim_bridge.expert import LABEL_HIGH, LABEL_LOW, ExpertPilot
+from sim_bridge.camera import NEAR_M, CameraConfig, Randomization, Renderer, quat_to_matrix
+from sim_bridge.expert import LABEL_HIGH, LABEL_LOW, ExpertPilot, yaw_of
 from sim_bridge.setpoints import VelocityBody
 from sim_bridge.vehicle import F450, VehicleState, euler_to_quat
 from sim_bridge.world import GATE_OUTER_M, Gate, Track, noisy_circular_track
@@ -202,14 +202,9 @@ FLIGHT_STREAM = 7                               # its tracks are drawn apart fro
 def gate_label(gate: Gate, pos_ned, quat_wxyz) -> np.ndarray:
     """D_p's label of ``gate`` seen from this pose: r, theta, psi of its centre in the body frame, phi_rel
     (its heading - yaw - pi/2, wrapped to [-pi, pi))."""
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    body_to_ned = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-    rel = body_to_ned.T @ (np.asarray(gate.center_ned, float) - np.asarray(pos_ned, float))
+    rel = quat_to_matrix(quat_wxyz).T @ (np.asarray(gate.center_ned, float) - np.asarray(pos_ned, float))
     r = float(np.linalg.norm(rel))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    phi = (gate.yaw_rad - yaw - math.pi / 2 + math.pi) % (2 * math.pi) - math.pi
+    phi = (gate.yaw_rad - yaw_of(quat_wxyz) - math.pi / 2 + math.pi) % (2 * math.pi) - math.pi
     return np.array([r, math.atan2(rel[1], rel[0]), math.acos(max(-1.0, min(1.0, rel[2] / max(r, 1e-9)))), phi],
                     np.float32)
 
