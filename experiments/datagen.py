@@ -33,6 +33,7 @@ from tqdm import tqdm
 from experiments.pool import check_settings, map_unordered
 from models.datasets import DAGGER, DEFAULT_DIR, FLIGHT_PERCEPTION, SUBSETS
 from models.navigation import load_model
+from models.networks import GATE_HIGH, GATE_LOW
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import NEAR_M, CameraConfig, Randomization, Renderer, quat_to_matrix
 from sim_bridge.expert import LABEL_HIGH, LABEL_LOW, ExpertPilot, yaw_of
@@ -210,9 +211,8 @@ def gate_label(gate: Gate, pos_ned, quat_wxyz) -> np.ndarray:
 
 
 def gate_in_range(label: np.ndarray) -> bool:
-    """Inside D_p's sampling ranges (the gate head's normalised outputs stay in [-1, 1])."""
-    r, th, ps, phi = (float(v) for v in label)
-    return 0.1 <= r <= 20.0 and abs(th) <= _A and abs(ps - math.pi / 2) <= _A and -math.pi <= phi <= 0.0
+    """Inside the gate head's ranges (D_p's sampling ranges): its normalised outputs stay in [-1, 1]."""
+    return all(lo <= float(v) <= hi for v, lo, hi in zip(label, GATE_LOW, GATE_HIGH))
 
 
 class KinematicVehicle:
