@@ -16,6 +16,13 @@ def write_mission(path: Path, doc: dict) -> Path:
     return write_toml(path, doc)
 
 
+def lockstep_timed_out(bridge_log: str) -> bool:
+    """Whether a lockstep frame timed out while its companion was there. Once the last companion has left, the
+    bridge's clock advances only by timeouts (so PX4's failsafe can run), and on a loaded machine one may fall
+    between the companion leaving and the test stopping the bridge: those are not the flight's."""
+    return "lockstep: timeout" in bridge_log.split("companion left (its token is gone)")[0]
+
+
 class LoggedProcess(Process):
     """``python -m ...`` (args start with "-m") run from the repository, its output in a log file; stop()
     always leaves it ended."""

@@ -25,7 +25,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import write_mission
+from conftest import lockstep_timed_out, write_mission
 
 from companion.config import DEFAULT_WEIGHTS
 from experiments import campaign as cp
@@ -68,7 +68,7 @@ def test_inprocess_and_sitl_fly_the_same_trial_alike(tmp_path, one_torch_thread)
     bridge_log, comp_log = (work / "bridge.log").read_text(), (work / "companion.log").read_text()
     assert "sim-bridge: stopped at sim time" in bridge_log, bridge_log[-2000:]
     assert "flight log:" in comp_log and "take-off done: offboard" in comp_log, comp_log[-2000:]
-    assert "lockstep: timeout" not in bridge_log, "every frame waited for its ack and setpoint"
+    assert not lockstep_timed_out(bridge_log), "every frame waited for its ack and setpoint"
 
     assert abs(a.gates_passed - b.gates_passed) <= 1, (a.gates_passed, b.gates_passed)
     assert a.reason == b.reason, (a.reason, a.detail, b.reason, b.detail)

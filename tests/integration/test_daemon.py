@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, LoggedProcess, free_port, write_mission
+from conftest import ROOT, LoggedProcess, free_port, lockstep_timed_out, write_mission
 
 from rrd_read import blueprint_views, frames_by_entity, read_rrd
 
@@ -186,7 +186,7 @@ def test_lockstep_flight_ends_on_the_referee_summary_with_a_complete_log(tmp_pat
     for step in ("arm", "takeoff", "take-off done: offboard", "referee summary", "mission end (referee summary)",
                  "offboard stopped (Hold)", "landed"):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
-    assert "lockstep: timeout" not in bridge.output(), bridge.output()[-3000:]
+    assert not lockstep_timed_out(bridge.output()), bridge.output()[-3000:]
     seen = frames_by_entity(rrd_path(out))
     flown = flown_frames(seen)
     assert len(flown) > 100, f"{len(flown)} frames flown"

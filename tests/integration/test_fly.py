@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, free_port, write_mission
+from conftest import ROOT, free_port, lockstep_timed_out, write_mission
 from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames_by_entity, rrd_path,
                          save_random_weights)
 
@@ -62,7 +62,7 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
     assert "[bridge] [" in out and "mode OFFBOARD" in out and "mode AUTO_LAND" in out, out[-4000:]
     assert "fly: companion exit 0, sim-bridge exit 0" in out
-    assert "lockstep: timeout" not in out, "the demo acks every frame after its setpoint went out"
+    assert not lockstep_timed_out(out), "the demo acks every frame after its setpoint went out"
 
 
 @pytest.mark.timeout(300)
@@ -163,7 +163,7 @@ def test_two_vehicles_fly_one_world_each_with_its_companion(tmp_path):
     for name, s in both.items():
         assert s["gates_passed"] >= 8, (name, s)
         assert (tmp_path / "runs" / f"multi-{name}.rrd").is_file()
-    assert "lockstep: timeout" not in out.split("companion left")[0], "every frame acked by both"
+    assert not lockstep_timed_out(out), "every frame acked by both"
     alone = dict(doc, vehicles=doc["vehicles"][:1])
     r = run_fly(write_mission(tmp_path / "alone.toml", alone), timeout=580)
     solo = summaries(r.stdout + r.stderr)["f450a"]

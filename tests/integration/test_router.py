@@ -9,7 +9,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from conftest import start_bridge_process
+from conftest import lockstep_timed_out, start_bridge_process
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "sim_bridge"))
 from test_bridge_zenoh import fly_through_gate_0  # noqa: E402
@@ -37,7 +37,7 @@ def test_a_lockstep_flight_through_a_router(tmp_path):
         finally:
             assert bridge.stop() == 0, bridge.output()[-3000:]
         assert any(e["kind"] == "gate_passed" and e["gate"] == 0 for e in events), events
-        assert "lockstep: timeout" not in bridge.output()
+        assert not lockstep_timed_out(bridge.output()), bridge.output()[-3000:]
     finally:
         assert router.stop() == 0, router.output()
 

@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from conftest import lockstep_timed_out
 from pymavlink import mavutil
 
 from companion import wire
@@ -100,7 +101,7 @@ def test_lockstep_flight_through_gate_0_is_deterministic(start_bridge):
                                "params": {"MIS_TAKEOFF_ALT": gate_alt}})
         runs.append(fly_through_gate_0(bridge))
         assert bridge.stop() == 0
-        assert "lockstep: timeout" not in bridge.output()
+        assert not lockstep_timed_out(bridge.output()), bridge.output()[-3000:]
     assert any(e["kind"] == "gate_passed" and e["gate"] == 0 for e in runs[0]), runs[0]
     assert runs[0] == runs[1]
 
