@@ -6,6 +6,8 @@
   python -m models train perception [--data-dir data] [--count 30000] [--flight-count 0] [--epochs 8] [--seed 0]
                                    [--out models/weights]   # --flight-count: D_p frames from the expert's flights
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
+  python -m models calibrate [--data-dir data] [--weights-dir models/weights] [--count 6000] [--seed 100]
+                            # each model's variance scale, fitted on flights of another seed stream than D_c's
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
                             [--dump-predictions FILE.npz]
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
@@ -14,12 +16,13 @@ Training and evaluation generate missing data first; checkpoints go to DATA_DIR/
 The shipped weights (about 31 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
 --epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
 pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
-the weights at commit 3eb4bfc); train control (on D_c plus every DAgger round found). The recipe was chosen on
+the weights at commit 3eb4bfc); train control (on D_c plus every DAgger round found); calibrate. Chosen on
 validation tracks only (README "Training recipe").
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -29,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import datagen, selection
+from experiments.campaign.config import weights_digest
 from experiments.pool import add_engine_arguments, check_engine
 from models import datasets, evaluate, train
 from models import weights as wt
@@ -125,7 +129,47 @@ def cmd_train(args) -> int:
                                     {**_data_info(Path(args.data_dir) / "control"), "dagger": dagger},
                                     scorer=selection.scorer())
         print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()))
+    stale = Path(args.out) / wt.CALIBRATION
+    if stale.is_file():
+        stale.unlink()
+        print(f"{stale}: removed (fitted on the previous weights); run `python -m models calibrate`")
     print(f"train {args.what}: {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+CALIBRATION_SEED = 100       # the calibration flights' seed stream: not D_c's, whose validation laps give the ECE
+CALIBRATION_FRAMES = 6000
+
+
+def cmd_calibrate(args) -> int:
+    import torch
+
+    from models import calibration as cal
+    torch.set_num_threads(train.THREADS)
+    weights_dir = Path(args.weights_dir) if args.weights_dir else wt.DEFAULT_DIR
+    nets = wt.load_networks(weights_dir, calibrated=False)
+    dc_seed = nets["cards"]["ensemble"].get("data", {}).get("seed")
+    if args.seed == dc_seed:
+        raise ValueError(f"--seed {args.seed} is D_c's seed stream, whose validation laps give the ECE table: "
+                         f"calibrate on flights of another (default {CALIBRATION_SEED})")
+    _, cd = _data_cfgs(args)
+    cd = replace(cd, count=args.count or CALIBRATION_FRAMES)
+    folder = datagen.generate_control(Path(args.data_dir) / "calibration", cd, args.seed, workers=args.workers)
+    d = datasets.load_chunks(folder)
+    y, scales, ece = d["commands"], {}, {}
+    for name, model in evaluate.models_from(nets).items():
+        if model.config.policy == "deterministic":          # its components carry no variance of their own
+            continue
+        p = evaluate.predict_dataset(model, d["images"])
+        scales[name] = cal.fit_variance_scale(y, p["means"], p["variances"])
+        ece[name] = {k: float(cal.ece(cal.pit(y, p["means"], p["variances"] * s)).mean())
+                     for k, s in (("before", 1.0), ("after", scales[name]))}
+        print(f"{name}: variance scale {np.round(scales[name], 3).tolist()}, ECE on these flights "
+              f"{ece[name]['before']:.5f} -> {ece[name]['after']:.5f}")
+    path = wt.write_calibration(weights_dir, scales, nets["cards"], {
+        "method": "per-command factor on every component's variance, least ECE on the calibration flights",
+        "data": {**_data_info(folder), "frames": int(len(y))}, "ece_on_calibration_flights": ece})
+    print(f"wrote {path}")
     return 0
 
 
@@ -176,8 +220,9 @@ def cmd_dependability(args) -> int:
     seeds = tuple(args.seeds) if args.seeds else (tuple(range(100, 112)) if args.what == "fit"
                                                   else tuple(range(200, 206)))
     cfg = dep.CollectConfig(args.model, tuple(args.levels), seeds, args.trials, workers=args.workers or 2)
-    frames = Path(args.data_dir) / "dependability" / (
-        f"frames_{args.model}_L{''.join(map(str, cfg.levels))}_s{seeds[0]}-{seeds[-1]}_t{cfg.trials}.npz")
+    weights = hashlib.sha256(json.dumps(weights_digest(""), sort_keys=True).encode()).hexdigest()[:12]
+    frames = Path(args.data_dir) / "dependability" / (         # flown again when the weights or calibration change
+        f"frames_{args.model}_L{''.join(map(str, cfg.levels))}_s{seeds[0]}-{seeds[-1]}_t{cfg.trials}_w{weights}.npz")
     t0 = time.perf_counter()
     if frames.is_file():
         data = dep.load_frames(frames)
@@ -231,6 +276,11 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--dump-predictions", default=None, metavar="FILE.npz")
     e.add_argument("--workers", type=_positive, default=None, help="generation processes when data is missing")
     e.add_argument("--count", type=_positive, default=None, help="D_c frames to generate when it is missing")
+    c = sub.add_parser("calibrate", help="fit each model's variance scale on calibration flights")
+    c.add_argument("--weights-dir", default=None, help="the weights to calibrate; calibration.json goes there")
+    c.add_argument("--count", type=_positive, default=None, help=f"calibration frames (default {CALIBRATION_FRAMES})")
+    c.add_argument("--workers", type=_positive, default=None, help="generation processes")
+    c.add_argument("--seed", type=int, default=CALIBRATION_SEED, help="the calibration flights' seed stream")
     d = sub.add_parser("dependability", help="fit / evaluate the runtime framework on validation flights")
     d.add_argument("what", choices=("fit", "evaluate"))
     d.add_argument("--model", default="M0")
@@ -243,13 +293,14 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--eval-out", default="data/eval")
     d.add_argument("--threshold", type=float, default=None,
                    help="evaluate: the alarm threshold on the total risk (default: [dependability] hover_risk)")
-    for p in (g, t, e, d):
+    for p in (g, t, e, c, d):
         p.add_argument("--data-dir", default="data")
+    for p in (g, t, e, d):
         p.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     try:
         return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate,
-                "dependability": cmd_dependability}[args.cmd](args)
+                "calibrate": cmd_calibrate, "dependability": cmd_dependability}[args.cmd](args)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

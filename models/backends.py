@@ -49,7 +49,7 @@ class _Folded:
     heads: list[tuple[np.ndarray, np.ndarray]]      # fc1, fc2, fc3 -> [mu, log sigma]
     policy: list[tuple[np.ndarray, np.ndarray]]     # ensemble: w [N, in, out], b [N, 1, out]; else w [in, out]
     gate: list[tuple[np.ndarray, np.ndarray]]
-    scale2: np.ndarray                              # variance units per normalised unit
+    scale2: np.ndarray                              # variance units per normalised unit, recalibrated
 
 
 def _fold(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> _Folded:
@@ -85,8 +85,8 @@ def _fold(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tup
     gb0, gb1, gb2 = (np.concatenate([_np(mlp[k].bias) for mlp in mlps]).astype(np.float64) for k in (0, 2, 4))
     lo, hi = np.asarray(nw.GATE_LOW, np.float64), np.asarray(nw.GATE_HIGH, np.float64)
     ga, gc = (hi - lo) / 2, (hi + lo) / 2
-    return _Folded([(w1, b1), fc2, (w3, b3)], layers, [(g0, gb0), (g1, gb1), (g2 * ga, gb2 * ga + gc)],
-                   _np(nw.command_scale() ** 2).astype(np.float64))
+    scale2 = _np(nw.command_scale() ** 2).astype(np.float64) * np.asarray(cfg.variance_scale, np.float64)
+    return _Folded([(w1, b1), fc2, (w3, b3)], layers, [(g0, gb0), (g1, gb1), (g2 * ga, gb2 * ga + gc)], scale2)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -149,7 +149,8 @@ def _torch_forward(cfg: ModelConfig, sites: tuple[str, ...], trunk, enc: nw.Enco
     else:
         mean, var = policy(flat).view(b, m, 4), None
     means = nw.denormalise_commands(mean)
-    variances = var * nw.command_scale() ** 2 if var is not None else torch.full_like(means, DETERMINISTIC_VARIANCE)
+    scale2 = nw.command_scale() ** 2 * torch.tensor(cfg.variance_scale)
+    variances = var * scale2 if var is not None else torch.full_like(means, DETERMINISTIC_VARIANCE)
     aleatoric = variances.mean(1)
     epistemic = means.var(1, unbiased=False)
     return {"latent": z, "means": means, "variances": variances, "mean": means.mean(1),

@@ -82,3 +82,16 @@ def evaluate(y: np.ndarray, means: np.ndarray, variances: np.ndarray) -> dict:
     return {"ece": float(e.mean()), "ece_per_command": e.tolist(), "mace": float(m.mean()),
             "nll": nll_joint, "nll_per_command": nll_c.tolist(), "rmse_per_command": r.tolist(),
             "frames": int(len(y))}
+
+
+VARIANCE_SCALES = np.exp(np.linspace(-3.0, 3.0, 161))   # fit_variance_scale's grid: 0.05-20, 1.0 at its centre
+
+
+def fit_variance_scale(y: np.ndarray, means: np.ndarray, variances: np.ndarray,
+                       grid: np.ndarray = VARIANCE_SCALES) -> np.ndarray:
+    """Per command, the factor on every component's variance that gives the least ECE on these frames
+    (recalibration on held-out flights, Kuleshov et al. 2018, here with one parameter per command so the
+    predictive stays a Gaussian mixture the pilot and the monitors read as before): [D]."""
+    _check(y, means, variances)
+    errors = np.stack([ece(pit(y, means, variances * s)) for s in grid])     # [G, D]
+    return np.asarray(grid, np.float64)[errors.argmin(0)]

@@ -2,6 +2,7 @@
 the companion can check a mission without loading networks)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,8 +18,12 @@ class ModelConfig:
     policy: str
     members: int = 1
     sample_latent: bool = True
+    variance_scale: tuple[float, ...] = (1.0,) * len(COMMANDS)   # recalibration of the component variances
 
     def __post_init__(self):
+        s = self.variance_scale
+        if len(s) != len(COMMANDS) or not all(isinstance(v, float) and math.isfinite(v) and v > 0 for v in s):
+            raise ValueError(f"{self.name}: variance_scale must be {len(COMMANDS)} positive finite floats, got {s!r}")
         if self.latent_samples < 1:
             raise ValueError(f"{self.name}: latent_samples must be >= 1, got {self.latent_samples}")
         if self.policy not in POLICIES:

@@ -10,7 +10,7 @@ import numpy as np
 
 from models import calibration as cal
 from models.catalog import COMMANDS, MODEL_NAMES
-from models.navigation import NavigationModel, build_model
+from models.navigation import NavigationModel, model_from_networks
 
 SUBSETS = ("one", "none", "several")
 
@@ -26,8 +26,7 @@ def predict_dataset(model: NavigationModel, images: np.ndarray, batch: int = 64)
 
 
 def models_from(nets: dict, seed: int = 0) -> dict[str, NavigationModel]:
-    return {n: build_model(n, nets["cmvae"], nets.get("ensemble"), nets.get("probabilistic"),
-                           nets.get("deterministic"), seed) for n in MODEL_NAMES}
+    return {n: model_from_networks(n, nets, seed) for n in MODEL_NAMES}
 
 
 def evaluate_models(models: dict[str, NavigationModel], val: tuple[np.ndarray, np.ndarray],

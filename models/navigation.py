@@ -193,6 +193,14 @@ def build_model(name: str, cmvae: nw.CMVAE, ensemble: nw.EnsemblePolicy, probabi
     return NavigationModel(cfg, cmvae, policy, seed, backend)
 
 
+def model_from_networks(name: str, nets: dict, seed: int = 0, backend: str = "auto", **overrides) -> NavigationModel:
+    """One of M0-M4 from `weights.load_networks`' dict, with its recalibrated variances when it has them."""
+    if name in nets.get("calibration", {}):
+        overrides.setdefault("variance_scale", nets["calibration"][name])
+    return build_model(name, nets["cmvae"], nets.get("ensemble"), nets.get("probabilistic"),
+                       nets.get("deterministic"), seed, backend, **overrides)
+
+
 def set_threads(n: int) -> None:
     """Torch threads for inference in this process (the ONNX Runtime sessions follow), and OpenCV's pool: on
     64x64 frames its workers cost more CPU than they save, spinning on cores that another process needs. The
@@ -215,5 +223,4 @@ def load_model(name: str, weights_dir: str | Path | None = None, seed: int = 0,
         raise ValueError(f"unknown model {name!r}; known: {', '.join(MODEL_NAMES)}")
     resolve_backend(backend)
     nets = weights.load_networks(weights_dir, policies=(CONFIGS[name].policy,))
-    return build_model(name, nets["cmvae"], nets.get("ensemble"), nets.get("probabilistic"),
-                       nets.get("deterministic"), seed, backend)
+    return model_from_networks(name, nets, seed, backend)

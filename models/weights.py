@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import time
@@ -15,6 +16,7 @@ from pathlib import Path
 import torch
 
 from models import networks as nw
+from models.catalog import COMMANDS, CONFIGS
 
 DEFAULT_DIR = Path(__file__).resolve().parent / "weights"
 KINDS = ("cmvae", "ensemble", "probabilistic", "deterministic")
@@ -152,8 +154,10 @@ def load_network(path: str | Path) -> tuple[torch.nn.Module, dict]:
 
 
 def load_networks(weights_dir: str | Path | None = None,
-                  policies: tuple[str, ...] = ("ensemble", "probabilistic", "deterministic")) -> dict:
-    """{'cmvae': CMVAE, policy kind: module, 'cards': {kind: card}} from `weights_dir/<kind>.pt`."""
+                  policies: tuple[str, ...] = ("ensemble", "probabilistic", "deterministic"),
+                  calibrated: bool = True) -> dict:
+    """{'cmvae': CMVAE, policy kind: module, 'cards': {kind: card}, 'calibration': {model: variance scale}}
+    from `weights_dir/<kind>.pt` and its calibration.json (no file: no recalibration)."""
     d = Path(weights_dir) if weights_dir is not None else DEFAULT_DIR
     out: dict = {"cards": {}}
     for kind in ("cmvae", *policies):
@@ -161,4 +165,51 @@ def load_networks(weights_dir: str | Path | None = None,
         if card["kind"] != kind:
             raise WeightsError(f"{d / f'{kind}.pt'}: card says kind {card['kind']!r}, expected {kind!r}")
         out[kind], out["cards"][kind] = net, card
+    out["calibration"] = load_calibration(d, out["cards"]) if calibrated else {}
+    return out
+
+
+CALIBRATION = "calibration.json"
+
+
+def _fitted_on(name: str, cards: dict) -> dict[str, str]:
+    return {k: cards[k]["sha256"] for k in ("cmvae", CONFIGS[name].policy)}
+
+
+def write_calibration(weights_dir: str | Path, scales: dict[str, list[float]], cards: dict, info: dict) -> Path:
+    """calibration.json: each model's variance scale with the sha256 of the weights it was fitted on."""
+    path = Path(weights_dir) / CALIBRATION
+    doc = {"kind": "calibration", **info,
+           "models": {n: {"variance_scale": [float(v) for v in s], "fitted_on": _fitted_on(n, cards)}
+                      for n, s in scales.items()},
+           "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "hardware": hardware()}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def load_calibration(weights_dir: str | Path, cards: dict) -> dict[str, tuple[float, ...]]:
+    """{model: variance scale} for the models whose weights are in `cards`; a scale fitted on other weights
+    is refused (it would miscalibrate them)."""
+    path = Path(weights_dir) / CALIBRATION
+    if not path.is_file():
+        return {}
+    try:
+        models = json.loads(path.read_text(encoding="utf-8"))["models"]
+        scales = {n: (tuple(float(v) for v in m["variance_scale"]), m["fitted_on"]) for n, m in models.items()}
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise WeightsError(f"{path}: not a calibration file ({type(e).__name__}: {e})") from None
+    out = {}
+    for name, (scale, fitted_on) in scales.items():
+        if name not in CONFIGS:
+            raise WeightsError(f"{path}: unknown model {name!r}")
+        if len(scale) != len(COMMANDS) or not all(math.isfinite(v) and v > 0 for v in scale):
+            raise WeightsError(f"{path}: {name}'s variance_scale must be {len(COMMANDS)} positive numbers")
+        if CONFIGS[name].policy not in cards:
+            continue
+        if fitted_on != _fitted_on(name, cards):
+            raise WeightsError(f"{path}: {name}'s variance scale was fitted on other weights than those in "
+                               f"{Path(weights_dir)}; run `python -m models calibrate` again or delete the file")
+        out[name] = scale
     return out

@@ -115,7 +115,8 @@ def check_dependability(cfg: "CampaignConfig") -> None:
 
 
 def weights_digest(weights: str) -> dict[str, str]:
-    """{weights file: sha256 from its card}: a results folder is only resumed with the same weights."""
+    """{weights file: sha256 from its card, or of the file for one without (calibration.json)}: a results
+    folder is only resumed with the same weights."""
     if weights == UNTRAINED:
         return {}
     from models import weights as wt
@@ -124,7 +125,8 @@ def weights_digest(weights: str) -> dict[str, str]:
     out = {}
     for card in sorted(folder.glob("*.json")):
         try:
-            out[card.stem] = json.loads(card.read_text()).get("sha256", "")
+            text = card.read_bytes()
+            out[card.stem] = json.loads(text).get("sha256") or hashlib.sha256(text).hexdigest()
         except (OSError, ValueError):
             out[card.stem] = "unreadable"
     return out

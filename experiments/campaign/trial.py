@@ -54,13 +54,12 @@ def networks(weights: str) -> dict:
 
 def navigation_model(name: str, weights: str, seed: int = 0):
     """M0-M4 from the campaign's weights, cached per process and reseeded for each trial."""
-    from models.navigation import build_model
+    from models.navigation import model_from_networks
 
     nets = networks(weights)
     key = (name, weights)
     if key not in _cache:
-        _cache[key] = build_model(name, nets["cmvae"], nets.get("ensemble"), nets.get("probabilistic"),
-                                  nets.get("deterministic"), seed)
+        _cache[key] = model_from_networks(name, nets, seed)
     model = _cache[key]
     model.reseed(seed)
     return model

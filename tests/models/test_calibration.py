@@ -68,3 +68,13 @@ def test_bad_inputs_raise():
         cal.pit(y, means, np.zeros_like(variances))
     with pytest.raises(ValueError, match=r"\[T, C, D\]"):
         cal.pit(y, means[:, :, :3], variances)
+
+
+def test_the_fitted_variance_scale_undoes_a_known_miscalibration():
+    y, means, variances = mixtures(3, c=1)
+    wrong = np.array([4.0, 0.25, 1.0, 2.0])
+    scale = cal.fit_variance_scale(y, means, variances * wrong)
+    np.testing.assert_allclose(scale * wrong, 1.0, rtol=0.1)
+    before = cal.ece(cal.pit(y, means, variances * wrong)).mean()
+    after = cal.ece(cal.pit(y, means, variances * wrong * scale)).mean()
+    assert after < before / 20

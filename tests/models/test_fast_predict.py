@@ -93,6 +93,25 @@ def test_other_dropout_places_and_z_equal_mu(backend, places, frames):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_a_variance_scale_multiplies_the_component_variances_alone(backend, nets, frames):
+    """Recalibration (`python -m models calibrate`): each command's component variances times its factor on
+    every path, the means and the ensemble's spread of them untouched, the same samples for the same seed."""
+    scale = (0.5, 2.0, 1.0, 0.25)
+    for name in ("M0", "M4"):
+        plain = nav.build_model(name, *nets, seed=3, backend=backend).predict(frames)
+        fast, ref = pair(name, nets, backend, seed=3, variance_scale=scale)
+        assert_close_to_reference(fast, ref, frames)
+        fast.reseed(3)
+        p = fast.predict(frames)
+        np.testing.assert_array_equal(p.means, plain.means)
+        np.testing.assert_array_equal(p.epistemic, plain.epistemic)
+        np.testing.assert_allclose(p.variances, plain.variances * np.float32(scale), rtol=1e-6)
+        np.testing.assert_allclose(p.aleatoric, plain.aleatoric * np.float32(scale), rtol=1e-5)
+    with pytest.raises(ValueError, match="variance_scale must be 4 positive finite floats"):
+        nav.build_model("M0", *nets, variance_scale=(1.0, 0.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_same_seed_same_samples_and_reseed_restarts(backend, nets, frames):
     a = nav.build_model("M0", *nets, seed=5, backend=backend)
     b = nav.build_model("M0", *nets, seed=5, backend=backend)

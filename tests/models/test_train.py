@@ -2,6 +2,7 @@
 import csv
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ import pytest
 from experiments.models_cli import main
 from models import networks as nw
 from models import train
+from models.navigation import load_model
 from models.weights import load_network
 
 A = nw.GATE_HIGH[1]
@@ -131,18 +133,42 @@ def test_evaluate_generates_the_data_it_needs_when_data_is_missing(trained, tmp_
     assert {r["model"] for r in csv.DictReader(open(out / "ece.csv"))} == {"M0", "M1", "M2", "M3", "M4"}
 
 
+@pytest.mark.timeout(300)
+def test_calibrate_fits_each_models_variance_scale_on_flights_that_are_not_dc(trained, tmp_path, capsys):
+    """Calibration flights of their own seed stream (D_c's is refused: its validation laps give the ECE table);
+    calibration.json names them, each model with a variance of its own gets a scale, and loading applies it."""
+    w, data = tmp_path / "w", tmp_path / "data"
+    shutil.copytree(trained[0] / "w", w)
+    card = json.loads((w / "ensemble.json").read_text())
+    (w / "ensemble.json").write_text(json.dumps({**card, "data": {"seed": 7}}))
+    args = ["calibrate", "--data-dir", str(data), "--weights-dir", str(w), "--count", "300", "--workers", "1"]
+    assert main([*args, "--seed", "7"]) == 2 and "D_c's seed stream" in capsys.readouterr().err
+    assert main(args) == 0, capsys.readouterr().err
+    doc = json.loads((w / "calibration.json").read_text())
+    assert sorted(doc["models"]) == ["M0", "M1", "M2", "M4"]          # M3's components have no variance
+    assert doc["data"]["seed"] == 100 and doc["data"]["frames"] == 300
+    for name, ece in doc["ece_on_calibration_flights"].items():
+        assert ece["after"] <= ece["before"], name
+    m4 = load_model("M4", w)
+    assert m4.config.variance_scale == tuple(doc["models"]["M4"]["variance_scale"])
+
+
 def test_training_refuses_bad_data(tmp_path):
     with pytest.raises(ValueError, match="matching images"):
         train.train_perception(np.zeros((4, 64, 64, 3), np.uint8), np.zeros((3, 4), np.float32), tmp_path,
                                tmp_path, progress=False)
 
 
-def test_cli_trains_perception_on_dp_and_its_flight_part(tmp_path):
-    """--flight-count: D_p's single-gate images and then the expert's flight frames, both recorded on the card."""
+def test_cli_trains_perception_on_dp_and_its_flight_part(tmp_path, capsys):
+    """--flight-count: D_p's single-gate images and then the expert's flight frames, both recorded on the card;
+    the old weights' calibration is removed with them."""
     data, out = tmp_path / "data", tmp_path / "w"
+    out.mkdir()
+    (out / "calibration.json").write_text("{}")
     rc = main(["train", "perception", "--data-dir", str(data), "--out", str(out), "--count", "24",
                "--flight-count", "16", "--epochs", "1", "--workers", "1", "--threads", "1"])
     assert rc == 0
+    assert not (out / "calibration.json").exists() and "python -m models calibrate" in capsys.readouterr().out
     card = json.loads((out / "cmvae.json").read_text())
     assert card["data"]["count"] == 24 and card["data"]["flight"]["count"] == 16
     assert card["split"]["train"] + card["split"]["val"] == 40

@@ -96,3 +96,30 @@ def test_load_model_backends_agree_on_the_round_trip(tmp_path):
             np.testing.assert_allclose(getattr(p, k), want[k].numpy(), atol=1e-5, rtol=1e-5, err_msg=f"{b} {k}")
     with pytest.raises(ValueError, match="backend must be one of"):
         nav.load_model("M0", tmp_path, backend="gpu")
+
+
+def test_a_calibration_file_scales_its_models_variances_and_is_refused_for_other_weights(tmp_path):
+    nets = save_all(tmp_path)
+    cards = wt.load_networks(tmp_path, calibrated=False)["cards"]
+    wt.write_calibration(tmp_path, {"M4": [0.5, 0.5, 2.0, 1.0]}, cards, {"data": {"seed": 100}})
+    img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    m4 = nav.load_model("M4", tmp_path, seed=2)
+    assert m4.config.variance_scale == (0.5, 0.5, 2.0, 1.0)
+    plain = nav.build_model("M4", nets["cmvae"].eval(), None, nets["probabilistic"], None, seed=2).predict(img)
+    np.testing.assert_allclose(m4.predict(img).variances, plain.variances * np.float32([0.5, 0.5, 2.0, 1.0]),
+                               rtol=1e-5)
+    assert nav.load_model("M0", tmp_path).config.variance_scale == (1.0,) * 4       # not calibrated: as trained
+    # retrained probabilistic weights: M4's scale no longer applies, and loading says what to do
+    wt.save_weights(nw.ProbabilisticPolicy().state_dict(), tmp_path / "probabilistic.pt",
+                    {"kind": "probabilistic", "config": {}})
+    with pytest.raises(wt.WeightsError, match=r"calibration\.json: M4's variance scale was fitted on other "
+                                              r"weights.*python -m models calibrate"):
+        nav.load_model("M4", tmp_path)
+    nav.load_model("M0", tmp_path)                     # M0's weights are those the file does not speak of
+    (tmp_path / "calibration.json").write_text('{"models": {"M4": {"variance_scale": [1, -1, 1, 1]}}}')
+    with pytest.raises(wt.WeightsError, match=r"calibration\.json: not a calibration file"):
+        nav.load_model("M4", tmp_path)
+    (tmp_path / "calibration.json").write_text('{"models": {"M4": {"variance_scale": [1, -1, 1, 1], '
+                                               '"fitted_on": {}}}}')
+    with pytest.raises(wt.WeightsError, match="M4's variance_scale must be 4 positive numbers"):
+        nav.load_model("M4", tmp_path)
