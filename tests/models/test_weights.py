@@ -77,9 +77,13 @@ def test_shipped_weights_load_and_are_small():
     total = sum(p.stat().st_size for p in wt.DEFAULT_DIR.iterdir())
     assert total < 30e6
     img = np.zeros((64, 64, 3), np.uint8)
+    calibrated = json.loads((wt.DEFAULT_DIR / wt.CALIBRATION).read_text())["models"]
     for name in nav.MODEL_NAMES:
-        p = nav.load_model(name).predict(img)
-        assert np.isfinite(p.mean).all()
+        model = nav.load_model(name)
+        assert np.isfinite(model.predict(img).mean).all()
+        # recalibrated (README "Calibration") on the weights shipped beside it; M3 keeps its variances
+        want = tuple(calibrated[name]["variance_scale"]) if name != "M3" else (1.0,) * 4
+        assert model.config.variance_scale == want, name
 
 
 def test_load_model_backends_agree_on_the_round_trip(tmp_path):
