@@ -213,6 +213,14 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def dependability_frames(data_dir: Path, cfg, weights: str = "") -> Path:
+    """Where the framework's flown frames are kept: named by the flights and the weights' digest (calibration
+    included), so other weights fly them again instead of fitting on another model's predictions."""
+    digest = hashlib.sha256(json.dumps(weights_digest(weights), sort_keys=True).encode()).hexdigest()[:12]
+    return data_dir / "dependability" / (f"frames_{cfg.model}_L{''.join(map(str, cfg.levels))}"
+                                         f"_s{cfg.seeds[0]}-{cfg.seeds[-1]}_t{cfg.trials}_w{digest}.npz")
+
+
 def cmd_dependability(args) -> int:
     from companion.dependability import DependabilityConfig, load_framework
     from experiments import dependability as dep
@@ -220,9 +228,7 @@ def cmd_dependability(args) -> int:
     seeds = tuple(args.seeds) if args.seeds else (tuple(range(100, 112)) if args.what == "fit"
                                                   else tuple(range(200, 206)))
     cfg = dep.CollectConfig(args.model, tuple(args.levels), seeds, args.trials, workers=args.workers or 2)
-    weights = hashlib.sha256(json.dumps(weights_digest(""), sort_keys=True).encode()).hexdigest()[:12]
-    frames = Path(args.data_dir) / "dependability" / (         # flown again when the weights or calibration change
-        f"frames_{args.model}_L{''.join(map(str, cfg.levels))}_s{seeds[0]}-{seeds[-1]}_t{cfg.trials}_w{weights}.npz")
+    frames = dependability_frames(Path(args.data_dir), cfg)
     t0 = time.perf_counter()
     if frames.is_file():
         data = dep.load_frames(frames)

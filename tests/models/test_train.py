@@ -153,6 +153,22 @@ def test_calibrate_fits_each_models_variance_scale_on_flights_that_are_not_dc(tr
     assert m4.config.variance_scale == tuple(doc["models"]["M4"]["variance_scale"])
 
 
+def test_dependability_frames_are_flown_again_for_other_weights_or_calibration(tmp_path):
+    from experiments.dependability import CollectConfig
+    from experiments.models_cli import dependability_frames
+
+    w = tmp_path / "w"
+    w.mkdir()
+    (w / "ensemble.json").write_text('{"sha256": "' + "a" * 64 + '"}')
+    paths = [dependability_frames(tmp_path, CollectConfig(), str(w))]
+    (w / "calibration.json").write_text('{"models": {}}')
+    paths.append(dependability_frames(tmp_path, CollectConfig(), str(w)))
+    (w / "ensemble.json").write_text('{"sha256": "' + "b" * 64 + '"}')
+    paths.append(dependability_frames(tmp_path, CollectConfig(), str(w)))
+    assert len(set(paths)) == 3 and all(p.name.startswith("frames_M0_L012_s100-111_t2_w") for p in paths)
+    assert dependability_frames(tmp_path, CollectConfig(), str(w)) == paths[-1]
+
+
 def test_training_refuses_bad_data(tmp_path):
     with pytest.raises(ValueError, match="matching images"):
         train.train_perception(np.zeros((4, 64, 64, 3), np.uint8), np.zeros((3, 4), np.float32), tmp_path,
