@@ -30,11 +30,11 @@ def _check(args: argparse.Namespace) -> int:
 
     config = _config(args)
     try:
-        load_navigation_model(config)       # as run loads it: cards read, sha256 and shapes checked, networks built
+        model = load_navigation_model(config)   # as run loads it: cards read, sha256 and shapes checked, networks built
     except DaemonError as e:
         raise MissionError(config.path, "model.weights", str(e)) from None
     print(config.describe())
-    print(f"# model {config.model.name}: weights in {config.model.weights} loaded and verified against their cards")
+    print(f"# model {model.describe()}: weights in {config.model.weights} loaded and verified against their cards")
     return 0
 
 

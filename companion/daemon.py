@@ -252,6 +252,7 @@ class Daemon:
         cfg = self.config
         if self.model is None:
             self.model = load_navigation_model(cfg)
+            self.out(f"model {self.model.describe()}")
         try:
             framework = cfg.framework()         # before arming: a missing fitted file stops us on the ground
         except DependabilityError as e:

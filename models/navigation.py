@@ -143,6 +143,13 @@ class NavigationModel:
         self._runner = runner(config, cmvae, policy, self._sites)
         self.reseed(seed)
 
+    def describe(self) -> str:
+        """For people: the model, its backend, and whether its variances are recalibrated."""
+        s = self.config.variance_scale
+        how = ("variances as trained" if s == (1.0,) * len(s) else
+               "variances recalibrated x " + " / ".join(f"{v:.3g}" for v in s))
+        return f"{self.name} on {self.backend}, {how}"
+
     def reseed(self, seed: int) -> None:
         """Restart the random stream: the next predictions repeat those made after the same seed."""
         self._rng = np.random.Generator(np.random.PCG64(int(seed) % 2 ** 64))

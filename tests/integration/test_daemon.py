@@ -6,6 +6,7 @@ random pilot drifts slowly and the flight stays predictable.
 """
 from __future__ import annotations
 
+import json
 import re
 import signal
 import socket
@@ -23,6 +24,7 @@ from conftest import ROOT, LoggedProcess, free_port, lockstep_timed_out, write_m
 from rrd_read import blueprint_views, frames_by_entity, read_rrd
 
 from companion import wire
+from companion.config import DEFAULT_WEIGHTS
 from companion.flight_log import COMMANDS, ENTITIES
 
 PER_FRAME = ["image", "latent", "std", "gate", *(f"cmd_{c}" for c in COMMANDS), "position", "attitude", "vehicle",
@@ -148,6 +150,14 @@ def test_check_prints_the_resolved_config():
     r = _check("--mission", str(ROOT / "missions" / "companion_example.toml"), "--model", "M3")
     assert r.returncode == 0, r.stderr
     assert "model.name = 'M3'" in r.stdout and "limits.vx = [-1.0, 7.0]" in r.stdout
+    assert "# model M3 on " in r.stdout and ", variances as trained: weights in" in r.stdout, r.stdout[-500:]
+
+
+def test_check_says_the_shipped_m0_is_recalibrated():
+    factors = json.loads((DEFAULT_WEIGHTS / "calibration.json").read_text())["models"]["M0"]["variance_scale"]
+    r = _check("--model", "M0")
+    assert r.returncode == 0, r.stderr
+    assert "variances recalibrated x " + " / ".join(f"{v:.3g}" for v in factors) in r.stdout, r.stdout[-500:]
 
 
 @pytest.mark.parametrize("doc, field, allowed", [
