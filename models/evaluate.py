@@ -45,6 +45,7 @@ def evaluate_models(models: dict[str, NavigationModel], val: tuple[np.ndarray, n
             m["std_mean"] = np.sqrt(pred["variance"]).mean(0).tolist()
             m["aleatoric_std_mean"] = np.sqrt(pred["aleatoric"]).mean(0).tolist()
             m["epistemic_std_mean"] = np.sqrt(pred["epistemic"]).mean(0).tolist()
+            m["variance_scale"] = list(model.config.variance_scale)      # 1s: as trained (no calibration.json)
             m["reliability"] = cal.calibration_curve(cal.pit(y, pred["means"], pred["variances"]),
                                                      np.linspace(0, 1, 21))[1].tolist()
             res[sname] = m
@@ -65,6 +66,9 @@ def markdown_table(results: dict, gate_mae: dict | None = None) -> str:
         sub = [f"{res[s]['ece']:.5f}" if s in res else "-" for s in SUBSETS]
         lines.append(f"| {name} | {v['ece']:.5f} | {v['mace']:.4f} | {v['nll']:.3f} | "
                      + " | ".join(f"{r:.3f}" for r in v["rmse_per_command"]) + " | " + " | ".join(sub) + " |")
+    scaled = [n for n, res in results.items() if any(v != 1.0 for v in res["val"].get("variance_scale", ()))]
+    lines += ["", "Variances recalibrated by calibration.json (`python -m models calibrate`): "
+              + (", ".join(scaled) if scaled else "none")]
     if gate_mae:
         lines += ["", "Gate pose from the latent mean on D_p validation (mean absolute error): "
                   + ", ".join(f"{k} {v:.3f}" for k, v in gate_mae.items())]

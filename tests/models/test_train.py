@@ -153,6 +153,20 @@ def test_calibrate_fits_each_models_variance_scale_on_flights_that_are_not_dc(tr
     assert m4.config.variance_scale == tuple(doc["models"]["M4"]["variance_scale"])
 
 
+def test_the_ece_table_says_which_models_fly_recalibrated(trained):
+    from models import evaluate
+    from models.navigation import model_from_networks
+    from models.weights import load_networks
+
+    root, (images, _, commands, _), _, _ = trained
+    nets = load_networks(root / "w")
+    models = {"M0": model_from_networks("M0", nets), "M4": model_from_networks("M4", nets, variance_scale=(0.5,) * 4)}
+    results = evaluate.evaluate_models(models, (images[:16], commands[:16]))
+    assert results["M4"]["val"]["variance_scale"] == [0.5] * 4
+    assert "Variances recalibrated by calibration.json (`python -m models calibrate`): M4\n" in \
+        evaluate.markdown_table(results)
+
+
 def test_dependability_frames_are_flown_again_for_other_weights_or_calibration(tmp_path):
     from experiments.dependability import CollectConfig
     from experiments.models_cli import dependability_frames
