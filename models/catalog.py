@@ -8,6 +8,7 @@ from pathlib import Path
 
 COMMANDS = ("vx", "vy", "vz", "yaw_rate")   # what every model predicts: body m/s and rad/s
 POLICIES = ("ensemble", "probabilistic", "deterministic")
+AS_TRAINED = (1.0,) * len(COMMANDS)          # variance_scale of a model without recalibration
 
 
 @dataclass(frozen=True)
@@ -18,7 +19,7 @@ class ModelConfig:
     policy: str
     members: int = 1
     sample_latent: bool = True
-    variance_scale: tuple[float, ...] = (1.0,) * len(COMMANDS)   # recalibration of the component variances
+    variance_scale: tuple[float, ...] = AS_TRAINED   # recalibration of the component variances
 
     def __post_init__(self):
         s = self.variance_scale

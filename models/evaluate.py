@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from models import calibration as cal
-from models.catalog import COMMANDS, MODEL_NAMES
+from models.catalog import AS_TRAINED, COMMANDS, MODEL_NAMES
 from models.navigation import NavigationModel, model_from_networks
 
 SUBSETS = ("one", "none", "several")
@@ -66,7 +66,7 @@ def markdown_table(results: dict, gate_mae: dict | None = None) -> str:
         sub = [f"{res[s]['ece']:.5f}" if s in res else "-" for s in SUBSETS]
         lines.append(f"| {name} | {v['ece']:.5f} | {v['mace']:.4f} | {v['nll']:.3f} | "
                      + " | ".join(f"{r:.3f}" for r in v["rmse_per_command"]) + " | " + " | ".join(sub) + " |")
-    scaled = [n for n, res in results.items() if any(v != 1.0 for v in res["val"].get("variance_scale", ()))]
+    scaled = [n for n, res in results.items() if tuple(res["val"].get("variance_scale", AS_TRAINED)) != AS_TRAINED]
     lines += ["", "Variances recalibrated by calibration.json (`python -m models calibrate`): "
               + (", ".join(scaled) if scaled else "none")]
     if gate_mae:

@@ -49,7 +49,7 @@ import torch
 from models import networks as nw
 from models.backends import (_SITE_WIDTH, DETERMINISTIC_VARIANCE, FIELDS, _OnnxRunner,  # noqa: F401 (API)
                              _torch_forward, _TorchRunner, images_to_tensor, keep_threshold)
-from models.catalog import CONFIGS, MODEL_NAMES, ModelConfig  # noqa: F401  (the navigation API)
+from models.catalog import AS_TRAINED, CONFIGS, MODEL_NAMES, ModelConfig  # noqa: F401  (the navigation API)
 
 BACKENDS = ("auto", "onnx", "torch")
 _FRAME = (nw.IMAGE_SIZE, nw.IMAGE_SIZE, 3)
@@ -146,7 +146,7 @@ class NavigationModel:
     def describe(self) -> str:
         """For people: the model, its backend, and whether its variances are recalibrated."""
         s = self.config.variance_scale
-        how = ("variances as trained" if s == (1.0,) * len(s) else
+        how = ("variances as trained" if s == AS_TRAINED else
                "variances recalibrated x " + " / ".join(f"{v:.3g}" for v in s))
         return f"{self.name} on {self.backend}, {how}"
 

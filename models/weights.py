@@ -7,16 +7,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
 from models import networks as nw
-from models.catalog import COMMANDS, CONFIGS
+from models.catalog import AS_TRAINED, CONFIGS
 
 DEFAULT_DIR = Path(__file__).resolve().parent / "weights"
 KINDS = ("cmvae", "ensemble", "probabilistic", "deterministic")
@@ -204,8 +204,10 @@ def load_calibration(weights_dir: str | Path, cards: dict) -> dict[str, tuple[fl
     for name, (scale, fitted_on) in scales.items():
         if name not in CONFIGS:
             raise WeightsError(f"{path}: unknown model {name!r}")
-        if len(scale) != len(COMMANDS) or not all(math.isfinite(v) and v > 0 for v in scale):
-            raise WeightsError(f"{path}: {name}'s variance_scale must be {len(COMMANDS)} positive numbers")
+        try:
+            replace(CONFIGS[name], variance_scale=scale)           # ModelConfig's check of a scale
+        except ValueError as e:
+            raise WeightsError(f"{path}: {name}'s variance_scale must be {len(AS_TRAINED)} positive numbers ({e})") from None
         if CONFIGS[name].policy not in cards:
             continue
         if fitted_on != _fitted_on(name, cards):
