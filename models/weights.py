@@ -207,7 +207,8 @@ def load_calibration(weights_dir: str | Path, cards: dict) -> dict[str, tuple[fl
         try:
             replace(CONFIGS[name], variance_scale=scale)           # ModelConfig's check of a scale
         except ValueError as e:
-            raise WeightsError(f"{path}: {name}'s variance_scale must be {len(AS_TRAINED)} positive numbers ({e})") from None
+            raise WeightsError(f"{path}: {name}'s variance_scale must be {len(AS_TRAINED)} positive numbers "
+                               f"({e})") from None
         if CONFIGS[name].policy not in cards:
             continue
         if fitted_on != _fitted_on(name, cards):
