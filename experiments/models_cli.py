@@ -16,8 +16,8 @@ Training and evaluation generate missing data first; checkpoints go to DATA_DIR/
 The shipped weights (about 33 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
 --epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
 pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
-the weights at commit 3eb4bfc); train control (on D_c plus every DAgger round found); calibrate. Chosen on
-validation tracks only (README "Training recipe").
+the weights at commit 3eb4bfc); train control (on D_c plus the frames of every DAgger round found that show a
+gate); calibrate. Chosen on validation tracks only (README "Training recipe").
 """
 from __future__ import annotations
 
@@ -126,7 +126,8 @@ def cmd_train(args) -> int:
         cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
         dagger = [_data_info(f) for f in sorted(Path(args.data_dir).glob(datasets.DAGGER + "*"))]
         cards = train.train_control(d["images"], d["commands"], d["lap"], cmvae, args.out, ckpt, cfg, args.seed,
-                                    {**_data_info(Path(args.data_dir) / "control"), "dagger": dagger},
+                                    {**_data_info(Path(args.data_dir) / "control"), "dagger": dagger,
+                                     "dagger_frames": "only those with a gate in view (models.datasets.load_control)"},
                                     scorer=selection.scorer())
         print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()))
     stale = Path(args.out) / wt.CALIBRATION

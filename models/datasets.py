@@ -48,10 +48,17 @@ def load_subsets(data_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray
     return out
 
 
-def load_control(data_dir: str | Path) -> dict[str, np.ndarray]:
-    """D_c for training: the expert's flights, plus the DAgger flights when they exist."""
+def load_control(data_dir: str | Path, dagger_without_gate: bool = False) -> dict[str, np.ndarray]:
+    """D_c for training: the expert's flights, plus the DAgger flights when they exist.
+
+    A DAgger frame with no gate in view is left out unless ``dagger_without_gate``: the expert's label there turns
+    toward a gate the frame does not show (left or right, wherever the learned driver left it), so a policy that
+    sees one frame learns their average, a weak turn (README "Training recipe", H: more gates, fewer crashes).
+    The expert's own such frames stay: it meets them just after a gate, turning on toward the next."""
     d = load_chunks(Path(data_dir) / "control")
     for folder in sorted(Path(data_dir).glob(DAGGER + "*")):
         extra = load_chunks(folder)
+        if not dagger_without_gate:
+            extra = {k: v[extra["visible"] > 0] for k, v in extra.items()}
         d = {k: np.concatenate([d[k], extra[k]]) for k in d}
     return d
