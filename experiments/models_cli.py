@@ -13,7 +13,7 @@
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
 Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
-The shipped weights (about 33 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
+The shipped weights (about 36 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
 --epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
 pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
 the weights at commit 3eb4bfc); train control (on D_c plus the frames of every DAgger round found that show a
