@@ -54,7 +54,7 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
     from sim_bridge.mission import load_bridge_mission
 
     bridge = Bridge(load_bridge_mission(mission_path), log=lambda s: print(s, flush=True))
-    frames, arrivals, acks = [], [], []
+    frames, arrivals, acks, waits = [], [], [], []
     v = bridge.vehicles[0]
     publish, setpoint = v.publish_frame, v.autopilot.set_offboard_setpoint
 
@@ -69,6 +69,12 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
             arrivals.append((time.monotonic(), [float(np.float32(x)) for x in sp]))
         return r
 
+    def probed_wait(seq, should_stop):          # lockstep only: when the bridge has its ack and steps on
+        wait_for_acks(seq, should_stop)
+        waits.append((seq, time.monotonic()))
+
+    wait_for_acks = bridge._wait_for_acks
+    bridge._wait_for_acks = probed_wait
     v.publish_frame = probed_publish
     v.autopilot.set_offboard_setpoint = probed_setpoint
     sub = bridge.zenoh.declare_subscriber(
@@ -83,7 +89,7 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
     finally:
         sub.undeclare()
         bridge.close()
-        Path(out_path).write_text(json.dumps({"frames": frames, "arrivals": arrivals, "acks": acks}))
+        Path(out_path).write_text(json.dumps({"frames": frames, "arrivals": arrivals, "acks": acks, "waits": waits}))
     return 0
 
 
@@ -164,7 +170,11 @@ def mission(tmp: Path, model: str, weights: Path, seconds: float, threads: int) 
 
 
 def fly(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> dict:
-    path = mission(tmp, model, weights, seconds, threads)
+    return fly_probed(mission(tmp, model, weights, seconds, threads), tmp, model, seconds + 90)
+
+
+def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float) -> dict:
+    """The probed bridge and companion on one mission until the companion exits: both probes' marks."""
     probe, cprobe = tmp / f"{model}-probe.json", tmp / f"{model}-companion-probe.json"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     blog, clog = open(tmp / f"{model}-bridge.log", "w"), open(tmp / f"{model}-companion.log", "w")
@@ -179,7 +189,7 @@ def fly(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> d
             time.sleep(0.05)
         comp = subprocess.Popen([sys.executable, __file__, "--companion", str(path), str(cprobe)], cwd=ROOT,
                                 env=env, stdout=clog, stderr=subprocess.STDOUT)
-        comp.wait(seconds + 90)
+        comp.wait(timeout_s)
     finally:
         for p in (comp, bridge):
             if p is not None and p.poll() is None:

@@ -10,7 +10,11 @@ starts, arms and takes off) to the last pose before the referee's summary; start
 
 Target: lockstep at least 0.7x the in-process loop's sim seconds per wall second.
 
-    python bench/bench_lockstep.py [--model M0] [--level 0 --seed 0 --trial 0] [--repeat 1] [--no-log]
+--stages: instead, where each lockstep frame's wall time goes, from per-frame monotonic marks in both processes
+(bench_companion.py's probed bridge and companion, on this mission): the bridge's publish, the companion's
+callback, its frame loop, the pilot, the MAVSDK call, the ack's put, the bridge stepping on, its next publish.
+
+    python bench/bench_lockstep.py [--model M0] [--level 0 --seed 0 --trial 0] [--repeat 1] [--no-log] [--stages]
 """
 from __future__ import annotations
 
@@ -24,8 +28,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from companion import wire  # noqa: E402
 from companion.missionfile import write_toml  # noqa: E402
@@ -107,6 +114,37 @@ def sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp
     return sim_s, wall_s, total
 
 
+STAGES = (("Zenoh: frame to the companion's callback", "published", "arrived"),
+          ("hand-off to the frame loop", "arrived", "picked"),
+          ("pilot (predict, gating, mission pilot)", "picked", "decided"),
+          ("MAVSDK call", "decided", "sent"),
+          ("ack encoded and put", "sent", "acked"),
+          ("ack to the bridge stepping on", "acked", "stepped"),
+          ("bridge: 17 physics ticks, render, publish", "stepped", "next"))
+
+
+def stages(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp: Path,
+           log: bool) -> list[tuple[str, np.ndarray]]:
+    """Per stage, its wall ms for every frame of a probed lockstep flight (the first 20 frames left out)."""
+    import bench_companion
+
+    mav, bridge_ep = free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port()}"
+    doc = trial_mission(cfg, model, level, seed, trial, f"127.0.0.1:{mav}", bridge_ep)
+    doc["zenoh"]["listen"], doc["zenoh"]["connect"] = [bridge_ep], []
+    doc["link"]["url"] = f"udpin://127.0.0.1:{mav}"
+    doc["logging"] = {"rrd": str(tmp / "{mission}.rrd") if log else ""}
+    probe = bench_companion.fly_probed(write_toml(tmp / "mission.toml", doc), tmp, model, 600)
+    published, stepped = dict(probe["frames"]), dict(probe["waits"])
+    rows = []
+    for seq, t in sorted(published.items()):
+        marks = {**probe["companion"].get(str(seq), {}), "published": t, "stepped": stepped.get(seq),
+                 "next": published.get(seq + 1)}
+        if seq >= 20 and all(marks.get(k) is not None for _, a, b in STAGES for k in (a, b)):
+            rows.append([marks[b] - marks[a] for _, a, b in STAGES])
+    a = np.array(rows).reshape(-1, len(STAGES)) * 1e3
+    return [(name, a[:, i]) for i, (name, _, _) in enumerate(STAGES)]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", default="M0")
@@ -116,11 +154,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads, both modes")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--no-log", action="store_true", help="SITL without the companion's .rrd")
+    p.add_argument("--stages", action="store_true", help="where a lockstep frame's wall time goes, stage by stage")
     args = p.parse_args(argv)
     cfg = replace(load_campaign(), threads=args.threads)     # missions/campaign.toml: the default campaign
     key = (args.model, args.level, args.seed, args.trial)
     print(f"{os.cpu_count()} CPUs, torch threads {args.threads}; trial {args.model} L{args.level} "
           f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}")
+    if args.stages:
+        with tempfile.TemporaryDirectory() as d:
+            table = stages(cfg, *key, Path(d), not args.no_log)
+        total = sum(ms for _, ms in table)
+        print(f"{len(total)} lockstep frames: wall per frame p50 {np.median(total):.2f} ms, mean {total.mean():.2f}")
+        for name, ms in table:
+            print(f"  {name:44s} p50 {np.median(ms):5.2f} ms   p90 {np.percentile(ms, 90):5.2f} ms")
+        return 0
     best_ip = best_ls = 0.0
     for _ in range(args.repeat):          # alternating, so load from elsewhere hits both alike
         ip_sim, ip_wall = inprocess(cfg, *key)
