@@ -51,7 +51,7 @@ def test_gate_context_monitor_on_frames_whose_answer_is_known(m0, framework):
     ahead = read(m0, framework, frame(0.0, 3))                   # gate 0 straight ahead, gates 1 and 2 beyond
     away = read(m0, framework, frame(np.radians(240.0), 0))     # turned away from the circle
     assert ahead.p["no_gate"] < 0.2, ahead.p
-    assert away.p["no_gate"] > 0.7, away.p          # 0.99 for the current weights' monitor (AUROC 0.992)
+    assert away.p["no_gate"] > 0.7, away.p          # 0.98 for the current weights' monitor (AUROC 0.990)
     assert ahead.p["system"] < 0.05
 
 
