@@ -6,6 +6,7 @@
   python -m models train perception [--data-dir data] [--count 30000] [--flight-count 0] [--epochs 8] [--seed 0]
                                    [--out models/weights]   # --flight-count: D_p frames from the expert's flights
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
+                                   # first fits the CMVAE's no-gate latent dim, writes cmvae.pt to --out
   python -m models calibrate [--data-dir data] [--weights-dir models/weights] [--count 6000] [--seed 100]
                             # each model's variance scale, fitted on flights of another seed stream than D_c's
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
@@ -13,11 +14,12 @@
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
 Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
-The shipped weights (about 36 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
+The shipped weights (about 35 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
 --epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
 pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
-the weights at commit 3eb4bfc); train control (on D_c plus the frames of every DAgger round found that show a
-gate); calibrate. Chosen on validation tracks only (README "Training recipe").
+the weights at commit 3eb4bfc); train control (the CMVAE's no-gate dim fitted on every control frame, then the
+policies on D_c plus the frames of every DAgger round found that show a gate); calibrate. Chosen on validation
+tracks only (README "Training recipe").
 """
 from __future__ import annotations
 
@@ -101,6 +103,19 @@ def _perception_data(args) -> tuple[dict, dict]:
     return d, {**info, "flight": _data_info(folder)}
 
 
+def _fit_no_gate_dim(args):
+    """The CMVAE the policies learn on: its no-gate dim fitted on every control frame (DAgger frames without a
+    gate included: the image, not the expert's label, is what is fitted), written to --out beside them."""
+    cmvae, card = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
+    d = datasets.load_control(args.data_dir, dagger_without_gate=True)
+    fit = train.fit_no_gate_dim(cmvae, d["images"], d["visible"], args.seed)
+    print(f"cmvae: no-gate dim {fit['dim']} fitted on {fit['frames']} frames ({fit['no_gate_frames']} without a "
+          f"gate): recall {fit['recall']:.3f}, false alarms {fit['false_alarms']:.4f}")
+    card = {k: v for k, v in card.items() if k not in ("file", "sha256", "bytes", "tensors", "written")}
+    wt.save_weights(wt.cmvae_state(cmvae), Path(args.out) / "cmvae.pt", {**card, "no_gate_dim": fit})
+    return cmvae
+
+
 def _data_info(folder: Path) -> dict:
     meta = folder / "meta.json"
     return json.loads(meta.read_text()) if meta.is_file() else {}
@@ -121,8 +136,8 @@ def cmd_train(args) -> int:
         print(f"cmvae: {card['file']} in {args.out}, validation {card['validation']}")
     else:
         datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
+        cmvae = _fit_no_gate_dim(args)
         d = datasets.load_control(args.data_dir)
-        cmvae, _ = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
         cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
         dagger = [_data_info(f) for f in sorted(Path(args.data_dir).glob(datasets.DAGGER + "*"))]
         cards = train.train_control(d["images"], d["commands"], d["lap"], cmvae, args.out, ckpt, cfg, args.seed,
@@ -268,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("what", choices=("perception", "control"))
     t.add_argument("--epochs", type=int, default=None)
     t.add_argument("--out", default=str(wt.DEFAULT_DIR), help="where weights and cards go")
-    t.add_argument("--weights-dir", default=None, help="control: where cmvae.pt is (default --out)")
+    t.add_argument("--weights-dir", default=None,
+                   help="control: where cmvae.pt is read (default --out); the refitted one goes to --out")
     t.add_argument("--ckpt-dir", default=None, help="default DATA_DIR/checkpoints")
     t.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
     for p in (g, t):

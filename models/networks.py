@@ -17,6 +17,10 @@ IMAGE_SIZE = 64
 COMMAND_DIM = 4
 DROPOUT_PLACES = ("trunk", "head")
 LOGVAR_INIT = -6.0
+# The latent's fifth constrained dim: +1 when no gate is in view, -1 when one is (a linear readout of the
+# encoder's last features, fitted on the control flights' frames: models.train.fit_no_gate_dim). Without it the
+# policy cannot tell "no gate" from "a gate near the centre" and turns weakly where the expert turns hard.
+NO_GATE_DIM = 4
 
 # Physical ranges mapped to [-1, 1] (reference code): vx, vy, vz in m/s, yaw rate in rad/s.
 COMMAND_LOW = (-1.0, -3.0, -3.0, -1.0)
@@ -203,7 +207,8 @@ class ReferenceDecoder(nn.Module):
 
 
 class GateHead(nn.Module):
-    """Constrained latent: z[0], z[1], z[2], z[3] each feed their own MLP 64-32-1 -> normalised r, theta, psi, phi."""
+    """Constrained latent: z[0], z[1], z[2], z[3] each feed their own MLP 64-32-1 -> normalised r, theta, psi, phi
+    (z[NO_GATE_DIM] is constrained too, without a head: see NO_GATE_DIM)."""
 
     def __init__(self):
         super().__init__()

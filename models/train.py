@@ -216,6 +216,53 @@ def train_perception(images: np.ndarray, gates: np.ndarray, out_dir: str | Path,
 
 
 @torch.no_grad()
+def fit_no_gate_dim(cmvae: nw.CMVAE, images: np.ndarray, visible: np.ndarray, seed: int = 0,
+                    batch: int = 2000, ridge: float = 1e-3) -> dict:
+    """Turn latent dim NO_GATE_DIM into "no gate in view" (+1) / "a gate in view" (-1), in place; returns the fit.
+
+    D_p has no frame without a gate, so perception training leaves this dim unconstrained, and like the other
+    unconstrained dims it carries nothing (its mean moves by about 0.1 against sigma 0.8 in the CMVAE of recipe H).
+    Its mean row of the encoder's last dense layer becomes a ridge readout of that layer's input, the two classes
+    weighted alike, fitted on one dropout-off and one MC-dropout pass per frame (M0 flies with dropout on); its
+    log-variance row becomes the constant LOGVAR_INIT (sigma 0.05). The features, the other dims and the gate head
+    do not change, so refitting on the same frames gives the same rows."""
+    visible = np.asarray(visible)
+    if len(images) != len(visible):
+        raise ValueError(f"need one visible count per image, got {len(images)} images and {len(visible)} counts")
+    none = visible == 0
+    if none.all() or not none.any():
+        raise ValueError(f"fitting the no-gate dim needs frames with and without a gate in view, got "
+                         f"{int(none.sum())} of {len(none)} without")
+    torch.set_num_threads(THREADS)
+    cmvae.eval()
+    enc, g, seen = cmvae.encoder, _gen(seed, 0), []
+    off, drop = [], []
+    hook = enc.fc3.register_forward_pre_hook(lambda _m, inp: seen.append(inp[0].double()))
+    try:
+        for i in range(0, len(images), batch):
+            x = images_to_tensor(images[i:i + batch])
+            enc.encode(x, 1, mc_dropout=False)
+            off.append(seen.pop())
+            enc.encode(x, 1, mc_dropout=True, generator=g)
+            drop.append(seen.pop())
+    finally:
+        hook.remove()
+    a = np.c_[torch.cat(off + drop).numpy(), np.ones(2 * len(images))]
+    y = np.tile(np.where(none, 1.0, -1.0), 2)
+    w = np.where(y > 0, 0.5 / none.mean(), 0.5 / (1 - none.mean()))
+    coef = np.linalg.solve(a.T @ (a * w[:, None]) + ridge * np.eye(a.shape[1]), a.T @ (w * y))
+    d = nw.NO_GATE_DIM
+    enc.fc3.weight[d] = torch.from_numpy(coef[:-1]).float()
+    enc.fc3.bias[d] = float(coef[-1])
+    enc.fc3.weight[nw.LATENT_DIM + d] = 0.0
+    enc.fc3.bias[nw.LATENT_DIM + d] = nw.LOGVAR_INIT
+    score = a[:len(images)] @ coef            # dropout off
+    return {"dim": d, "frames": len(images), "no_gate_frames": int(none.sum()), "seed": seed, "ridge": ridge,
+            "recall": float((score[none] > 0).mean()), "false_alarms": float((score[~none] > 0).mean()),
+            "mean_no_gate": float(score[none].mean()), "mean_gate": float(score[~none].mean())}
+
+
+@torch.no_grad()
 def encode_all(cmvae: nw.CMVAE, images: np.ndarray, batch: int = 256, dropout_passes: int = 0,
                seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Latent mean and log-variance of every image, [n, 1 + P, 10]: the dropout-off pass first, then

@@ -203,3 +203,65 @@ def test_cli_trains_perception_on_dp_and_its_flight_part(tmp_path, capsys):
     assert card["data"]["count"] == 24 and card["data"]["flight"]["count"] == 16
     assert card["split"]["train"] + card["split"]["val"] == 40
     assert len(list((data / "perception_flight").glob("chunk_*.npz"))) == 1
+
+
+def _with_and_without_gate(n, seed):
+    """Half synthetic gate images, half the bare background (noisy): visible counts 1 and 0."""
+    images, _, _ = synthetic(n, seed)
+    rng = np.random.default_rng(seed + 100)
+    bare = np.clip(90 + rng.normal(0, 8, images.shape), 0, 255).astype(np.uint8)
+    return np.concatenate([images, bare]), np.r_[np.ones(n, int), np.zeros(n, int)]
+
+
+def test_the_no_gate_dim_tells_frames_without_a_gate_and_changes_nothing_else(trained):
+    """After the fit, latent dim NO_GATE_DIM is positive on frames without a gate and negative on frames with one
+    (frames the fit never saw, balanced accuracy), with sigma 0.05; every other latent dim, and so the gate pose,
+    is untouched."""
+    root, _, _, _ = trained
+    import torch
+    cmvae, _ = load_network(root / "w" / "cmvae.pt")
+    images, visible = _with_and_without_gate(160, 3)
+    test_images, test_visible = _with_and_without_gate(60, 4)
+    x = torch.from_numpy(test_images).permute(0, 3, 1, 2).float() / 127.5 - 1
+    with torch.no_grad():
+        mean0, logvar0 = cmvae.encoder.encode(x, 1, mc_dropout=False)
+    fit = train.fit_no_gate_dim(cmvae, images, visible, seed=2)
+    with torch.no_grad():
+        mean1, logvar1 = cmvae.encoder.encode(x, 1, mc_dropout=False)
+    d = nw.NO_GATE_DIM
+    others = [i for i in range(nw.LATENT_DIM) if i != d]
+    assert torch.equal(mean1[..., others], mean0[..., others])
+    assert torch.equal(logvar1[..., others], logvar0[..., others])
+    assert torch.all(logvar1[..., d] == nw.LOGVAR_INIT)
+    z = mean1[:, 0, d].numpy()
+    assert z[test_visible == 0].mean() > 0 > z[test_visible == 1].mean()
+    assert ((z[test_visible == 0] > 0).mean() + (z[test_visible == 1] < 0).mean()) / 2 > 0.9   # a 1-epoch CMVAE
+    assert fit["no_gate_frames"] == 160 and fit["recall"] > 0.9 and fit["false_alarms"] < 0.1
+    rows = cmvae.encoder.fc3.weight.detach().clone()
+    assert train.fit_no_gate_dim(cmvae, images, visible, seed=2) == fit               # a refit is the same fit
+    assert torch.equal(cmvae.encoder.fc3.weight, rows)
+    with pytest.raises(ValueError, match="frames with and without a gate"):
+        train.fit_no_gate_dim(cmvae, images[:160], visible[:160])
+
+
+def test_train_control_writes_the_refitted_cmvae_beside_the_policies(trained, tmp_path):
+    """The CLI's first step of `train control`: the CMVAE from --weights-dir, its no-gate dim fitted on every
+    control frame (a DAgger round's frames without a gate included), written to --out with the fit on its card."""
+    import argparse
+    from experiments.models_cli import _fit_no_gate_dim
+    root, _, _, _ = trained
+    images, visible = _with_and_without_gate(40, 5)
+    data = tmp_path / "data"
+    for folder, part in (("control", slice(0, 60)), ("control_dagger1", slice(60, 80))):
+        (data / folder).mkdir(parents=True)
+        n = part.stop - part.start
+        np.savez(data / folder / "chunk_00000.npz", images=images[part], commands=np.zeros((n, 4), np.float32),
+                 lap=np.arange(n) // 10, recovery=np.zeros(n, bool), visible=visible[part],
+                 pose=np.zeros((n, 7), np.float32))
+    args = argparse.Namespace(weights_dir=str(root / "w"), out=str(tmp_path / "w"), data_dir=str(data), seed=0)
+    cmvae = _fit_no_gate_dim(args)
+    loaded, card = load_network(tmp_path / "w" / "cmvae.pt")            # sha256 and shapes checked
+    assert card["no_gate_dim"]["frames"] == 80 and card["no_gate_dim"]["no_gate_frames"] == 40
+    assert card["kind"] == "cmvae" and "history" in card
+    import torch
+    assert torch.equal(loaded.encoder.fc3.weight, cmvae.encoder.fc3.weight)
