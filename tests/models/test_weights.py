@@ -127,3 +127,33 @@ def test_a_calibration_file_scales_its_models_variances_and_is_refused_for_other
                                                '"fitted_on": {}}}}')
     with pytest.raises(wt.WeightsError, match="M4's variance_scale must be 4 positive numbers"):
         nav.load_model("M4", tmp_path)
+
+
+def test_the_shipped_latent_says_whether_a_gate_is_in_view():
+    """The shipped CMVAE's no-gate dim (models.networks.NO_GATE_DIM), on frames rendered from random poses over a
+    validation track: positive where no gate is in view, negative where one is, for most frames."""
+    from experiments.campaign.trial import trial_track
+    from sim_bridge.camera import Renderer
+    card = wt.read_card(wt.DEFAULT_DIR / "cmvae.pt")
+    assert card["no_gate_dim"]["dim"] == nw.NO_GATE_DIM and card["no_gate_dim"]["recall"] > 0.98
+    cmvae, _ = wt.load_network(wt.DEFAULT_DIR / "cmvae.pt")
+    track = trial_track(1, 100)
+    renderer = Renderer(track, seed=0)
+    rng = np.random.default_rng(0)
+    centres = np.array([g.center_ned for g in track.gates])
+    frames = {True: [], False: []}
+    while min(len(v) for v in frames.values()) < 40:
+        pos = centres[rng.integers(len(centres))] + [*rng.uniform(-6, 6, 2), rng.uniform(-0.5, 0.5)]
+        yaw = rng.uniform(-np.pi, np.pi)
+        quat = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        seen = bool(renderer.visible_gates(pos, quat))
+        if len(frames[seen]) < 40:
+            frames[seen].append(renderer.render(pos, quat))
+    with torch.no_grad():
+        z = {seen: cmvae.encoder.encode(nav.images_to_tensor(np.stack(f)), 1, mc_dropout=False)[0][:, 0,
+                                                                                                   nw.NO_GATE_DIM]
+             for seen, f in frames.items()}
+    # measured: all 40 without a gate positive, 37 of 40 with one negative (a gate's edge at the image border
+    # counts as in view); with the CMVAE before the no-gate dim (recipe H) none of the 40 without a gate was
+    # positive
+    assert (z[False] > 0).float().mean() >= 0.9 and (z[True] < 0).float().mean() >= 0.8
