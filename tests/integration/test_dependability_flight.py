@@ -83,4 +83,6 @@ def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track(start_s
     assert on.reason == "safe_stop", on.detail
     assert start_s < on.sim_time_s < start_s + 8.0, "the framework stops during the blackout"
     assert pilot.dependability.interventions >= 1
-    assert on.gates_passed >= off.gates_passed
+    # every gate passed before the blackout is kept; flying blind may pass one more before it loses the track
+    # (recipe V's no-gate turn follows the circle for a while: gate 4 at 16.2 s in the 13 s case, then a miss)
+    assert on.gates_passed >= sum(t < start_s for t in off.gate_times_s) >= 1
