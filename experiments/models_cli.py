@@ -111,7 +111,6 @@ def _fit_no_gate_dim(args):
     fit = train.fit_no_gate_dim(cmvae, d["images"], d["visible"], args.seed)
     print(f"cmvae: no-gate dim {fit['dim']} fitted on {fit['frames']} frames ({fit['no_gate_frames']} without a "
           f"gate): recall {fit['recall']:.3f}, false alarms {fit['false_alarms']:.4f}")
-    card = {k: v for k, v in card.items() if k not in ("file", "sha256", "bytes", "tensors", "written")}
     wt.save_weights(wt.cmvae_state(cmvae), Path(args.out) / "cmvae.pt", {**card, "no_gate_dim": fit})
     return cmvae
 

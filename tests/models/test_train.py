@@ -10,7 +10,7 @@ import pytest
 from experiments.models_cli import main
 from models import networks as nw
 from models import train
-from models.navigation import load_model
+from models.navigation import images_to_tensor, load_model
 from models.weights import load_network
 
 A = nw.GATE_HIGH[1]
@@ -222,7 +222,7 @@ def test_the_no_gate_dim_tells_frames_without_a_gate_and_changes_nothing_else(tr
     cmvae, _ = load_network(root / "w" / "cmvae.pt")
     images, visible = _with_and_without_gate(160, 3)
     test_images, test_visible = _with_and_without_gate(60, 4)
-    x = torch.from_numpy(test_images).permute(0, 3, 1, 2).float() / 127.5 - 1
+    x = images_to_tensor(test_images)
     with torch.no_grad():
         mean0, logvar0 = cmvae.encoder.encode(x, 1, mc_dropout=False)
     fit = train.fit_no_gate_dim(cmvae, images, visible, seed=2)
