@@ -249,8 +249,9 @@ def stage_profile(probe: dict, latency: dict[int, float]) -> list[tuple[str, np.
 
 
 def predict_baseline(model: str, weights: Path, threads: int, n: int = 30) -> tuple[float, float]:
-    """predict() p50 in s: called back to back (hot), and once per frame period with the process idle between
-    (paced, as in flight: on this machine a call after an idle gap takes about twice as long)."""
+    """predict() p50 in s, as the daemon calls it (the frame's noise drawn ahead, untimed): back to back (hot),
+    and once per frame period with the process idle between (paced, as in flight: on this machine a call after
+    an idle gap takes about twice as long)."""
     from models.navigation import load_model, set_threads
 
     set_threads(threads)
@@ -259,10 +260,12 @@ def predict_baseline(model: str, weights: Path, threads: int, n: int = 30) -> tu
     m.predict(img)
     hot, paced = [], []
     for _ in range(n):
+        m.draw_ahead()
         t = time.perf_counter()
         m.predict(img)
         hot.append(time.perf_counter() - t)
     for _ in range(n):
+        m.draw_ahead()
         time.sleep(1.0 / RATE_HZ)
         t = time.perf_counter()
         m.predict(img)

@@ -2,9 +2,10 @@
 
 One loop, driven by camera frames: each frame goes to the mission pilot (companion/pilot.py: the model, the
 uncertainty gate and the mission's phases, no I/O); what it decides is sent over MAVSDK first and, in lockstep,
-the frame is then acknowledged with it so that the bridge's clock waits for us; logging comes after. The pilot
-decides by frame stamps (sim time), so two lockstep runs of one mission switch to offboard, gate and end at the
-same frames. Phase changes and the mission's end are published on the companion's status topic.
+the frame is then acknowledged with it so that the bridge's clock waits for us; the model's noise for the
+next frame is drawn and the frame logged after that. The pilot decides by frame stamps (sim time), so two
+lockstep runs of one mission switch to offboard, gate and end at the same frames. Phase changes and the
+mission's end are published on the companion's status topic.
 
 Start-up: connect, wait for health, then arm and take off BEFORE the first ack (the lockstep bridge keeps sim
 time at 0 until then and serves commands while it waits). A daemon restarted while the vehicle is flying
@@ -349,7 +350,14 @@ class Daemon:
             raise DaemonError(str(e)) from None
         self._apply(step)
         self.bus.ack(header, step.setpoint)
+        self._draw_ahead()
         self._log_frame(header, image, t, step, tel)
+
+    def _draw_ahead(self) -> None:
+        """The model's noise for the next frame, drawn now that the setpoint is out (models.navigation)."""
+        draw = getattr(self.model, "draw_ahead", None)       # test stand-ins may have none
+        if draw is not None:
+            draw()
 
     def _apply(self, step: Step) -> None:
         """Tell the vehicle what the pilot decided, then report it (the phase on the status topic when it changes)."""

@@ -18,6 +18,8 @@ Randomness (models.catalog.SAMPLER_VERSION 2, in campaign fingerprints): one num
 (`reseed(seed)` restarts it), the same on every platform and thread count. Per frame it gives, in this order,
 B*M*width random int32 per active dropout site (trunk, then head; an element is kept iff its int32 >= `keep_threshold(rate)`, probability 1 - rate to 2**-32), then eps
 [B, M, 10] standard normal float32 for z = mu + sigma * eps. `draw_noise` draws them; every backend uses them.
+`draw_ahead()` draws the next single frame's ahead of time (the daemon: once its setpoint is out), from the same
+stream.
 
 Backends (`load_model(..., backend=)`, `build_model(..., backend=)`), chosen once when the model is built:
 
@@ -154,6 +156,23 @@ class NavigationModel:
         """Restart the random stream: the next predictions repeat those made after the same seed."""
         self._rng = np.random.Generator(np.random.PCG64(int(seed) % 2 ** 64))
         self._raw = self._rng.bit_generator.random_raw
+        self._ahead: tuple[dict, list[np.ndarray]] | None = None
+
+    def draw_ahead(self) -> None:
+        """Draw the next single frame's noise now, so that the next predict() of one frame does not wait for it
+        (M0: 64 KiB of random bits, about a tenth of its predict()); the daemon calls this once its setpoint is
+        out. The stream stays the same: a batch or a reseed next puts the generator back first."""
+        if self._ahead is None:
+            self._ahead = (self._rng.bit_generator.state, self.draw_noise(1))
+
+    def _noise(self, batch: int) -> list[np.ndarray]:
+        """The noise of the next `batch` frames: the one drawn ahead when it fits, else drawn now."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            if batch == 1:
+                return ahead[1]
+            self._rng.bit_generator.state = ahead[0]          # as if it had not been drawn
+        return self.draw_noise(batch)
 
     def draw_noise(self, batch: int) -> list[np.ndarray]:
         """The next frame's random numbers (see the module's docstring): int32 [B, M, width] per active dropout
@@ -171,14 +190,14 @@ class NavigationModel:
         """The reference: x [B, 3, 64, 64] in [-1, 1] -> batched tensors (physical units) named like Prediction's
         fields, step by step through the networks' own modules, with `noise` (drawn now when None)."""
         if noise is None:
-            noise = self.draw_noise(x.shape[0])
+            noise = self._noise(x.shape[0])
         return _torch_forward(self.config, self._sites, lambda h: self.cmvae.encoder._stage(0, h),
                               self.cmvae.encoder, self.cmvae.gate, self.policy, x, noise)
 
     def predict(self, image: np.ndarray) -> Prediction:
         """One HxWx3 uint8 RGB frame (64x64; other sizes resized) -> Prediction; BxHxWx3 -> batched Prediction."""
         batch = check_images(image)
-        arrays, finite = self._runner.run(batch, self.draw_noise(batch.shape[0]))
+        arrays, finite = self._runner.run(batch, self._noise(batch.shape[0]))
         if not math.isfinite(finite):
             for k, a in zip(FIELDS, arrays):
                 if not np.isfinite(a).all():

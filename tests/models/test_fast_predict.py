@@ -128,6 +128,27 @@ def test_same_seed_same_samples_and_reseed_restarts(backend, nets, frames):
     assert not np.allclose(c.predict(frames[0]).means, first[0].means)
 
 
+def test_noise_drawn_ahead_is_the_stream_without_it(nets, frames):
+    """The daemon draws the next frame's noise once its setpoint is out: predict() then draws nothing, and a
+    flight's samples are those it gets without (single frames, a batch, a reseed in between)."""
+    plain, ahead = (nav.build_model("M0", *nets, seed=3) for _ in range(2))
+    for x in (frames[0], frames[1], frames[:2], frames[2], frames, frames[0]):
+        ahead.draw_ahead()
+        if x.ndim == 3:
+            state = ahead._rng.bit_generator.state
+            got = ahead.predict(x)
+            assert ahead._rng.bit_generator.state == state                 # nothing drawn on the critical path
+        else:
+            got = ahead.predict(x)
+        want = plain.predict(x)
+        for k in nav.FIELDS:
+            np.testing.assert_array_equal(getattr(got, k), getattr(want, k), err_msg=k)
+    ahead.draw_ahead()
+    ahead.reseed(3)
+    plain.reseed(3)
+    np.testing.assert_array_equal(ahead.predict(frames[0]).latent, plain.predict(frames[0]).latent)
+
+
 def test_backends_draw_the_same_noise(nets, frames):
     models = [nav.build_model("M0", *nets, seed=9, backend=b) for b in BACKENDS]
     noises = [m.draw_noise(2) for m in models]
