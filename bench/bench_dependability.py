@@ -81,10 +81,10 @@ def main() -> int:
             t0 = time.perf_counter()
             fw.arbiter.tick(inputs)
             t["tree"].append(time.perf_counter() - t0)
-        for p, d in zip(preds, decisions):
+        for p, d, im in zip(preds, decisions, images):
             clock += 1.0 / 15.0
             t0 = time.perf_counter()
-            fw.tick(clock, d, p, True, 2.0)
+            fw.tick(clock, d, p, True, 2.0, im)                   # with the camera check, as the pilot calls it
             t["framework"].append(time.perf_counter() - t0)
     print(f"bench_dependability: M0, {args.frames} frames x {ROUNDS} rounds, {args.threads} torch threads")
     for k, v in t.items():

@@ -69,8 +69,8 @@ NO_SETPOINT = "no setpoint"       # verdict lane while nothing is sent (take-off
 VERDICT_COLORS = {"pass": 0x43A047FF, "slow": 0xFFB300FF, "hold": 0xE53935FF, NO_SETPOINT: 0x757575FF}
 PHASE_COLORS = {"takeoff": 0x42A5F5FF, "offboard": 0x43A047FF, "uncertain": 0xFFB300FF, "held": 0xFB8C00FF,
                 "ended": 0x757575FF}
-BEHAVIOUR_COLORS = {"failsafe": 0xE53935FF, "search": 0x8E24AAFF, "hover": 0xFB8C00FF, "cautious": 0xFFB300FF,
-                    "fly": 0x43A047FF}
+BEHAVIOUR_COLORS = {"failsafe": 0xE53935FF, "blind": 0x6D4C41FF, "search": 0x8E24AAFF, "hover": 0xFB8C00FF,
+                    "cautious": 0xFFB300FF, "fly": 0x43A047FF}
 EVENT_COLORS = {"gate_passed": (67, 160, 71), "miss": (255, 179, 0), "crash": (229, 57, 53),
                 "summary": (66, 165, 245)}
 GATE_RGB = (245, 110, 20)          # the renderer's gate colour

@@ -192,7 +192,7 @@ class MissionPilot:
         tick = None
         if self.dependability is not None:
             try:
-                tick = self.dependability.tick(t, decision, prediction, connected, alt)
+                tick = self.dependability.tick(t, decision, prediction, connected, alt, image)
             except (ValueError, ArithmeticError, KeyError, IndexError, TypeError) as e:   # never into the flight
                 decision = Decision(HOVER.copy(), "hold", (f"dependability framework failed: {e}",))
                 events.append((decision.text, "ERROR"))

@@ -2,9 +2,11 @@
 setpoint, the monitors and the risk.
 
     Selector (reactive: every tick tries the children in order, the first that is not FAILURE is active)
-      failsafe   a stop (hover or search, not ended by a second of flight) lasted failsafe_after_s, or the
-                 vehicle is unresponsive -> the mission's
+      failsafe   a stop (blind, hover or search, not ended by a second of flight) lasted failsafe_after_s, or
+                 the vehicle is unresponsive -> the mission's
                  failsafe action (land / return / hold): the framework ends the flight in a safe state
+      blind      the camera failed on this frame (black, or the previous frame again while the vehicle moves)
+                 -> hover until it is back: what the pipeline makes of a failed frame is no view of the track
       search     no gate in view for search_after_s -> yaw in place toward the side the gate was last seen,
                  hold altitude
       hover      risk at or above hover_risk -> hover and re-acquire (the pipeline keeps deciding)
@@ -24,7 +26,7 @@ import numpy as np
 
 from companion.gating import HOVER
 
-BEHAVIOURS = ("failsafe", "search", "hover", "cautious", "fly")
+BEHAVIOURS = ("failsafe", "blind", "search", "hover", "cautious", "fly")
 _namespaces = itertools.count()
 
 
@@ -49,6 +51,8 @@ class FrameInputs:
     p_no_gate: float
     gate_side: float               # +1 right, -1 left: where the gate was last seen
     stopped_since: float | None    # since when the vehicle stops (hover / search) for re-acquisition; None: flying
+    camera: str | None = None      # how the camera failed on this frame ("black", "frozen"), None: it did not
+    camera_since: float | None = None   # since when it has failed
 
 
 @dataclass(frozen=True)
@@ -96,6 +100,13 @@ def build_tree(params: TreeParams):
                    else f"hovering or searching for {f.t - f.stopped_since:.1f} s")
             return Output(HOVER.copy(), "hold", f"failsafe: {why}", end=True)
 
+    class Blind(Situation):
+        def applies(self, f, p):
+            return f.camera is not None
+
+        def command(self, f, p):
+            return Output(HOVER.copy(), "hold", f"blind: camera {f.camera} for {f.t - f.camera_since:.2f} s, hovering")
+
     class Search(Situation):
         lost_since: float | None = None        # since when no gate is in view
         side = 1.0
@@ -139,7 +150,7 @@ def build_tree(params: TreeParams):
             return Output(np.asarray(f.setpoint, dtype=float), "pass", "fly")
 
     root = py_trees.composites.Selector("arbitrate", memory=False, children=[
-        Failsafe("failsafe"), Search("search"), Hover("hover"), Cautious("cautious"), Fly("fly")])
+        Failsafe("failsafe"), Blind("blind"), Search("search"), Hover("hover"), Cautious("cautious"), Fly("fly")])
     client = py_trees.blackboard.Client(name="dependability", namespace=ns)
     client.register_key("frame", access=Access.WRITE)
     client.register_key("out", access=Access.READ)

@@ -14,13 +14,15 @@ from pathlib import Path
 import numpy as np
 
 from companion.dependability.behaviours import Arbiter, FrameInputs, TreeParams
-from companion.dependability.monitors import MonitorError, MonitorParams, Monitors, Readout, SystemState
+from companion.dependability.monitors import (MonitorError, MonitorParams, Monitors, Readout, SystemState,
+                                              camera_fault)
 from companion.dependability.risk import Risk, RiskError, RiskModel
 from companion.gating import Decision
 from companion.pilot import END_ACTIONS
 
 FAILSAFE_ACTIONS = END_ACTIONS
-STOPPED = ("hover", "search")         # behaviours that stop the flight; lasting failsafe_after_s ends it
+STOPPED = ("blind", "hover", "search")   # behaviours that stop the flight; lasting failsafe_after_s ends it
+MOVING_MPS, MOVING_RAD_S = 0.3, 0.1   # a setpoint this fast moves the view: the next frame cannot be the same
 RECOVERED_AFTER_S = 1.0               # flying this long without a stop ends a stop episode (no flicker resets it)
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models" / "weights" / "dependability"
 
@@ -118,12 +120,22 @@ class Dependability:
         self._behaviour = "fly"
         self._last_stop = -math.inf
         self._side = 1.0                       # tracks are flown clockwise: turn right until a gate was seen
+        self._previous: np.ndarray | None = None   # the last frame, to tell a frozen camera
+        self._camera_since: float | None = None    # since when the camera has failed
+        self._moving = False                       # the setpoint flown on the last sound frame moves the view
         self.interventions = 0
         self.peak_risk = 0.0
         self.frames: dict[str, int] = {}
 
     def tick(self, t: float, decision: Decision, prediction, connected: bool = True,
-             altitude_m: float | None = None) -> Tick:
+             altitude_m: float | None = None, image: np.ndarray | None = None) -> Tick:
+        """One frame: the pipeline's decision and prediction on it, the link, the altitude, and the image (None:
+        no camera check)."""
+        camera = None
+        if image is not None:
+            camera = camera_fault(image, self._previous, self._moving)
+            self._previous = image.copy()          # a copy: the caller may reuse its buffer
+        self._camera_since = None if camera is None else (t if self._camera_since is None else self._camera_since)
         interval = None if self._t_prev is None else t - self._t_prev
         late = interval if self._interval_prev is None else min(interval, self._interval_prev)
         self._t_prev, self._interval_prev = t, interval
@@ -133,7 +145,7 @@ class Dependability:
         if readout.p["no_gate"] < 0.5 and abs(sp[3]) > 0.05:
             self._side = 1.0 if sp[3] > 0 else -1.0
         name, out = self.arbiter.tick(FrameInputs(t, sp, risk.total, risk.p["unresponsive"], readout.p["no_gate"],
-                                                  self._side, self._stopped_since))
+                                                  self._side, self._stopped_since, camera, self._camera_since))
         started = name != "fly" and self._behaviour == "fly"
         self.interventions += started
         self._behaviour = name
@@ -148,6 +160,9 @@ class Dependability:
             chosen = decision
         else:
             chosen = Decision(out.setpoint, out.verdict, (out.text,) + decision.reasons)
+        if camera is None:              # kept while blind: the hover must not make a frozen camera look sound
+            flown = np.asarray(chosen.setpoint, dtype=float)
+            self._moving = float(np.linalg.norm(flown[:3])) >= MOVING_MPS or abs(float(flown[3])) >= MOVING_RAD_S
         return Tick(name, chosen, readout, risk, self.config.failsafe_action if out.end else None, started)
 
 

@@ -20,7 +20,8 @@ come from the mission (camera rate, altitude band).
 
 A scalar score s becomes p = sigmoid((s - centre) / width), with centre a percentile of s on nominal frames
 (no image shift, no crash or miss within the next second; the fit's ``centre_quantile``) and width from the spread
-of its upper tail.
+of its upper tail. Apart from these, ``camera_fault`` checks the image itself (black, or frozen while moving): a
+rule with a yes/no answer, which the behaviour tree acts on directly ("blind") rather than through the network.
 """
 from __future__ import annotations
 
@@ -90,6 +91,20 @@ def frame_features(prediction) -> np.ndarray:
     out[_MULTIMODAL] = multimodality(means, np.maximum(prediction.variances, 0.0), prediction.mean)
     out[_MI] = max(float(0.5 * np.log(np.maximum(prediction.variance, _VAR_FLOOR) / ale).sum()), 0.0)
     return out
+
+
+BLACK_MEAN = 8.0        # mean pixel value (0-255) below which a frame is black: no light reaches the sensor
+
+
+def camera_fault(image: np.ndarray, previous: np.ndarray | None, moving: bool) -> str | None:
+    """How the camera failed on this frame: "black", or "frozen" (exactly the previous frame while the vehicle
+    moves: a stuck driver repeats its buffer, a working sensor's noise and a moving view never do); None when
+    neither. Checked on the image itself, before any network, so a failed frame never reads as a view."""
+    if float(image.mean()) < BLACK_MEAN:
+        return "black"
+    if moving and previous is not None and np.array_equal(image, previous):
+        return "frozen"
+    return None
 
 
 @dataclass(frozen=True)

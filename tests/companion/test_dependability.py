@@ -14,7 +14,7 @@ from companion.dependability import DependabilityConfig, DependabilityError, loa
 from companion.dependability.behaviours import Arbiter, FrameInputs
 from companion.dependability.framework import Dependability
 from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, MonitorParams, Monitors,
-                                              Readout, SystemState, fit_monitors, multimodality)
+                                              Readout, SystemState, camera_fault, fit_monitors, multimodality)
 from companion.dependability.risk import CRITICAL, HAZARD_NODE, HAZARDS, LEARNED, RiskModel, learn_network, structure
 from companion.gating import Decision
 from companion.missionfile import MissionError
@@ -192,8 +192,8 @@ CFG = DependabilityConfig(enabled=True, cautious_risk=0.3, cautious_factor=0.5, 
 SP = np.array([2.0, 0.2, -0.1, 0.3])
 
 
-def inputs(t=10.0, risk=0.0, unresp=0.0, no_gate=0.0, side=1.0, since=None) -> FrameInputs:
-    return FrameInputs(t, SP, risk, unresp, no_gate, side, since)
+def inputs(t=10.0, risk=0.0, unresp=0.0, no_gate=0.0, side=1.0, since=None, camera=None) -> FrameInputs:
+    return FrameInputs(t, SP, risk, unresp, no_gate, side, since, camera, None if camera is None else t - 0.2)
 
 
 @pytest.mark.parametrize("case, behaviour, setpoint, end", [
@@ -204,12 +204,49 @@ def inputs(t=10.0, risk=0.0, unresp=0.0, no_gate=0.0, side=1.0, since=None) -> F
     (dict(no_gate=0.9, risk=0.9), "search", [0, 0, 0, 0.4], False),          # search comes before hover
     (dict(risk=0.7, since=7.9), "failsafe", np.zeros(4), True),               # stopped for 2.1 s
     (dict(unresp=0.6), "failsafe", np.zeros(4), True),
+    (dict(camera="black", no_gate=0.9, risk=0.9), "blind", np.zeros(4), False),     # before search and hover
+    (dict(camera="frozen"), "blind", np.zeros(4), False),
+    (dict(camera="black", since=7.9), "failsafe", np.zeros(4), True),
 ])
 def test_tree_chooses_per_situation(case, behaviour, setpoint, end):
     name, out = Arbiter(CFG.tree_params()).tick(inputs(**case))
     assert name == behaviour
     assert np.allclose(out.setpoint, setpoint)
     assert out.end is end
+
+
+def test_camera_fault_tells_black_and_frozen_frames_from_sound_ones():
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    dark = rng.integers(0, 12, (64, 64, 3), dtype=np.uint8)                  # mean 5.5: no light, sensor noise
+    assert camera_fault(frame, None, moving=True) is None
+    assert camera_fault(np.zeros_like(frame), frame, moving=True) == "black"
+    assert camera_fault(dark, None, moving=False) == "black"
+    assert camera_fault(frame, frame.copy(), moving=True) == "frozen"
+    assert camera_fault(frame, frame.copy(), moving=False) is None            # hovering: the view may stand still
+    nudged = frame.copy()
+    nudged[0, 0, 0] ^= 1
+    assert camera_fault(frame, nudged, moving=True) is None
+
+
+def test_a_failed_camera_hovers_until_it_is_back_or_the_stop_fails_safe():
+    """Frames 0-4 sound, then black: hover at once (not what the pipeline makes of a black frame), and the
+    failsafe once the stop has lasted failsafe_after_s (2 s here); a frozen frame while moving is blind too, a sound
+    frame flies on."""
+    fw = Dependability(CFG, FixedMonitors(), RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED})))
+    sound = np.random.default_rng(1).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)   # a moving view
+    black = np.zeros_like(sound[0])
+    ticks = [fw.tick(i / 10, Decision(SP.copy(), "pass"), None, image=sound[i] if i < 5 else black)
+             for i in range(40)]
+    names = [t.behaviour for t in ticks]
+    stop = names.index("failsafe")
+    assert names[:5] == ["fly"] * 5 and set(names[5:stop]) == {"blind"}, names
+    assert all(np.allclose(t.decision.setpoint, 0.0) for t in ticks[5:stop]) and ticks[stop].end == "land"
+    assert abs((stop - 5) / 10 - CFG.failsafe_after_s) < 0.11
+    fw = Dependability(CFG, FixedMonitors(), RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED})))
+    frames = [sound[0], black, black, sound[1], sound[1], sound[1], sound[2]]
+    names = [fw.tick(i / 10, Decision(SP.copy(), "pass"), None, image=f).behaviour for i, f in enumerate(frames)]
+    assert names == ["fly", "blind", "blind", "fly", "blind", "blind", "fly"]        # frames 4, 5: frozen
 
 
 class FixedRisk:
