@@ -8,7 +8,8 @@ so a truncated packet never swallows the next one. Bad input is dropped with one
 
 Timing: HEARTBEAT at 1 Hz of wall time (links stay alive while the clock is paused in lockstep), plus one
 immediately on every change of mode, armed state or system status, so a mode switch is seen at once. The other
-streams run on sim time, so in lockstep they keep their rate per simulated second.
+streams run on sim time, so in lockstep they keep their rate per simulated second, each on the multiples of its
+interval: streams of one rate share a datagram however MAVSDK set their rates (one by one, ticks apart).
 """
 from __future__ import annotations
 
@@ -42,6 +43,10 @@ DEFAULT_INTERVALS: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ALTITUDE: 0.1,
 }
 HEARTBEAT_PERIOD_S = 1.0
+# A stream falls due at the multiples of its interval, so the streams of one rate (and of rates that divide each
+# other) go out at the same tick in one datagram, whenever each was started or changed: one send and one wake-up
+# of the receiver instead of several. A tick a rounding error short of a multiple counts as on it.
+GRID_SLACK_S = 1e-6
 MIN_INTERVAL_S = 0.001          # faster requests are clamped; we send at most once per update() anyway
 LOG_EVERY_S = 5.0               # one line per kind of bad input in this period
 MAX_DATAGRAMS_PER_POLL = 512    # a flood cannot starve the physics loop
@@ -298,7 +303,7 @@ class MavlinkEndpoint:
         if sim_t == self._last_raw_sim_t:
             self._paused_s += min(max(wall_time_s - self._last_wall, 0.0), 1.0)
         self._last_raw_sim_t, self._last_wall = sim_t, wall_time_s
-        t = sim_t + self._paused_s
+        t = sim_t + self._paused_s + GRID_SLACK_S
         if t < self._last_sim_t:                    # the sim was reset: restart every schedule
             for mid, due in self._next_due.items():
                 if due != math.inf:
@@ -313,7 +318,7 @@ class MavlinkEndpoint:
             for mid, due in self._next_due.items():
                 if t >= due:
                     interval = self._intervals[mid]
-                    self._next_due[mid] = due + interval if t < due + interval else t + interval
+                    self._next_due[mid] = (math.floor(t / interval) + 1) * interval
                     self._mav.send(self._producers[mid](state))
         finally:
             self._writer.flush()

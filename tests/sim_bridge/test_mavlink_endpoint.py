@@ -253,6 +253,25 @@ def test_set_message_interval_changes_a_rate(link):
     assert peer.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, t).result == mavlink.MAV_RESULT_DENIED
 
 
+def test_streams_of_one_rate_share_datagrams_whenever_their_rates_were_set(link):
+    _, peer = link
+    att, quat = mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+    t = time.monotonic()
+    peer.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 100_000)
+    assert peer.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, t).result == mavlink.MAV_RESULT_ACCEPTED
+    time.sleep(0.35)                                     # half an interval off the first stream's phase
+    t = time.monotonic()
+    peer.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, quat, 100_000)
+    assert peer.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, t).result == mavlink.MAV_RESULT_ACCEPTED
+    time.sleep(1.2)
+    window = (t + 0.15, t + 1.15)
+    att_t, quat_t = peer.times("ATTITUDE", *window), peer.times("ATTITUDE_QUATERNION", *window)
+    assert 8 <= len(att_t) <= 12 and 8 <= len(quat_t) <= 12
+    assert att_t == quat_t                               # the messages of one datagram share their arrival time
+    local_t = set(peer.times("LOCAL_POSITION_NED", *window))                # 50 Hz: a fifth of its ticks
+    assert set(att_t) <= local_t
+
+
 def test_requested_messages_ping_and_timesync(link):
     sim, peer = link
     t = time.monotonic()
