@@ -213,10 +213,13 @@ class SimVehicle:
         self._unscored.append((state.time_s, state.pos_ned, crash))
 
     def serve(self, now: float, poll: bool) -> None:
-        """MAVLink: read what came in (when ``poll``), send what is due; the track re-sent on wall time."""
+        """MAVLink: read what came in and send what is due (``poll``), or, in lockstep between frames, only the
+        streams due at this tick (the rest, on wall time, is served while the bridge waits for the ack: this runs
+        on every physics tick between the setpoint's arrival and the next frame); the track re-sent on wall time."""
         if poll:
             self.endpoint.poll()
-        self.endpoint.update(now)
+        if poll or self.endpoint.streams_due():
+            self.endpoint.update(now)
         if self.zenoh is not None and now >= self._track_due:
             self.publish_track()
 

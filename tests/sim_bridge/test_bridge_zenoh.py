@@ -124,6 +124,43 @@ def test_lockstep_waiting_for_companion_keeps_telemetry_flowing(start_bridge):
 
 
 @pytest.mark.timeout(60)
+def test_lockstep_streams_carry_every_due_tick_between_frames(start_bridge):
+    """Between two frames the physics runs 16-17 ticks at once; each stream still goes out at the ticks it falls
+    due, with that tick's sim time, so a MAVSDK client sees its rate per simulated second (50 Hz: 20 ms apart),
+    not a burst at each frame."""
+    bridge = start_bridge({"clock": {"mode": "lockstep", "lockstep_timeout_s": 2.0}})
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+    stamps: list[int] = []
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        with wire.open_session([bridge.zenoh_endpoint]) as session:
+            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
+            acks = session.declare_publisher(wire.ack_key("f450"))
+            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))
+            time.sleep(0.3)
+            last_seq, t = None, 0.0
+            while t < 3.0:
+                s = frames.recv()
+                header, _ = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
+                if header.seq != last_seq:
+                    last_seq, t = header.seq, header.stamp_ns / 1e9
+                    acks.put(wire.encode_ack(header.seq, header.stamp_ns, None))
+                while (msg := m.recv_msg()) is not None:
+                    if msg.get_type() == "ATTITUDE":
+                        stamps.append(msg.time_boot_ms)
+            token.undeclare()
+    finally:
+        m.close()
+    assert bridge.stop() == 0
+    flown = [ms for ms in stamps if 500 <= ms <= 2500]       # sim time running, clear of the start and the end
+    assert len(flown) >= 95, f"{len(flown)} ATTITUDE stamps between 0.5 and 2.5 s of sim time"
+    # 20 ms apart, or less where the clock stood waiting for an ack (then streams run on wall time), never more
+    gaps = np.diff(flown)
+    assert gaps.min() >= 0 and gaps.max() <= 20 and np.median(gaps) == 20, sorted(set(gaps.tolist()))
+
+
+@pytest.mark.timeout(60)
 def test_mission_faults_change_frames_wind_and_track_in_their_windows_and_are_reported(start_bridge):
     """[faults]: from arming + start_s for duration_s the published frames are the camera fault's (here black,
     where the sky and ground are not); a gust and a moved gate (re-published on the track topic) too; the
