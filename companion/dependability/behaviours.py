@@ -5,7 +5,8 @@ setpoint, the monitors and the risk.
       failsafe   a stop (blind, hover or search, not ended by a second of flight) lasted failsafe_after_s, or
                  the vehicle is unresponsive -> the mission's
                  failsafe action (land / return / hold): the framework ends the flight in a safe state
-      blind      the camera failed on this frame (black, or the previous frame again while the vehicle moves)
+      blind      the camera failed on this frame (black; the previous frame again, or a large part of it, while
+                 the vehicle moves)
                  -> hover until it is back: what the pipeline makes of a failed frame is no view of the track
       search     no gate in view for search_after_s -> yaw in place toward the side the gate was last seen,
                  hold altitude
@@ -51,7 +52,7 @@ class FrameInputs:
     p_no_gate: float
     gate_side: float               # +1 right, -1 left: where the gate was last seen
     stopped_since: float | None    # since when the vehicle stops (hover / search) for re-acquisition; None: flying
-    camera: str | None = None      # how the camera failed on this frame ("black", "frozen"), None: it did not
+    camera: str | None = None      # how the camera failed on this frame ("black", "frozen", "stuck"), None: not
     camera_since: float | None = None   # since when it has failed
 
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.dependability.behaviours import Arbiter, FrameInputs, TreeParams
-from companion.dependability.monitors import (MonitorError, MonitorParams, Monitors, Readout, SystemState,
-                                              camera_fault)
+from companion.dependability.monitors import (CameraCheck, MonitorError, MonitorParams, Monitors, Readout,
+                                              SystemState)
 from companion.dependability.risk import Risk, RiskError, RiskModel
 from companion.gating import Decision
 from companion.pilot import END_ACTIONS
@@ -120,7 +120,7 @@ class Dependability:
         self._behaviour = "fly"
         self._last_stop = -math.inf
         self._side = 1.0                       # tracks are flown clockwise: turn right until a gate was seen
-        self._previous: np.ndarray | None = None   # the last frame, to tell a frozen camera
+        self._camera = CameraCheck()
         self._camera_since: float | None = None    # since when the camera has failed
         self._moving = False                       # the setpoint flown on the last sound frame moves the view
         self.interventions = 0
@@ -133,8 +133,7 @@ class Dependability:
         no camera check)."""
         camera = None
         if image is not None:
-            camera = camera_fault(image, self._previous, self._moving)
-            self._previous = image.copy()          # a copy: the caller may reuse its buffer
+            camera = self._camera(image, self._moving)
         self._camera_since = None if camera is None else (t if self._camera_since is None else self._camera_since)
         interval = None if self._t_prev is None else t - self._t_prev
         late = interval if self._interval_prev is None else min(interval, self._interval_prev)

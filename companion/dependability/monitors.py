@@ -20,11 +20,13 @@ come from the mission (camera rate, altitude band).
 
 A scalar score s becomes p = sigmoid((s - centre) / width), with centre a percentile of s on nominal frames
 (no image shift, no crash or miss within the next second; the fit's ``centre_quantile``) and width from the spread
-of its upper tail. Apart from these, ``camera_fault`` checks the image itself (black, or frozen while moving): a
-rule with a yes/no answer, which the behaviour tree acts on directly ("blind") rather than through the network.
+of its upper tail. Apart from these, ``CameraCheck`` checks the image itself (black; frozen or partly stuck while
+moving): rules with a yes/no answer, which the behaviour tree acts on directly ("blind") rather than through the
+network.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -94,17 +96,50 @@ def frame_features(prediction) -> np.ndarray:
 
 
 BLACK_MEAN = 8.0        # mean pixel value (0-255) below which a frame is black: no light reaches the sensor
+STUCK_FRACTION = 0.25   # of the frame's pixels: a part this large that stopped changing at once is stuck
+STUCK_KEPT = 0.5        # of that part still unchanged: it stays stuck
 
 
-def camera_fault(image: np.ndarray, previous: np.ndarray | None, moving: bool) -> str | None:
-    """How the camera failed on this frame: "black", or "frozen" (exactly the previous frame while the vehicle
-    moves: a stuck driver repeats its buffer, a working sensor's noise and a moving view never do); None when
-    neither. Checked on the image itself, before any network, so a failed frame never reads as a view."""
-    if float(image.mean()) < BLACK_MEAN:
-        return "black"
-    if moving and previous is not None and np.array_equal(image, previous):
-        return "frozen"
-    return None
+class CameraCheck:
+    """How the camera failed, checked on each frame itself before any network, so a failed frame never reads as a
+    view: "black" (no light reaches the sensor); "frozen" (exactly the previous frame while the vehicle moves: a
+    hung driver repeats its buffer, a working sensor's noise and a moving view never do); "stuck": a part of the
+    frame (at least STUCK_FRACTION of its pixels) that changed from one frame to the next and then, while the view
+    moves, stopped changing all at once, for as long as it stays so (STUCK_KEPT): an occluder on the lens moves
+    with the camera, a half-updated frame buffer repeats its old part. A part that never changed (a flat sky on a
+    noise-free render) never counts, nor does a view that stands still while the vehicle hovers."""
+
+    def __init__(self):
+        self._previous: np.ndarray | None = None
+        self._changed: np.ndarray | None = None     # [H, W]: pixels that differ between the last two frames
+        self._stuck: np.ndarray | None = None       # [H, W]: the part that stopped, while it stays stopped
+
+    def __call__(self, image: np.ndarray, moving: bool) -> str | None:
+        """The fault on this uint8 frame, None if none; ``moving``: the setpoint flown moves the view."""
+        changed = None
+        if self._previous is not None and self._previous.shape == image.shape:
+            diff = image ^ self._previous
+            if diff.ndim == 3:          # a pixel changed if a channel did (the planes OR-ed: 5x .any(axis=-1))
+                diff = functools.reduce(np.bitwise_or, [diff[..., c] for c in range(diff.shape[-1])])
+            changed = diff != 0
+        fault = None
+        if float(image.mean()) < BLACK_MEAN:
+            fault = "black"
+        elif changed is not None and self._stuck is not None:
+            kept = 1.0 - np.count_nonzero(self._stuck & changed) / np.count_nonzero(self._stuck)
+            fault = "stuck" if kept >= STUCK_KEPT else None
+        elif changed is not None and moving:
+            if not changed.any():
+                fault = "frozen"
+            elif self._changed is not None:
+                stopped = self._changed & ~changed
+                if np.count_nonzero(stopped) >= STUCK_FRACTION * stopped.size:
+                    self._stuck, fault = stopped, "stuck"
+        if fault != "stuck":
+            self._stuck = None
+        self._changed = changed
+        self._previous = image.copy()                  # a copy: the caller may reuse its buffer
+        return fault
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ from companion.config import load_config
 from companion.dependability import DependabilityConfig, DependabilityError, load_framework
 from companion.dependability.behaviours import Arbiter, FrameInputs
 from companion.dependability.framework import Dependability
-from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, MonitorParams, Monitors,
-                                              Readout, SystemState, camera_fault, fit_monitors, multimodality)
+from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, CameraCheck, MonitorParams, Monitors,
+                                              Readout, SystemState, fit_monitors, multimodality)
 from companion.dependability.risk import CRITICAL, HAZARD_NODE, HAZARDS, LEARNED, RiskModel, learn_network, structure
 from companion.gating import Decision
 from companion.missionfile import MissionError
@@ -215,24 +215,56 @@ def test_tree_chooses_per_situation(case, behaviour, setpoint, end):
     assert out.end is end
 
 
-def test_camera_fault_tells_black_and_frozen_frames_from_sound_ones():
+def camera_verdict(image: np.ndarray, previous: np.ndarray | None, moving: bool) -> str | None:
+    check = CameraCheck()
+    if previous is not None:
+        check(previous, moving)
+    return check(image, moving)
+
+
+def test_the_camera_check_tells_black_and_frozen_frames_from_sound_ones():
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
     dark = rng.integers(0, 12, (64, 64, 3), dtype=np.uint8)                  # mean 5.5: no light, sensor noise
-    assert camera_fault(frame, None, moving=True) is None
-    assert camera_fault(np.zeros_like(frame), frame, moving=True) == "black"
-    assert camera_fault(dark, None, moving=False) == "black"
-    assert camera_fault(frame, frame.copy(), moving=True) == "frozen"
-    assert camera_fault(frame, frame.copy(), moving=False) is None            # hovering: the view may stand still
+    assert camera_verdict(frame, None, moving=True) is None
+    assert camera_verdict(np.zeros_like(frame), frame, moving=True) == "black"
+    assert camera_verdict(dark, None, moving=False) == "black"
+    assert camera_verdict(frame, frame.copy(), moving=True) == "frozen"
+    assert camera_verdict(frame, frame.copy(), moving=False) is None           # hovering: the view may stand still
     nudged = frame.copy()
     nudged[0, 0, 0] ^= 1
-    assert camera_fault(frame, nudged, moving=True) is None
+    assert camera_verdict(frame, nudged, moving=True) is None
+
+
+def test_a_part_of_the_frame_that_stops_changing_while_moving_is_stuck_until_it_changes_again():
+    """An occluder on the lens (a block the same on every frame) while the view moves: stuck from its second
+    frame for as long as it stays; a part that never changed (a flat sky on a noise-free render) and a view that
+    stops while hovering are not."""
+    rng = np.random.default_rng(2)
+    views = rng.integers(0, 256, (12, 64, 64, 3), dtype=np.uint8)        # a moving, noisy view
+    occluded = views.copy()
+    occluded[4:9, 10:50, 12:52] = 110                                    # 39 % of the frame, frames 4-8
+    check = CameraCheck()
+    got = [check(f, moving=True) for f in occluded]
+    assert got == [None] * 5 + ["stuck"] * 4 + [None] * 3, got          # frame 4 differs from frame 3 still
+    small = views.copy()
+    small[4:9, 10:30, 12:52] = 110                                       # 20 % of the frame: not enough
+    check = CameraCheck()
+    assert [check(f, moving=True) for f in small] == [None] * 12
+    sky = views.copy()
+    sky[:, :32] = (90, 140, 220)                                         # half the frame never changes
+    check = CameraCheck()
+    assert [check(f, moving=True) for f in sky] == [None] * 12
+    check = CameraCheck()
+    assert [check(f, moving=False) for f in occluded] == [None] * 12    # hovering: the view may stand still
+    check = CameraCheck()
+    assert [check(f, moving=True) for f in views[:3]] + [check(views[2], moving=True)] == [None] * 3 + ["frozen"]
 
 
 def test_a_failed_camera_hovers_until_it_is_back_or_the_stop_fails_safe():
     """Frames 0-4 sound, then black: hover at once (not what the pipeline makes of a black frame), and the
-    failsafe once the stop has lasted failsafe_after_s (2 s here); a frozen frame while moving is blind too, a sound
-    frame flies on."""
+    failsafe once the stop has lasted failsafe_after_s (2 s here); a frozen frame while moving is blind too, and so
+    is a stuck part (an occluder), a sound frame flies on."""
     fw = Dependability(CFG, FixedMonitors(), RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED})))
     sound = np.random.default_rng(1).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)   # a moving view
     black = np.zeros_like(sound[0])
@@ -247,6 +279,11 @@ def test_a_failed_camera_hovers_until_it_is_back_or_the_stop_fails_safe():
     frames = [sound[0], black, black, sound[1], sound[1], sound[1], sound[2]]
     names = [fw.tick(i / 10, Decision(SP.copy(), "pass"), None, image=f).behaviour for i, f in enumerate(frames)]
     assert names == ["fly", "blind", "blind", "fly", "blind", "blind", "fly"]        # frames 4, 5: frozen
+    fw = Dependability(CFG, FixedMonitors(), RiskModel(learn_network({k: np.zeros(10, int) for k in LEARNED})))
+    frames = np.random.default_rng(3).integers(0, 256, (9, 64, 64, 3), dtype=np.uint8)
+    frames[3:7, 8:48, 8:48] = 110                                    # an occluder, frames 3-6
+    names = [fw.tick(i / 10, Decision(SP.copy(), "pass"), None, image=f).behaviour for i, f in enumerate(frames)]
+    assert names == ["fly"] * 4 + ["blind"] * 3 + ["fly"] * 2, names              # frames 4-6: stuck
 
 
 class FixedRisk:
