@@ -1,6 +1,7 @@
 """The shipped, fitted dependability framework on real frames and in a real in-process flight: monitors whose
 verdict is known (a gate straight ahead, no gate in view, a blacked-out frame), and a camera blackout that the
-framework ends in a safe stop where the same flight without it loses the track."""
+framework ends in a safe stop where the same flight without it loses the track, and an occluded lens it hovers
+through where the flight without it crashes."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -86,3 +87,28 @@ def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track(start_s
     # every gate passed before the blackout is kept; flying blind may pass one more before it loses the track
     # (recipe V's no-gate turn follows the circle for a while: gate 4 at 16.2 s in the 13 s case, then a miss)
     assert on.gates_passed >= sum(t < start_s for t in off.gate_times_s) >= 1
+
+
+def test_an_occluded_lens_is_hovered_through_where_the_flight_without_the_framework_crashes():
+    """A grey block over 40 % of the frame for 1.5 s, 12 s after arming, on a validation track (level 1, seed 410):
+    without the framework M0 flies on what it sees and touches the next gate's frame; with it the camera check
+    finds that part of the frame stuck from the block's second frame, hovers until the block is gone, and the flight
+    goes on."""
+    from experiments.campaign.config import load_campaign
+    from experiments.campaign.trial import trial_pilot, trial_track
+    from experiments.inprocess import fly_trial, perturbation
+    from sim_bridge.faults import ImageFault, ImageFaults
+
+    camp = load_campaign()
+    pert = perturbation(410, 1, 0, camp.start_position_m, camp.start_yaw_deg, camp.image_noise_std)
+    results = {}
+    for on in (False, True):
+        cfg = replace(camp, dependability=replace(camp.dependability, enabled=on))
+        pilot = trial_pilot(cfg, "M0", 1, 410, 0)
+        occlusion = ImageFaults([ImageFault("occlusion", 12.0, 1.5, 0)])
+        results[on] = fly_trial(trial_track(1, 410), pilot, cfg.flight, pert, frame_filter=occlusion), pilot
+    off, _ = results[False]
+    on, pilot = results[True]
+    assert off.reason == "crash" and off.sim_time_s < 14.0, off.detail
+    assert on.reason not in ("crash", "safe_stop") and on.gates_passed > off.gates_passed + 10, on.detail
+    assert 18 <= pilot.dependability.frames.get("blind", 0) <= 22      # 1.5 s at 15 Hz, from the second frame
