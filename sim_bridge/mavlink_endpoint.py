@@ -327,8 +327,7 @@ class MavlinkEndpoint:
     def streams_due(self) -> bool:
         """A stream falls due now, or a link fault may hold datagrams for now: what must go out at this physics
         tick. Heartbeats, mode changes and events keep to wall time and can wait for the next update."""
-        return (self.link_faults is not None
-                or self.autopilot.vehicle.time_s + self._paused_s + GRID_SLACK_S >= self._earliest_due)
+        return self.link_faults is not None or self._sim_time() + GRID_SLACK_S >= self._earliest_due
 
     def close(self) -> None:
         self._sock.close()
