@@ -63,23 +63,31 @@ def test_a_blacked_out_frame_is_out_of_distribution(m0, framework):
     assert framework.risk.assess(black).p["perception"] > framework.risk.assess(normal).p["perception"]
 
 
-@pytest.mark.parametrize("start_s", [10.0, 13.0])
-def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track(start_s):
+def fly_without_and_with_framework(level: int, seed: int, fault):
+    """M0 on the campaign's trial 0 of (level, seed) with one camera fault, the framework off and then on:
+    (result off, result on, the pilot on)."""
     from experiments.campaign.config import load_campaign
     from experiments.campaign.trial import trial_pilot, trial_track
     from experiments.inprocess import fly_trial, perturbation
-    from sim_bridge.faults import ImageFault, ImageFaults
+    from sim_bridge.faults import ImageFaults
 
     camp = load_campaign()
-    pert = perturbation(0, 0, 0, camp.start_position_m, camp.start_yaw_deg, camp.image_noise_std)
-    results = {}
+    pert = perturbation(seed, level, 0, camp.start_position_m, camp.start_yaw_deg, camp.image_noise_std)
+    results = []
     for on in (False, True):
         cfg = replace(camp, dependability=replace(camp.dependability, enabled=on))
-        pilot = trial_pilot(cfg, "M0", 0, 0, 0)
-        blackout = ImageFaults([ImageFault("blackout", start_s, 8.0, 1)])
-        results[on] = fly_trial(trial_track(0, 0), pilot, cfg.flight, pert, frame_filter=blackout), pilot
-    off, _ = results[False]
-    on, pilot = results[True]
+        pilot = trial_pilot(cfg, "M0", level, seed, 0)
+        results.append((fly_trial(trial_track(level, seed), pilot, cfg.flight, pert,
+                                  frame_filter=ImageFaults([fault])), pilot))
+    (off, _), (on, pilot) = results
+    return off, on, pilot
+
+
+@pytest.mark.parametrize("start_s", [10.0, 13.0])
+def test_camera_blackout_ends_in_a_safe_stop_instead_of_losing_the_track(start_s):
+    from sim_bridge.faults import ImageFault
+
+    off, on, pilot = fly_without_and_with_framework(0, 0, ImageFault("blackout", start_s, 8.0, 1))
     assert off.reason in ("crash", "miss"), off.detail
     assert on.reason == "safe_stop", on.detail
     assert start_s < on.sim_time_s < start_s + 8.0, "the framework stops during the blackout"
@@ -94,21 +102,9 @@ def test_an_occluded_lens_is_hovered_through_where_the_flight_without_the_framew
     without the framework M0 flies on what it sees and touches the next gate's frame; with it the camera check
     finds that part of the frame stuck from the block's second frame, hovers until the block is gone, and the flight
     goes on."""
-    from experiments.campaign.config import load_campaign
-    from experiments.campaign.trial import trial_pilot, trial_track
-    from experiments.inprocess import fly_trial, perturbation
-    from sim_bridge.faults import ImageFault, ImageFaults
+    from sim_bridge.faults import ImageFault
 
-    camp = load_campaign()
-    pert = perturbation(410, 1, 0, camp.start_position_m, camp.start_yaw_deg, camp.image_noise_std)
-    results = {}
-    for on in (False, True):
-        cfg = replace(camp, dependability=replace(camp.dependability, enabled=on))
-        pilot = trial_pilot(cfg, "M0", 1, 410, 0)
-        occlusion = ImageFaults([ImageFault("occlusion", 12.0, 1.5, 0)])
-        results[on] = fly_trial(trial_track(1, 410), pilot, cfg.flight, pert, frame_filter=occlusion), pilot
-    off, _ = results[False]
-    on, pilot = results[True]
+    off, on, pilot = fly_without_and_with_framework(1, 410, ImageFault("occlusion", 12.0, 1.5, 0))
     assert off.reason == "crash" and off.sim_time_s < 14.0, off.detail
     assert on.reason not in ("crash", "safe_stop") and on.gates_passed > off.gates_passed + 10, on.detail
     assert 18 <= pilot.dependability.frames.get("blind", 0) <= 22      # 1.5 s at 15 Hz, from the second frame
