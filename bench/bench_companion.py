@@ -110,9 +110,10 @@ def run_probed_companion(mission_path: str, out_path: str) -> int:
 
     def probed_take(self, sample):
         t = time.monotonic()
-        take(self, sample)
+        accepted = take(self, sample)
         if self._last is not None and self._last.seq not in marks:
             marks[self._last.seq] = {"arrived": t}
+        return accepted
 
     def mark(name: str) -> None:
         if current["seq"] is not None:

@@ -10,6 +10,7 @@ import logging
 import threading
 import time
 from collections import Counter
+from typing import Callable
 
 import numpy as np
 import zenoh
@@ -28,6 +29,9 @@ class CameraFeed:
 
     ``expect_size`` (width, height) fixes the frame size; with ``lock_size`` and no expect_size the first
     accepted frame's size becomes the expected one (until ``reset()``), so a stream never changes size mid-flight.
+
+    ``on_frame``, when set, is called on Zenoh's thread right after a frame is accepted (it must not raise); a
+    frame it does not take with ``latest()`` then wakes whoever waits in ``latest()`` or ``wait()``.
     """
 
     def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None,
@@ -47,6 +51,7 @@ class CameraFeed:
         self._frame: tuple[wire.FrameHeader, np.ndarray] | None = None
         self._last: wire.FrameHeader | None = None
         self._last_arrival = 0.0
+        self.on_frame: Callable[[], None] | None = None
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _reject(self, reason: str, detail: str) -> None:
@@ -58,18 +63,26 @@ class CameraFeed:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self._take(sample)
+            accepted = self._take(sample)
         except Exception as e:      # noqa: BLE001 - never raise in Zenoh's callback; a reject, not a crash
             self._reject("error", f"{type(e).__name__}: {e}")
+            return
+        on_frame = self.on_frame
+        if accepted and on_frame is not None:
+            on_frame()
+            with self._cond:
+                if self._frame is not None:
+                    self._cond.notify_all()
 
-    def _take(self, sample) -> None:
+    def _take(self, sample) -> bool:
+        """Decode and check one sample; True when it is the new latest frame."""
         try:
             att = sample.attachment
             header, image = wire.decode_frame(sample.payload.to_bytes(), None if att is None else att.to_bytes())
         except wire.WireError as e:
             self.rejects["wire"] += 1
             self.wire_rejects.error(e)
-            return
+            return False
         if self.expect_size is None and self._locked_size:
             with self._cond:
                 if self.expect_size is None:
@@ -77,7 +90,7 @@ class CameraFeed:
                     log.info("camera frames are %dx%d", header.width, header.height)
         if self.expect_size is not None and (header.width, header.height) != tuple(self.expect_size):
             self._reject("size", f"{header.width}x{header.height}, expected {self.expect_size[0]}x{self.expect_size[1]}")
-            return
+            return False
         with self._cond:
             last = self._last
             if last is not None and header.seq == 0 and last.seq > 0:      # a restarted bridge counts from 0
@@ -85,10 +98,10 @@ class CameraFeed:
                 last = None
             if last is not None and header.seq <= last.seq:
                 self._reject("seq", f"seq {header.seq} after {last.seq}")
-                return
+                return False
             if last is not None and header.stamp_ns <= last.stamp_ns:
                 self._reject("stamp", f"stamp_ns {header.stamp_ns} not after {last.stamp_ns}")
-                return
+                return False
             if last is not None:
                 self.frames_dropped += header.seq - last.seq - 1
             if self._frame is not None:
@@ -97,19 +110,28 @@ class CameraFeed:
             self._frame = (header, image)
             self._last_arrival = time.monotonic()
             self.frames_received += 1
-            self._cond.notify_all()
+            if self.on_frame is None:
+                self._cond.notify_all()
+        return True
 
     def latest(self, timeout_s: float = 0.0) -> tuple[wire.FrameHeader, np.ndarray] | None:
         """The newest frame not handed out yet, waiting up to timeout_s for one; None if none came."""
+        with self._cond:                  # re-entrant: wait() takes it again
+            if not self.wait(timeout_s):
+                return None
+            frame, self._frame = self._frame, None
+            return frame
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to timeout_s for a frame not handed out yet, without taking it; True if one is waiting."""
         deadline = time.monotonic() + max(0.0, timeout_s)
         with self._cond:
             while self._frame is None:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    return None
+                    return False
                 self._cond.wait(left)
-            frame, self._frame = self._frame, None
-            return frame
+            return True
 
     def seconds_since_frame(self) -> float:
         """Wall time since the last accepted frame (inf before the first): the daemon's staleness test."""

@@ -3,7 +3,9 @@
 One loop, driven by camera frames: each frame goes to the mission pilot (companion/pilot.py: the model, the
 uncertainty gate and the mission's phases, no I/O); what it decides is sent over MAVSDK first and, in lockstep,
 the frame is then acknowledged with it so that the bridge's clock waits for us; the model's noise for the
-next frame is drawn and the frame logged after that. The pilot decides by frame stamps (sim time), so two
+next frame is drawn and the frame logged after that. In lockstep a frame is handled on Zenoh's thread as it
+arrives (one thread wake-up less per frame on the clock's critical path), the loop's turns and these
+serialised by one lock. The pilot decides by frame stamps (sim time), so two
 lockstep runs of one mission switch to offboard, gate and end at the same frames. Phase changes and the
 mission's end are published on the companion's status topic.
 
@@ -184,7 +186,10 @@ class Daemon:
         self._next_watchdog = 0.0
         self._watchdog_s = notify.watchdog_interval_s()
         self._referee_pending: list[dict] = []
-        self._time_set = False
+        self._time: tuple[int, float] = (0, 0.0)     # the frame (seq, sim s) the log's entries go on now
+        self._turn = threading.Lock()       # one frame-loop turn at a time: the loop's, or Zenoh's thread's
+        self._failed: Exception | None = None   # raised on Zenoh's thread, re-raised by the loop
+        self._truth_due: dict[int, tuple[int, float]] = {}   # frame stamp_ns -> (seq, t): true pose not logged
 
     @property
     def gates_passed(self) -> int:
@@ -316,29 +321,67 @@ class Daemon:
         return 0
 
     def _fly(self) -> None:
-        """The frame loop until the mission ends, a failsafe ends it or a signal comes."""
-        while not self.stop_requested and not self.end_reason:
-            self._pet_watchdog()
-            self._referee()
-            if self.end_reason:
-                break
-            frame = self.bus.feed.latest(0.05)
-            if frame is None:
-                age = self.bus.feed.seconds_since_frame()
-                step = self.pilot.no_frame(age)
-                if step is not None:
-                    # stamped when it happens: the last frame's sim time plus the gap (wall s; the lockstep
-                    # bridge runs a gap in the frames at real time)
-                    self._stamp_ns = self._frame_ns + int(age * 1e9)
-                    self._apply(step)
-                self._beat()
-                continue
-            header, image = frame
-            self._frame(header, image, header.stamp_ns / 1e9)
-            self._beat()
+        """The frame loop until the mission ends, a failsafe ends it or a signal comes. In lockstep each frame is
+        handled on Zenoh's thread the moment it arrives (``_on_frame``: no hand-off to this thread on the
+        critical path; the bridge's clock waits for the ack, so no frame can queue behind a slow one); this
+        loop then handles the rest: the absence of frames, and a frame that came while it was busy."""
+        feed = self.bus.feed
+        if self.config.lockstep.enabled:
+            feed.on_frame = self._on_frame
+        try:
+            while True:
+                feed.wait(0.05)
+                with self._turn:
+                    if not self._next_turn(from_loop=True):
+                        break
+        finally:
+            feed.on_frame = None
+            with self._turn:               # a frame on Zenoh's thread finishes first
+                pass
         if self.stop_requested:
             self.event("signal: stopping offboard (Hold)")
             self.end_reason = "signal"
+
+    def _on_frame(self) -> None:
+        """Zenoh's thread, a frame just accepted: handle it now, unless the loop is busy (it takes it next)."""
+        if not self._turn.acquire(blocking=False):
+            return
+        try:
+            if self._failed is None:
+                self._next_turn(from_loop=False)
+        except Exception as e:             # noqa: BLE001 - the loop raises it
+            self._failed = e
+        finally:
+            self._turn.release()
+
+    def _next_turn(self, from_loop: bool) -> bool:
+        """One turn of the frame loop (the caller holds ``_turn``): the waiting frame, or from the loop its
+        absence; False once the flight is over (a waiting frame is left for the landing to ack)."""
+        if self._failed is not None:
+            failed, self._failed = self._failed, None
+            raise failed
+        if self.stop_requested or self.end_reason:
+            return False
+        self._pet_watchdog()
+        self._referee()
+        if self.end_reason:
+            return False
+        frame = self.bus.feed.latest()
+        if frame is not None:
+            header, image = frame
+            self._frame(header, image, header.stamp_ns / 1e9)
+        elif from_loop:
+            age = self.bus.feed.seconds_since_frame()
+            step = self.pilot.no_frame(age)
+            if step is not None:
+                # stamped when it happens: the last frame's sim time plus the gap (wall s; the lockstep
+                # bridge runs a gap in the frames at real time)
+                self._stamp_ns = self._frame_ns + int(age * 1e9)
+                self._apply(step)
+        else:
+            return True
+        self._beat()
+        return True
 
     def _frame(self, header: wire.FrameHeader, image: np.ndarray, t: float) -> None:
         tel = self.link.telemetry()
@@ -421,9 +464,19 @@ class Daemon:
         if step.dependability is not None:
             fl.log_dependability(step.dependability)
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
+        self._log_truth(header.seq, t, header.stamp_ns)
+
+    def _log_truth(self, seq: int, t: float, stamp_ns: int) -> None:
+        """The bridge's true pose on the time of the frame it was taken at: it follows the frame on the wire, so
+        it is this frame's or (lockstep, the frame handled before Zenoh delivers what follows it) the last one's."""
+        due = self._truth_due
+        due[stamp_ns] = (seq, t)
         pose = self.bus.pose
-        if pose is not None and "pos_ned" in pose:
-            fl.log_truth(pose["pos_ned"])
+        at = due.pop(pose.get("stamp_ns"), None) if isinstance(pose, dict) and "pos_ned" in pose else None
+        if at is not None:
+            self.flog.log_truth(pose["pos_ned"], at=at)
+        while len(due) > 2:                 # a pose that never came is not waited for
+            del due[next(iter(due))]
 
     def _pet_watchdog(self) -> None:
         if self._watchdog_s is None:
@@ -550,15 +603,16 @@ class Daemon:
 
     def _set_time(self, seq: int, t: float) -> None:
         self.flog.set_time(seq, t)
-        self._time_set = True
+        self._time = (seq, t)
         self._flush_events()
 
     def _close(self) -> None:
         if self.deadline is not None:
             self.deadline.close()
         if self.flog is not None:
-            if not self._time_set:
-                self.flog.set_time(0, 0.0)       # every entry on the frame timeline, even without a frame
+            # every entry on the frame timeline, even without a frame; on this thread's too (Rerun's frame time
+            # is per thread, and in lockstep the frames were logged on Zenoh's)
+            self.flog.set_time(*self._time)
             self._flush_events()
             self.flog.close()
         log_line = ""

@@ -218,14 +218,16 @@ class FlightLog:
             self._log(ENTITIES[key], rr.StateChange(state=state))
 
     # -- per frame --------------------------------------------------------------------------------------
-    def _column(self, entity: str, kind: str, row) -> None:
-        """One frame's value of a per-frame entity, sent on the entity's turn (kind: a key of _COLUMNS)."""
+    def _column(self, entity: str, kind: str, row, at: tuple[int, float] | None = None) -> None:
+        """One frame's value of a per-frame entity, sent on the entity's turn (kind: a key of _COLUMNS), on the
+        frame set last or on ``at`` (frame, sim time s)."""
         key = (entity, kind)
         if key not in self._turns:
             self._turns[key] = len(self._turns) % BATCH_FRAMES
         frames, times, rows = self._columns.setdefault(key, ([], [], []))
-        frames.append(self._now[0])
-        times.append(self._now[1])
+        frame, t = self._now if at is None else at
+        frames.append(frame)
+        times.append(t)
         rows.append(row)
 
     def _send_columns(self, turn: int | None = None) -> None:
@@ -408,8 +410,9 @@ class FlightLog:
     def _log_path(self) -> None:
         self._log(ENTITIES["trajectory"], rr.LineStrips3D([self._path.whole()]))
 
-    def log_truth(self, position_ned) -> None:
-        """Ground-truth position from the bridge (scoring only; never used to fly)."""
+    def log_truth(self, position_ned, at: tuple[int, float] | None = None) -> None:
+        """Ground-truth position from the bridge (scoring only; never used to fly), on the frame set last or
+        on ``at`` (frame, sim time s): the frame the bridge took it at."""
         try:
             p = _flat(position_ned)
             if len(p) != 3:
@@ -418,7 +421,7 @@ class FlightLog:
             self._bad_input("truth", e)
             return
         self._truth = p
-        self._column(ENTITIES["truth"], "point", p)
+        self._column(ENTITIES["truth"], "point", p, at)
 
     def log_track(self, track: TrackInfo) -> None:
         """The bridge's track, static, once: each gate's frame bars and a labelled centre (ground truth)."""

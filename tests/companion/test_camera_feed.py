@@ -132,3 +132,32 @@ def test_a_restarted_bridge_is_followed(feed):
     send(pub, 1, image(3), stamp_ns=66_000_000)
     assert wait_for(lambda: f.frames_received == 3)
     assert f.latest(1.0)[0].seq == 1 and not f.rejects
+
+
+def test_on_frame_runs_on_delivery_and_a_frame_it_leaves_wakes_the_waiter(feed):
+    """The lockstep daemon handles a frame on Zenoh's thread as it arrives; one it leaves (the loop was busy)
+    must still reach whoever waits in latest(), and rejected frames never call it."""
+    import threading
+
+    f, pub = feed
+    taken, threads = [], []
+
+    def take():
+        threads.append(threading.current_thread())
+        if len(threads) == 1:
+            taken.append(f.latest())         # the first frame: handled on the spot
+
+    f.on_frame = take
+    try:
+        send(pub, 2000, image(1))
+        assert wait_for(lambda: len(threads) == 1)
+        assert taken[0] is not None and taken[0][0].seq == 2000
+        assert threads[0] is not threading.main_thread()
+        assert not f.wait(0.05), "a frame taken by on_frame is handed out once"
+        send(pub, 1999, image(2))            # old seq: rejected, no call
+        send(pub, 2001, image(3))            # left by on_frame: the waiter gets it
+        got = f.latest(3.0)
+        assert got is not None and got[0].seq == 2001
+        assert len(threads) == 2 and f.rejects["seq"] == 1
+    finally:
+        f.on_frame = None

@@ -40,3 +40,27 @@ def test_setpoint_first_then_ack_then_the_next_noise_then_the_log():
     frame_calls = [c for c in calls if c != "link.telemetry"]
     assert frame_calls[:4] == ["pilot.frame", "link.send_setpoint", "bus.ack", "model.draw_ahead"], calls
     assert frame_calls[4:] and all(c.startswith("log.") for c in frame_calls[4:]), calls
+
+
+def test_the_true_pose_is_logged_on_the_frame_it_was_taken_at():
+    """The bridge publishes the pose after the frame: handled on Zenoh's thread (lockstep) the frame comes first,
+    so its pose is logged with the next frame, on this frame's time; a pose that is already in, at once."""
+    logged = []
+
+    class Log:
+        def log_truth(self, pos, at=None):
+            logged.append((pos, at))
+
+    d = daemon.Daemon(None, model=None, out=lambda s: None)
+    d.flog, d.bus = Log(), Recorder([], "bus")
+    d.bus.pose = {"stamp_ns": 0, "pos_ned": [0.0, 0.0, 0.0]}
+    d._log_truth(1, 0.1, 100)              # frame 1's pose not in yet: nothing
+    assert logged == []
+    d.bus.pose = {"stamp_ns": 100, "pos_ned": [1.0, 0.0, 0.0]}
+    d._log_truth(2, 0.2, 200)              # frame 1's pose now: on frame 1
+    assert logged == [([1.0, 0.0, 0.0], (1, 0.1))]
+    d.bus.pose = {"stamp_ns": 300, "pos_ned": [3.0, 0.0, 0.0]}
+    d._log_truth(3, 0.3, 300)              # real time: the pose came before the frame was logged
+    assert logged[-1] == ([3.0, 0.0, 0.0], (3, 0.3))
+    d._log_truth(4, 0.4, 400)              # the same pose again: not logged twice
+    assert len(logged) == 2
