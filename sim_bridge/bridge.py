@@ -5,7 +5,8 @@ Real time: sim time follows wall time; a slow subscriber never stalls the loop (
 Lockstep: after publishing frame k the loop waits for every vehicle's companion to ack frame k and, when an ack
 names a setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged and counted), then steps
 at once: it sleeps in one select() on the MAVLink sockets and the acks' wake-up pipes, so no arrival waits for
-a poll interval. MAVLink is served while waiting (heartbeats and commands stay on wall time) and, with
+a poll interval. A vehicle in offboard whose new setpoint has come over MAVLink needs no ack to step on: that
+setpoint is frame k's decision (its ack, mostly a little later, must name it; sim_vehicle.py ack_done). MAVLink is served while waiting (heartbeats and commands stay on wall time) and, with
 companions acking, only then: a command lands at a frame boundary, not at whichever physics tick it reached.
 Until every vehicle's companion has acked once, the world waits at t = 0.
 A lockstep companion holds a Zenoh liveliness token (``wire.lockstep_token_key``); when a MAVLink client arms
@@ -138,7 +139,7 @@ class Bridge:
         deadline = time.monotonic() + timeout
         republish_at = time.monotonic() + 0.5
         for v in self.vehicles:
-            v.expect_ack()
+            v.expect_ack(seq)
         pending = list(self.vehicles)
         self._score()
         while not should_stop():

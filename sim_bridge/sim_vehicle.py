@@ -26,6 +26,7 @@ from sim_bridge.mission import BridgeMission
 from sim_bridge.params import Params
 from sim_bridge.referee import Referee, RefereeEvent
 from sim_bridge.vehicle import F450
+from sim_bridge.vehicle_status import Mode
 from sim_bridge.world import GATE_INNER_M, GATE_OUTER_M
 
 Log = Callable[[str], None]
@@ -82,6 +83,12 @@ class AckInbox:
             os.close(fd)
 
 
+def _same_setpoint(a, b) -> bool:
+    # MAVLink carries float32, and MAVSDK takes yaw rate in deg/s and converts it back: compare loosely (an
+    # unused yaw rate is NaN on both).
+    return all(abs(x - y) <= SETPOINT_MATCH_TOL or (x != x and y != y) for x, y in zip(a, b))
+
+
 def renderer_seed(mission_seed: int, index: int) -> int:
     """Vehicle 0 draws from the mission seed itself (one-vehicle flights as before); others from their own."""
     return mission_seed if index == 0 else int(np.random.SeedSequence([mission_seed, index]).generate_state(1)[0])
@@ -115,6 +122,14 @@ class SimVehicle:
         self.companion_seen = False         # one has been present
         self._acked = False
         self._want_setpoint: list | None = None
+        # Stepping on the setpoint alone (see ack_done): allowed for this frame; the setpoint in force when it
+        # was published; the frame before was done in time; the last frame stepped so, and on what.
+        self._seq = -1
+        self._early = False
+        self._in_force: tuple | None = None
+        self._done = False
+        self._early_step: tuple[int, tuple] | None = None
+        self._early_trusted = True
         self.last_frame: tuple | None = None
         self._published = False
         self._free_at: float | None = None
@@ -279,14 +294,18 @@ class SimVehicle:
             self._pub_status.put(wire.encode_status(int(round(t * 1e9)), "vehicle", text))
 
     # --- lockstep: this vehicle's ack of the frame just published -----------------------------------
-    def expect_ack(self) -> None:
+    def expect_ack(self, seq: int) -> None:
         self._acked, self._want_setpoint = False, None
         # A frame that was not published (a dropped-frames fault) is "acked" one frame period of wall time later:
         # the companion's camera timers, on wall time, then see the gap as long as it is.
         self._free_at = None if self._published else time.monotonic() + self._frame_period
+        self._seq, self._in_force = seq, self.autopilot.last_setpoint_body()
+        self._early = self._done and self.endpoint.link_faults is None and self.autopilot.mode is Mode.OFFBOARD
+        self._done = False
 
     def take_acks(self, seq: int) -> None:
-        """Decode the acks that came in; one of frame ``seq`` (with the setpoint it names) counts."""
+        """Decode the acks that came in; one of frame ``seq`` (with the setpoint it names) counts, and one of a
+        frame stepped on its setpoint alone must name that setpoint."""
         self.acks.clear_wakeups()
         while (payload := self.acks.take()) is not None:
             try:
@@ -296,14 +315,29 @@ class SimVehicle:
                 continue
             if ack_seq == seq:
                 self._acked, self._want_setpoint = True, setpoint
+            if self._early_step is not None and ack_seq == self._early_step[0]:
+                if setpoint is None or not _same_setpoint(setpoint, self._early_step[1]):
+                    self._early_trusted = False
+                    self.log(f"{self.tag}lockstep: frame {ack_seq} stepped on a setpoint its ack does not name "
+                             f"({setpoint}); each frame waits for its ack from now on")
+                self._early_step = None
 
     def ack_done(self) -> bool:
         """Frame acked, and the setpoint the ack names has arrived over MAVLink (unless a link fault drops or
-        holds it: then the ack alone, and the setpoint lands when the fault lets it)."""
+        holds it: then the ack alone, and the setpoint lands when the fault lets it). In offboard, a new
+        setpoint over MAVLink (not the one in force at the frame: MAVSDK resends that) is this frame's decision
+        and is enough: its ack comes over Zenoh, mostly a little later, and is checked when it does."""
         if self._free_at is not None:
-            return time.monotonic() >= self._free_at
-        return self._acked and (self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
-                                or self.endpoint.link_busy())
+            self._done = time.monotonic() >= self._free_at
+        elif self._acked:
+            self._done = (self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
+                          or self.endpoint.link_busy())
+        elif self._early and self._early_trusted:
+            got = self.autopilot.last_setpoint_body()
+            self._done = got is not None and (self._in_force is None or not _same_setpoint(got, self._in_force))
+            if self._done:
+                self._early_step = (self._seq, got)
+        return self._done
 
     def ack_missing(self) -> str:
         """What this vehicle's frame still waits for, for the timeout's log line."""
@@ -314,10 +348,7 @@ class SimVehicle:
 
     def _setpoint_arrived(self, want: list) -> bool:
         got = self.autopilot.last_setpoint_body()
-        if got is None:
-            return False
-        # MAVLink carries float32, and MAVSDK takes yaw rate in deg/s and converts it back: compare loosely.
-        return all(abs(w - g) <= SETPOINT_MATCH_TOL for w, g in zip(want, got))
+        return got is not None and _same_setpoint(want, got)
 
     def close(self) -> None:
         if self.ack_rejects.counts:

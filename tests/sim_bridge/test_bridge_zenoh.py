@@ -325,3 +325,87 @@ def test_dropped_and_delayed_frames_in_lockstep(start_bridge):
     assert late.any() and np.allclose(nominal[late] - stamp[late], 0.2, atol=0.01), (nominal - stamp)[late]
     after = nominal > t_arm + 3.7
     assert np.allclose(nominal[after] - stamp[after], 0.0, atol=0.005)
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_steps_on_a_new_offboard_setpoint_before_its_ack(start_bridge):
+    """In offboard a new setpoint over MAVLink is the frame's decision: the clock steps on without waiting for the
+    ack (it comes over Zenoh, mostly later). The setpoint in force again (what MAVSDK resends) is no decision:
+    that frame waits for its ack. An ack that names another setpoint than the one stepped on (another client's)
+    ends stepping early: from then on each frame waits for its ack."""
+    gate_alt = -make_track("circle").gates[0].center_ned[2]
+    bridge = start_bridge({"clock": {"mode": "lockstep", "lockstep_timeout_s": 2.0},
+                           "params": {"MIS_TAKEOFF_ALT": gate_alt}})
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
+                                   source_component=190)
+
+    def send(sp):
+        m.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_BODY_NED, 1479, 0, 0, 0, *sp[:3],
+                                                 0, 0, 0, 0, 0)
+
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        with wire.open_session([bridge.zenoh_endpoint]) as session:
+            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
+            acks = session.declare_publisher(wire.ack_key("f450"))
+            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))
+            time.sleep(0.3)
+            last = [-1]
+
+            def next_frame(timeout_s: float):
+                """The next new frame's header, or None if none came within timeout_s of wall time."""
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
+                    s = frames.try_recv()
+                    if s is None:
+                        time.sleep(0.002)
+                        continue
+                    header, _ = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
+                    if header.seq != last[0]:         # the frame waited on is re-sent until the first ack
+                        last[0] = header.seq
+                        return header
+                return None
+
+            def ack(h, sp):
+                acks.put(wire.encode_ack(h.seq, h.stamp_ns, sp))
+
+            assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED
+            assert _command(m, 22) == mav.MAV_RESULT_ACCEPTED
+            hover = [0.0, 0.0, 0.0, 0.0]
+            while True:                                   # take off, then into offboard on a hover stream
+                h = next_frame(30)
+                t = h.stamp_ns / 1e9
+                sp = hover if t >= 7.0 else None
+                if sp is not None:
+                    send(sp)
+                if t >= 7.5:
+                    assert _command(m, 176, 1 | 128, 6, 0) == mav.MAV_RESULT_ACCEPTED
+                    ack(h, sp)
+                    break
+                ack(h, sp)
+            h = next_frame(30)                            # the first frame published in offboard
+            send([1.0, 0.0, 0.0, 0.0])                    # a new setpoint, no ack: stepped on at once
+            h2 = next_frame(0.5)
+            assert h2 is not None and h2.seq == h.seq + 1, "the clock waited for the ack of a new setpoint"
+            ack(h, [1.0, 0.0, 0.0, 0.0])                  # late, and names what was stepped on
+            send([1.0, 0.0, 0.0, 0.0])                    # the setpoint in force again: wait for the ack
+            assert next_frame(0.5) is None, "a repeated setpoint was taken for the frame's decision"
+            ack(h2, [1.0, 0.0, 0.0, 0.0])
+            h3 = next_frame(2.0)
+            assert h3 is not None and h3.seq == h2.seq + 1
+            send([1.5, 0.0, 0.0, 0.0])                    # stepped on, but its ack names another setpoint
+            h4 = next_frame(0.5)
+            assert h4 is not None and h4.seq == h3.seq + 1
+            ack(h3, [9.0, 0.0, 0.0, 0.0])
+            time.sleep(0.3)                               # the bridge reads it while waiting on h4
+            send([2.0, 0.0, 0.0, 0.0])                    # new, but stepping early has ended
+            assert next_frame(0.5) is None, "stepped early after an ack named another setpoint"
+            ack(h4, [2.0, 0.0, 0.0, 0.0])
+            assert next_frame(2.0) is not None
+            token.undeclare()
+    finally:
+        m.close()
+    assert bridge.stop() == 0
+    out = bridge.output()
+    assert f"frame {h3.seq} stepped on a setpoint its ack does not name" in out, out[-3000:]
+    assert not lockstep_timed_out(out), out[-3000:]
