@@ -3,7 +3,8 @@
 The mission is a campaign trial's (experiments.campaign.sitl.trial_mission: the same track, start pose, noise,
 model seed and limits as ``fly_trial_inprocess``; tests/integration/test_campaign_sitl.py checks that both fly
 the same trajectory). Baseline, measured in the same run: the in-process loop (world, autopilot, camera,
-referee and the companion's pilot in one process, no Zenoh and no MAVLink), timed around the flight.
+referee and the companion's pilot in one process, no Zenoh and no MAVLink), timed around the flight, once just
+before and once just after each lockstep flight (together: this VM's speed drifts within seconds).
 SITL: `sim-bridge fly --mission` (the bridge and `companion run` as processes), timed by a Zenoh peer of ours
 on the bridge's pose topic: the flight runs from the second frame's pose (the first waits while the companion
 starts, arms and takes off) to the last pose before the referee's summary; start-up (processes, model load, MAVSDK discovery, health, take-off) is reported apart.
@@ -12,7 +13,8 @@ Target: lockstep at least 0.7x the in-process loop's sim seconds per wall second
 
 --stages: instead, where each lockstep frame's wall time goes, from per-frame monotonic marks in both processes
 (bench_companion.py's probed bridge and companion, on this mission): the bridge's publish, the companion's
-callback, its frame loop, the pilot, the MAVSDK call, the ack's put, the bridge stepping on, its next publish.
+callback, its frame path (on Zenoh's thread, in lockstep), the pilot, the MAVSDK call, the ack's put, the
+bridge stepping on (in offboard, mostly on the setpoint before the ack), its next publish.
 
     python bench/bench_lockstep.py [--model M0] [--level 0 --seed 0 --trial 0] [--repeat 1] [--no-log] [--stages]
 """
@@ -115,7 +117,7 @@ def sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp
 
 
 STAGES = (("Zenoh: frame to the companion's callback", "published", "arrived"),
-          ("hand-off to the frame loop", "arrived", "picked"),
+          ("decoded, on to the frame path", "arrived", "picked"),
           ("pilot (predict, gating, mission pilot)", "picked", "decided"),
           ("MAVSDK call", "decided", "sent"),
           ("ack encoded and put", "sent", "acked"),
@@ -169,18 +171,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:44s} p50 {np.median(ms):5.2f} ms   p90 {np.percentile(ms, 90):5.2f} ms")
         return 0
     best_ip = best_ls = 0.0
-    for _ in range(args.repeat):          # alternating, so load from elsewhere hits both alike
-        ip_sim, ip_wall = inprocess(cfg, *key)
+    ratios = []
+    for _ in range(args.repeat):
+        # the in-process loop just before and just after each lockstep flight: this VM's speed drifts by 2x
+        # within seconds, so the baseline is the two together
+        ip_sim, wall_a = inprocess(cfg, *key)
         with tempfile.TemporaryDirectory() as d:
             sim_s, wall_s, total = sitl(cfg, *key, Path(d), not args.no_log)
-        ip, ls = ip_sim / ip_wall, sim_s / wall_s
+        _, wall_b = inprocess(cfg, *key)
+        ip, ls = 2 * ip_sim / (wall_a + wall_b), sim_s / wall_s
         best_ip, best_ls = max(best_ip, ip), max(best_ls, ls)
-        print(f"in-process: {ip_sim:.2f} sim s in {ip_wall:.2f} s = {ip:.2f} sim s/s; "
-              f"lockstep sim-bridge fly: {sim_s:.2f} sim s in {wall_s:.2f} s = {ls:.2f} sim s/s "
+        ratios.append(ls / ip)
+        print(f"in-process before and after: {ip_sim:.2f} sim s in {wall_a:.2f} and {wall_b:.2f} s = {ip:.2f} "
+              f"sim s/s; lockstep sim-bridge fly: {sim_s:.2f} sim s in {wall_s:.2f} s = {ls:.2f} sim s/s "
               f"({total:.1f} s with start-up); ratio {ls / ip:.2f}x (target >= 0.7x)", flush=True)
     if args.repeat > 1:
         print(f"best of {args.repeat}: in-process {best_ip:.2f} sim s/s, lockstep {best_ls:.2f} sim s/s, "
-              f"ratio {best_ls / best_ip:.2f}x (target >= 0.7x)")
+              f"ratio {best_ls / best_ip:.2f}x; median of the {args.repeat} ratios {np.median(ratios):.2f}x "
+              "(target >= 0.7x)")
     return 0
 
 
