@@ -47,6 +47,16 @@ def _command(m, cmd: int, *params: float) -> int:
     return ack.result
 
 
+def lockstep_links(session):
+    """A scripted lockstep companion's Zenoh side: the camera (a FIFO), the ack publisher and the token held (the
+    bridge waits for our acks), once the bridge has seen them; subscriptions declared before are seen too."""
+    frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
+    acks = session.declare_publisher(wire.ack_key("f450"))
+    token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))   # "I ack: wait for me"
+    time.sleep(0.3)  # let the subscriptions reach the bridge before the first ack
+    return frames, acks, token
+
+
 def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0, mode: str = "peer") -> list[dict]:
     """A scripted lockstep companion: arm, take off, then fly straight at gate 0; returns the referee events.
     ``mode`` "client": its Zenoh session goes through a router at ``bridge.zenoh_endpoint``."""
@@ -55,11 +65,8 @@ def fly_through_gate_0(bridge, speed: float = 2.0, until_s: float = 20.0, mode: 
     try:
         assert m.wait_heartbeat(timeout=10) is not None
         with wire.open_session([bridge.zenoh_endpoint], mode=mode) as session:
-            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
             referee = session.declare_subscriber(wire.referee_key("f450"), zenoh.handlers.FifoChannel(256))
-            acks = session.declare_publisher(wire.ack_key("f450"))
-            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))   # "I ack: wait for me"
-            time.sleep(0.3)  # let the subscriptions reach the bridge before the first ack
+            frames, acks, token = lockstep_links(session)
             assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED
             assert _command(m, 22) == mav.MAV_RESULT_ACCEPTED    # to MIS_TAKEOFF_ALT, the gate's height
             events, offboard = [], False
@@ -135,10 +142,7 @@ def test_lockstep_streams_carry_every_due_tick_between_frames(start_bridge):
     try:
         assert m.wait_heartbeat(timeout=10) is not None
         with wire.open_session([bridge.zenoh_endpoint]) as session:
-            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
-            acks = session.declare_publisher(wire.ack_key("f450"))
-            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))
-            time.sleep(0.3)
+            frames, acks, token = lockstep_links(session)
             last_seq, t = None, 0.0
             while t < 3.0:
                 s = frames.recv()
@@ -292,11 +296,8 @@ def test_dropped_and_delayed_frames_in_lockstep(start_bridge):
     try:
         assert m.wait_heartbeat(timeout=10) is not None
         with wire.open_session([bridge.zenoh_endpoint]) as session:
-            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
-            acks = session.declare_publisher(wire.ack_key("f450"))
             status = session.declare_subscriber(wire.bridge_status_key("f450"), zenoh.handlers.FifoChannel(256))
-            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))
-            time.sleep(0.3)
+            frames, acks, token = lockstep_links(session)
             assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED          # faults count from arming
             while not got or got[-1][1] < 5.0:
                 s = frames.recv()
@@ -346,16 +347,15 @@ def test_lockstep_steps_on_a_new_offboard_setpoint_before_its_ack(start_bridge):
     try:
         assert m.wait_heartbeat(timeout=10) is not None
         with wire.open_session([bridge.zenoh_endpoint]) as session:
-            frames = session.declare_subscriber(wire.camera_key("f450"), zenoh.handlers.FifoChannel(64))
-            acks = session.declare_publisher(wire.ack_key("f450"))
-            token = session.liveliness().declare_token(wire.lockstep_token_key("f450"))
-            time.sleep(0.3)
+            frames, acks, token = lockstep_links(session)
             last = [-1]
 
             def next_frame(timeout_s: float):
                 """The next new frame's header, or None if none came within timeout_s of wall time."""
                 deadline = time.monotonic() + timeout_s
                 while time.monotonic() < deadline:
+                    while m.recv_msg() is not None:       # keep reading telemetry, as a companion does
+                        pass
                     s = frames.try_recv()
                     if s is None:
                         time.sleep(0.002)
