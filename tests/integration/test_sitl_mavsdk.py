@@ -235,10 +235,15 @@ def _loss_failsafe(drone, action: int, expected: FlightMode) -> float:
     assert wait_for(lambda: drone.mode() == FlightMode.OFFBOARD, 2.0), "the streamer could not select OFFBOARD"
     time.sleep(0.5)
     silent_since = streamer.go_silent()
-    assert wait_for(lambda: drone.mode() != FlightMode.OFFBOARD, COM_OF_LOSS_T + 1.0)
-    switch = next(t for t, m in reversed(drone.modes) if m != FlightMode.OFFBOARD)
-    assert drone.mode() == expected
-    return switch - silent_since
+
+    def switch() -> float | None:
+        # the recorded mode changes, not drone.mode(): MAVSDK's cached mode can change before the subscription's
+        # callback has appended it (on a loaded machine the last change recorded was then the one into OFFBOARD)
+        return next((t for t, m in drone.modes if t >= silent_since and m != FlightMode.OFFBOARD), None)
+
+    assert wait_for(lambda: switch() is not None, COM_OF_LOSS_T + 1.0)
+    assert wait_for(lambda: drone.mode() == expected, 1.0), drone.mode()
+    return switch() - silent_since
 
 
 def test_silent_companion_triggers_the_loss_failsafe_in_time(drone):
