@@ -67,12 +67,14 @@ class CameraFeed:
         except Exception as e:      # noqa: BLE001 - never raise in Zenoh's callback; a reject, not a crash
             self._reject("error", f"{type(e).__name__}: {e}")
             return
+        if not accepted:
+            return
         on_frame = self.on_frame
-        if accepted and on_frame is not None:
+        if on_frame is not None:
             on_frame()
-            with self._cond:
-                if self._frame is not None:
-                    self._cond.notify_all()
+        with self._cond:
+            if self._frame is not None:        # not taken by on_frame: for whoever waits
+                self._cond.notify_all()
 
     def _take(self, sample) -> bool:
         """Decode and check one sample; True when it is the new latest frame."""
@@ -110,8 +112,6 @@ class CameraFeed:
             self._frame = (header, image)
             self._last_arrival = time.monotonic()
             self.frames_received += 1
-            if self.on_frame is None:
-                self._cond.notify_all()
         return True
 
     def latest(self, timeout_s: float = 0.0) -> tuple[wire.FrameHeader, np.ndarray] | None:

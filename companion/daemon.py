@@ -367,10 +367,12 @@ class Daemon:
         if self.end_reason:
             return False
         frame = self.bus.feed.latest()
+        if frame is None and not from_loop:
+            return True                     # the loop took the frame first
         if frame is not None:
             header, image = frame
             self._frame(header, image, header.stamp_ns / 1e9)
-        elif from_loop:
+        else:
             age = self.bus.feed.seconds_since_frame()
             step = self.pilot.no_frame(age)
             if step is not None:
@@ -378,8 +380,6 @@ class Daemon:
                 # bridge runs a gap in the frames at real time)
                 self._stamp_ns = self._frame_ns + int(age * 1e9)
                 self._apply(step)
-        else:
-            return True
         self._beat()
         return True
 

@@ -6,8 +6,9 @@ Lockstep: after publishing frame k the loop waits for every vehicle's companion 
 names a setpoint, for that setpoint to have arrived over MAVLink (or a timeout, logged and counted), then steps
 at once: it sleeps in one select() on the MAVLink sockets and the acks' wake-up pipes, so no arrival waits for
 a poll interval. A vehicle in offboard whose new setpoint has come over MAVLink needs no ack to step on: that
-setpoint is frame k's decision (its ack, mostly a little later, must name it; sim_vehicle.py ack_done). MAVLink is served while waiting (heartbeats and commands stay on wall time) and, with
-companions acking, only then: a command lands at a frame boundary, not at whichever physics tick it reached.
+setpoint is frame k's decision (its ack, mostly a little later, must name it; sim_vehicle.py ack_done).
+MAVLink is served while waiting (heartbeats and commands stay on wall time) and, with companions acking, only
+then: a command lands at a frame boundary, not at whichever physics tick it reached.
 Until every vehicle's companion has acked once, the world waits at t = 0.
 A lockstep companion holds a Zenoh liveliness token (``wire.lockstep_token_key``); when a MAVLink client arms
 a vehicle while none of its own is present (a plain MAVSDK script, a ground station), the clock leaves lockstep
