@@ -58,8 +58,8 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
     v = bridge.vehicles[0]
     publish, setpoint = v.publish_frame, v.autopilot.set_offboard_setpoint
 
-    def probed_publish(state, seq):
-        publish(state, seq)
+    def probed_publish(seq):
+        publish(seq)
         frames.append((seq, time.monotonic()))
 
     def probed_setpoint(*a, **kw):

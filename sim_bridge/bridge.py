@@ -75,30 +75,29 @@ class Bridge:
     # --- one physics tick ----------------------------------------------------------------------
     def tick(self) -> int | None:
         """Advance every vehicle one physics step; returns the frame seq if camera frames were published."""
-        states = [v.step() for v in self.vehicles]
-        collisions = self._collisions(states)
+        ticks = [v.step() for v in self.vehicles]
+        collisions = self._collisions([pos for _, pos in ticks])
         now = time.monotonic()
-        for v, state, hit in zip(self.vehicles, states, collisions):
-            v.record(state, hit)
+        for v, (t, pos), hit in zip(self.vehicles, ticks, collisions):
+            v.record(t, pos, hit)
             if not self._waiting:          # with companions acking, both happen while waiting for them
                 v.score()
             v.serve(now, poll=not self._waiting)
-        t = states[0].time_s
-        if t + 1e-9 >= self.next_frame_t:
+        if ticks[0][0] + 1e-9 >= self.next_frame_t:
             self.next_frame_t += self.frame_period
             seq = self.seq
             self.seq += 1
-            for v, state in zip(self.vehicles, states):
-                v.publish_frame(state, seq)
+            for v in self.vehicles:
+                v.publish_frame(seq)
             return seq
         return None
 
-    def _collisions(self, states) -> list[str | None]:
+    def _collisions(self, positions: list) -> list[str | None]:
         """Per vehicle, the vehicle it touched this tick (first contact of each pair only), else None."""
-        out: list[str | None] = [None] * len(states)
-        for i in range(len(states)):
-            for j in range(i + 1, len(states)):
-                if (i, j) not in self._collided and math.dist(states[i].pos_ned, states[j].pos_ned) < COLLISION_M:
+        out: list[str | None] = [None] * len(positions)
+        for i in range(len(positions)):
+            for j in range(i + 1, len(positions)):
+                if (i, j) not in self._collided and math.dist(positions[i], positions[j]) < COLLISION_M:
                     self._collided.add((i, j))
                     out[i] = out[i] or f"collision with {self.vehicles[j].name}"
                     out[j] = out[j] or f"collision with {self.vehicles[i].name}"

@@ -185,16 +185,17 @@ class SimVehicle:
         return self.companion_seen and self.companions == 0
 
     # --- one physics tick ----------------------------------------------------------------------
-    def step(self):
-        """Advance the physics one tick; the new state."""
-        ap = self.autopilot
+    def step(self) -> tuple[float, tuple[float, float, float]]:
+        """Advance the physics one tick; (sim s, position NED) after it. The full state (five arrays) is built
+        only for a frame (publish_frame): 17 ticks a frame, each on the lockstep handshake's serial path."""
+        ap, vehicle = self.autopilot, self.vehicle
         ap.step()
-        state = ap.state()
+        t = vehicle.time_s
         if self._t_arm is None and ap.armed:
-            self._t_arm = state.time_s - self.vehicle.dt     # the command landed before this step, at its start
+            self._t_arm = t - vehicle.dt     # the command landed before this step, at its start
         if self._faulty and self._t_arm is not None:
-            self._apply_faults(state.time_s)
-        return state
+            self._apply_faults(t)
+        return t, vehicle.position_ned()
 
     def _link_now(self, direction: str) -> tuple[float, bool, float]:
         """(sim s, drop, delay_s) for a MAVLink datagram going ``direction`` now: the endpoint's link faults."""
@@ -221,11 +222,11 @@ class SimVehicle:
         for detail, data in changes.events:
             self.referee_event(self.referee.note(t, "fault", detail, data))
 
-    def record(self, state, collision: str | None) -> None:
+    def record(self, t: float, pos_ned, collision: str | None) -> None:
         """This tick for the referee (scored by ``score``), with a crash when the autopilot or the world saw one."""
         ap = self.autopilot
         crash = ap.crash_reason if ap.crashed else collision
-        self._unscored.append((state.time_s, state.pos_ned, crash))
+        self._unscored.append((t, pos_ned, crash))
 
     def serve(self, now: float, poll: bool) -> None:
         """MAVLink: read what came in and send what is due (``poll``), or, in lockstep between frames, only the
@@ -254,11 +255,12 @@ class SimVehicle:
                 self.referee_event(self.referee.summary(t))
         self._unscored.clear()
 
-    def publish_frame(self, state, seq: int) -> None:
-        """The camera frame at this state (as the mission's camera faults deliver it), then the true pose."""
+    def publish_frame(self, seq: int) -> None:
+        """The camera frame at this tick (as the mission's camera faults deliver it), then the true pose."""
         self._published = False
         if self.zenoh is None:
             return
+        state = self.autopilot.state()
         stamp, image = state.time_s, self.renderer.render(state.pos_ned, state.quat_wxyz)
         got = (stamp, image)
         if self._faulty and self._t_arm is not None:

@@ -196,6 +196,12 @@ class F450:
                 REST_AGL_M - g[2]() * FT, g[3]() * FT, g[4]() * FT, g[5]() * FT,
                 g[6](), g[7](), yaw, g[9](), g[10](), g[11]())
 
+    def position_ned(self) -> tuple[float, float, float]:
+        """(n, e, d) m from home, as raw() has them: the one read a physics tick needs beyond the controllers'."""
+        g = self._g
+        return ((g[0]() - self._lat0) * self._m_per_rad_lat, (g[1]() - self._lon0) * self._m_per_rad_lon,
+                REST_AGL_M - g[2]() * FT)
+
     def on_ground(self) -> bool:
         """Any gear contact touching the terrain (JSBSim weight-on-wheels)."""
         w = self._wow
