@@ -58,6 +58,15 @@ def test_hover_throttle_holds_height_and_rate_inputs_turn_the_right_way(f450):
         assert 0.5 * 0.5 * RATE_SCALE < rate < 1.6 * 0.5 * RATE_SCALE, (axis, rate)
 
 
+def test_position_ned_is_the_states_position_bit_for_bit(f450):
+    # the bridge's ticks read position_ned, the in-process loop raw(), frames the state: one referee for all three
+    f450.reset((3.0, -4.0, -6.0), math.radians(60), (1.0, 0.5, -0.3))
+    f450.set_controls(0.2, -0.1, 0.3, 0.6)
+    for _ in range(20):
+        f450.step(7)
+        assert f450.position_ned() == f450.raw()[:3] == tuple(f450.state().pos_ned.tolist())
+
+
 def test_non_finite_controls_never_reach_jsbsim(f450):
     f450.reset((0.0, 0.0, -5.0))
     f450.set_controls(math.nan, math.inf, -math.inf, math.nan)
