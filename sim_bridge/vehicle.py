@@ -192,12 +192,11 @@ class F450:
         yaw = g[8]()
         if yaw > math.pi:
             yaw -= 2.0 * math.pi
-        return ((g[0]() - self._lat0) * self._m_per_rad_lat, (g[1]() - self._lon0) * self._m_per_rad_lon,
-                REST_AGL_M - g[2]() * FT, g[3]() * FT, g[4]() * FT, g[5]() * FT,
+        return (*self.position_ned(), g[3]() * FT, g[4]() * FT, g[5]() * FT,
                 g[6](), g[7](), yaw, g[9](), g[10](), g[11]())
 
     def position_ned(self) -> tuple[float, float, float]:
-        """(n, e, d) m from home, as raw() has them: the one read a physics tick needs beyond the controllers'."""
+        """(n, e, d) m from home: raw()'s first three, and the one read a physics tick needs beyond the controllers'."""
         g = self._g
         return ((g[0]() - self._lat0) * self._m_per_rad_lat, (g[1]() - self._lon0) * self._m_per_rad_lon,
                 REST_AGL_M - g[2]() * FT)
