@@ -3,9 +3,9 @@
 One loop, driven by camera frames: each frame goes to the mission pilot (companion/pilot.py: the model, the
 uncertainty gate and the mission's phases, no I/O); what it decides is sent over MAVSDK first and, in lockstep,
 the frame is then acknowledged with it so that the bridge's clock waits for us; the model's noise for the
-next frame is drawn and the frame logged after that. In lockstep a frame is handled on Zenoh's thread as it
-arrives (one thread wake-up less per frame on the clock's critical path), the loop's turns and these
-serialised by one lock. The pilot decides by frame stamps (sim time), so two
+next frame is drawn and the frame logged after that. A frame is handled on Zenoh's thread as it arrives (one
+thread wake-up less per frame on the critical path), the loop's turns and these serialised by one lock; in real
+time only while turns are quick (``_fly``). The pilot decides by frame stamps (sim time), so two
 lockstep runs of one mission switch to offboard, gate and end at the same frames. Phase changes and the
 mission's end are published on the companion's status topic.
 
@@ -18,6 +18,7 @@ flushed, exit 0.
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import sys
 import threading
@@ -189,6 +190,9 @@ class Daemon:
         self._time: tuple[int, float] = (0, 0.0)     # the frame (seq, sim s) the log's entries go on now
         self._turn = threading.Lock()       # one frame-loop turn at a time: the loop's, or Zenoh's thread's
         self._failed: Exception | None = None   # raised on Zenoh's thread, re-raised by the loop
+        self._slow_turns = False            # the last frame's turn took longer than _quick_turn_s
+        realtime = config is not None and not config.lockstep.enabled
+        self._quick_turn_s = config.frame_period_s / 2 if realtime else math.inf
         self._truth_due: dict[int, tuple[int, float]] = {}   # frame stamp_ns -> (seq, t): true pose not logged
 
     @property
@@ -321,13 +325,14 @@ class Daemon:
         return 0
 
     def _fly(self) -> None:
-        """The frame loop until the mission ends, a failsafe ends it or a signal comes. In lockstep each frame is
-        handled on Zenoh's thread the moment it arrives (``_on_frame``: no hand-off to this thread on the
-        critical path; the bridge's clock waits for the ack, so no frame can queue behind a slow one); this
-        loop then handles the rest: the absence of frames, and a frame that came while it was busy."""
+        """The frame loop until the mission ends, a failsafe ends it or a signal comes. Each frame is handled on
+        Zenoh's thread the moment it arrives (``_on_frame``: no hand-off to this thread on the critical path);
+        this loop handles the rest: the absence of frames, and a frame that came while it was busy. Zenoh queues
+        the frames that come while its thread is busy, so in real time, after a turn longer than half a frame
+        period, frames are left to this loop (which takes only the newest) until a turn is quick again; in
+        lockstep none can queue, since the bridge's clock waits for each ack."""
         feed = self.bus.feed
-        if self.config.lockstep.enabled:
-            feed.on_frame = self._on_frame
+        feed.on_frame = self._on_frame
         try:
             while True:
                 feed.wait(0.05)
@@ -343,8 +348,9 @@ class Daemon:
             self.end_reason = "signal"
 
     def _on_frame(self) -> None:
-        """Zenoh's thread, a frame just accepted: handle it now, unless the loop is busy (it takes it next)."""
-        if not self._turn.acquire(blocking=False):
+        """Zenoh's thread, a frame just accepted: handle it now, unless the loop is busy or turns are slow (the
+        loop takes it next)."""
+        if self._slow_turns or not self._turn.acquire(blocking=False):
             return
         try:
             if self._failed is None:
@@ -384,6 +390,7 @@ class Daemon:
         return True
 
     def _frame(self, header: wire.FrameHeader, image: np.ndarray, t: float) -> None:
+        start = time.monotonic()
         tel = self.link.telemetry()
         self.stats.seen(header.seq)
         self._stamp_ns = self._frame_ns = header.stamp_ns
@@ -395,6 +402,7 @@ class Daemon:
         self.bus.ack(header, step.setpoint)
         self._draw_ahead()
         self._log_frame(header, image, t, step, tel)
+        self._slow_turns = time.monotonic() - start > self._quick_turn_s
 
     def _draw_ahead(self) -> None:
         """The model's noise for the next frame, drawn now that the setpoint is out (models.navigation)."""

@@ -24,6 +24,7 @@ Phases:
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Callable
@@ -121,13 +122,18 @@ def model_decider(model, rules: PilotRules) -> Decide:
     return decide
 
 
+_FLOAT32X4 = struct.Struct("<4f")
+
+
 def quantise(setpoint) -> list[float]:
-    """Four finite float32-exact values: what MAVLink carries, so the bridge's arrival check matches exactly."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        sp = np.asarray(setpoint, dtype=np.float64).reshape(-1).astype(np.float32)
-    if sp.shape != (4,) or not np.all(np.isfinite(sp)):          # after the cast: 1e39 is inf in float32
-        sp = np.asarray(HOVER, dtype=np.float32)
-    return [float(x) for x in sp]
+    """Four finite float32-exact values: what MAVLink carries, so the bridge's arrival check matches exactly.
+    struct's float32 is the C cast numpy's astype makes (the same bits) at a fraction of four tiny numpy calls'
+    cost, on the frame's path before the setpoint; beyond float32's range it refuses (1e39 is inf in float32)."""
+    try:
+        sp = _FLOAT32X4.unpack(_FLOAT32X4.pack(*np.asarray(setpoint, dtype=np.float64).reshape(-1).tolist()))
+    except (struct.error, OverflowError):           # not four values, or one beyond float32
+        return [0.0] * 4
+    return list(sp) if all(map(math.isfinite, sp)) else [0.0] * 4
 
 
 def as_received(setpoint: list[float]) -> list[float]:

@@ -239,10 +239,10 @@ class VehicleLink:
 
     def send_setpoint(self, setpoint) -> None:
         """Body velocity [vx fwd, vy right, vz down (m/s), yaw_rate (rad/s)]; MAVSDK resends it until stop."""
-        sp = np.asarray(setpoint, dtype=float).reshape(-1)
-        if sp.shape != (4,) or not np.all(np.isfinite(sp)):
+        sp = np.asarray(setpoint, dtype=float).reshape(-1).tolist()      # floats: no numpy call per check
+        if len(sp) != 4 or not all(map(math.isfinite, sp)):
             raise ValueError(f"setpoint must be 4 finite numbers [vx, vy, vz, yaw_rate], got {setpoint!r}")
-        msg = VelocityBodyYawspeed(float(sp[0]), float(sp[1]), float(sp[2]), math.degrees(float(sp[3])))
+        msg = VelocityBodyYawspeed(sp[0], sp[1], sp[2], math.degrees(sp[3]))
         try:
             self._need().offboard.set_velocity_body(msg)
         except OffboardError as e:

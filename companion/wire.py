@@ -290,11 +290,27 @@ def encode_frame(seq: int, stamp_ns: int, image: np.ndarray) -> tuple[bytes, byt
     return np.ascontiguousarray(image).tobytes(), FrameHeader(seq, stamp_ns, w, h).to_json()
 
 
+# FrameHeader.to_json's own spelling, read without the JSON parser (a fifth of its cost, on every frame's path);
+# a header spelled any other way, or out of bounds, goes through the parser, which says what is wrong.
+_BRIDGE_HEADER = re.compile(rb'\{"seq": (0|[1-9][0-9]{0,18}), "stamp_ns": (0|[1-9][0-9]{0,18}), '
+                            rb'"width": ([1-9][0-9]{0,3}), "height": ([1-9][0-9]{0,3}), "encoding": "rgb8"\}')
+
+
 def decode_frame(payload: bytes, attachment: bytes | None) -> tuple[FrameHeader, np.ndarray]:
     """Validate header and size; the image is a read-only view of the payload.
 
     Bounds: header at most MAX_HEADER_BYTES of JSON; seq and stamp_ns integers in [0, 2**63); width and height
     in [1, MAX_FRAME_SIDE]; encoding "rgb8"; payload exactly width * height * 3 bytes."""
+    m = _BRIDGE_HEADER.fullmatch(attachment) if type(attachment) is bytes else None
+    if m is not None:
+        seq, stamp_ns, width, height = map(int, m.groups())
+        if seq < INT_RANGE[1] and stamp_ns < INT_RANGE[1] and width <= MAX_FRAME_SIDE and height <= MAX_FRAME_SIDE:
+            return _frame_image(FrameHeader(seq, stamp_ns, width, height), payload)
+    return _frame_image(decode_frame_header(attachment), payload)
+
+
+def decode_frame_header(attachment: bytes | None) -> FrameHeader:
+    """A frame's attachment through the JSON parser (decode_frame's bounds)."""
     if attachment is None:
         raise WireError("frame has no attachment header", "field")
     d = _loads(attachment, MAX_HEADER_BYTES, "frame header")
@@ -306,6 +322,10 @@ def decode_frame(payload: bytes, attachment: bytes | None) -> tuple[FrameHeader,
                          _str(d, "encoding", what, max_len=32))
     if header.encoding != ENCODING_RGB8:
         raise WireError(f"unsupported encoding {header.encoding!r}, expected {ENCODING_RGB8!r}", "encoding")
+    return header
+
+
+def _frame_image(header: FrameHeader, payload: bytes) -> tuple[FrameHeader, np.ndarray]:
     expected = header.width * header.height * 3
     try:
         payload = bytes(payload)

@@ -145,7 +145,7 @@ class Autopilot:
     def set_offboard_setpoint(self, setpoint: OffboardSetpoint) -> tuple[bool, str]:
         """Keep an offboard setpoint (``sim_bridge.setpoints``), stamped with sim time; see ``offboard`` for what
         is refused and clamped. Accepted while disarmed so the stream can exist before OFFBOARD is selected."""
-        return self._offboard.accept(setpoint, self.vehicle.raw(), self.vehicle.time_s)
+        return self._offboard.accept(setpoint, self.vehicle.raw, self.vehicle.time_s)
 
     def reset(self, pos_ned=(0.0, 0.0, 0.0), yaw_rad: float = 0.0, vel_ned=(0.0, 0.0, 0.0),
               armed: bool = False) -> None:

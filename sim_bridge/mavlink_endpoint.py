@@ -108,6 +108,34 @@ def setpoint_from_mavlink(msg) -> tuple[OffboardSetpoint | None, str]:
                               None if mask & _IGNORE_YAW_RATE else f["yaw_rate"], frame), "ok"
 
 
+_SETPOINT = mavlink.MAVLink_set_position_target_local_ned_message
+_SETPOINT_CRC_EXTRA = bytes((_SETPOINT.crc_extra,))
+_SETPOINT_SIZE = _SETPOINT.unpacker.size
+
+
+def one_setpoint(data: bytes):
+    """The datagram as the one unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED it holds (a pymavlink message),
+    else None.
+
+    That is MAVSDK's offboard stream, one message per datagram, and the one message on a frame's path to the
+    vehicle: read here with pymavlink's own layout, field order and CRC but without its byte-stream parser,
+    which costs three times as much. Anything else, or anything off (signed, cut short, more than one message,
+    a bad CRC), is None and goes through the parser, which says what was wrong.
+    """
+    n = len(data)
+    if (n < 12 or data[0] != mavlink.PROTOCOL_MARKER_V2 or data[2] != 0 or data[1] + 12 != n
+            or data[1] > _SETPOINT_SIZE or data[7] != _SETPOINT.id or data[8] or data[9]):
+        return None
+    crc = mavlink.x25crc(data[1:n - 2])
+    crc.accumulate(_SETPOINT_CRC_EXTRA)
+    if crc.crc != data[n - 2] | data[n - 1] << 8:
+        return None
+    fields = _SETPOINT.unpacker.unpack(data[10:n - 2] + bytes(_SETPOINT_SIZE - data[1]))   # MAVLink 2 trims zeros
+    msg = _SETPOINT(*(fields[i] for i in _SETPOINT.orders))
+    msg._header = mavlink.MAVLink_header(_SETPOINT.id, 0, data[3], data[1], data[4], data[5], data[6])
+    return msg
+
+
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
@@ -407,10 +435,8 @@ class MavlinkEndpoint:
 
     # --- messages in -----------------------------------------------------------------------------
     def _datagram(self, data: bytes) -> int:
-        msgs = self._parser.parse_buffer(data) or []
-        if self._parser.buf_len() > 0:          # a packet cut short: drop its remains with the datagram
-            self._warn("truncated", f"mavlink: dropped a truncated packet ({self._parser.buf_len()} bytes)")
-            self._parser = self._new_parser()
+        setpoint = one_setpoint(data)
+        msgs = [setpoint] if setpoint is not None else self._parse(data)
         handled = 0
         for msg in msgs:
             kind = msg.get_type()
@@ -429,6 +455,13 @@ class MavlinkEndpoint:
                 handler(msg, src)
             handled += 1
         return handled
+
+    def _parse(self, data: bytes) -> list:
+        msgs = self._parser.parse_buffer(data) or []
+        if self._parser.buf_len() > 0:          # a packet cut short: drop its remains with the datagram
+            self._warn("truncated", f"mavlink: dropped a truncated packet ({self._parser.buf_len()} bytes)")
+            self._parser = self._new_parser()
+        return msgs
 
     def _for_us(self, msg, kind: str) -> bool:
         ts, tc = msg.target_system, msg.target_component

@@ -17,6 +17,7 @@ Contracts (PX4's, as MAVSDK relies on them):
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 from sim_bridge import control
 from sim_bridge.params import Params
@@ -93,8 +94,9 @@ class Offboard:
         clamping; yaw_rate NaN when unused); None before any, or when it carried no velocity."""
         return self._raw
 
-    def accept(self, setpoint: OffboardSetpoint, s: tuple, t: float) -> tuple[bool, str]:
-        """Check, clamp and keep a setpoint arriving at sim time t with the vehicle at raw state s."""
+    def accept(self, setpoint: OffboardSetpoint, state: Callable[[], tuple], t: float) -> tuple[bool, str]:
+        """Check, clamp and keep a setpoint arriving at sim time t; ``state()`` is the vehicle's raw state, read
+        only for a body-frame position (the stream's velocity setpoints skip the airframe's dozen reads)."""
         fields = _fields(setpoint)
         if fields is None:
             return False, ("setpoint refused: expected VelocityBody, VelocityNed, PositionNed or "
@@ -126,6 +128,7 @@ class Offboard:
         acc = vecs.get("acceleration", NAN3)
         if "position" in vecs:
             if body:
+                s = state()
                 dn, de, dd = rotate_yaw(s[8], *pos)
                 pos = (s[0] + dn, s[1] + de, s[2] + dd)
             if max(abs(pos[0]), abs(pos[1])) > 50_000.0 or not -10_000.0 <= pos[2] <= 0.5:

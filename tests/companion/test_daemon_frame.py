@@ -1,9 +1,14 @@
 """One frame through the daemon: the setpoint goes out before anything else is done with the frame."""
 from __future__ import annotations
 
+import time
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from companion import daemon, wire
+from companion.config import CompanionConfig, LockstepConfig
 from companion.gating import Decision
 from companion.pilot import Command, Phase, Step
 from companion.vehicle_link import TelemetrySnapshot
@@ -40,6 +45,40 @@ def test_setpoint_first_then_ack_then_the_next_noise_then_the_log():
     frame_calls = [c for c in calls if c != "link.telemetry"]
     assert frame_calls[:4] == ["pilot.frame", "link.send_setpoint", "bus.ack", "model.draw_ahead"], calls
     assert frame_calls[4:] and all(c.startswith("log.") for c in frame_calls[4:]), calls
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_after_a_slow_turn_real_time_frames_wait_for_the_loop(lockstep):
+    """Zenoh queues the frames that come while its thread is busy: in real time, after a turn longer than half a
+    frame period, a frame is left to the loop (which takes only the newest) until a turn is quick again. In
+    lockstep nothing can queue (the bridge waits for each ack): frames are always handled as they arrive."""
+    calls: list[str] = []
+    step = Step(Phase.OFFBOARD, Decision(np.zeros(4), "pass"), Command.SETPOINT, [1.0, 0.0, 0.0, 0.0])
+    d = daemon.Daemon(CompanionConfig(Path("m.toml"), lockstep=LockstepConfig(enabled=lockstep), frame_period_s=0.04),
+                      model=Recorder(calls, "model"), out=calls.append)
+    d.link = Recorder(calls, "link", telemetry=TelemetrySnapshot(connected=True))
+    d.bus, d.flog = Recorder(calls, "bus"), Recorder(calls, "log")
+    d.bus.pose = None
+    d.offboard, d._phase = True, Phase.OFFBOARD
+    turns: list[bool] = []
+    d._next_turn = lambda from_loop: turns.append(from_loop)
+    header = wire.FrameHeader(seq=7, stamp_ns=10**9, width=64, height=64)
+
+    class Pilot:
+        delay_s = 0.0
+
+        def frame(self, *a):
+            time.sleep(self.delay_s)
+            return step
+
+    d.pilot = Pilot()
+    for delay_s, handled_now in ((0.0, True), (0.03, lockstep), (0.0, True)):
+        d.pilot.delay_s = delay_s
+        d._frame(header, np.zeros((64, 64, 3), np.uint8), 1.0)
+        turns.clear()
+        d._on_frame()                      # the next frame arrives on Zenoh's thread
+        assert turns == ([False] if handled_now else []), (delay_s, lockstep)
+        assert not d._turn.locked()
 
 
 def test_the_true_pose_is_logged_on_the_frame_it_was_taken_at():

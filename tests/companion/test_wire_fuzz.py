@@ -147,6 +147,35 @@ def test_decode_frame_is_total(attachment, payload):
     assert image.shape == (header.height, header.width, 3) and image.dtype == np.uint8
 
 
+def _outcome(decode, *args):
+    try:
+        return decode(*args)
+    except wire.WireError as e:
+        return e.reason
+
+
+@FUZZ
+@given(seq=huge_ints, stamp_ns=huge_ints, width=st.integers(-2, 5000), height=st.integers(-2, 5000),
+       spelling=st.sampled_from(["bridge", "compact", "reordered"]))
+def test_decode_frame_reads_the_bridges_header_as_the_json_parser_does(seq, stamp_ns, width, height, spelling):
+    """The bridge's own spelling of a header is read without the JSON parser: the same header, or the same
+    reject, as the parser gives (any other spelling goes through the parser)."""
+    d = {"seq": seq, "stamp_ns": stamp_ns, "width": width, "height": height, "encoding": "rgb8"}
+    if spelling == "reordered":
+        d = dict(reversed(d.items()))
+    attachment = json.dumps(d, separators=(",", ":") if spelling == "compact" else None).encode()
+    exact = 0 < width * height <= 10**6
+    payload = bytes(width * height * 3 if exact else 3)
+    want = _outcome(wire.decode_frame_header, attachment)
+    got = _outcome(wire.decode_frame, payload, attachment)
+    if isinstance(want, wire.FrameHeader) and exact:
+        assert isinstance(got, tuple) and got[0] == want and got[1].shape == (height, width, 3)
+    else:
+        assert got == (want if not isinstance(want, wire.FrameHeader) else "size")
+    if spelling == "bridge" and isinstance(want, wire.FrameHeader):
+        assert attachment == want.to_json()
+
+
 def test_known_holes_are_wire_errors():
     """The payloads found from outside: each is a WireError with a reason, never a crash."""
     for payload, reason in [(b'{"seq": 1e999, "stamp_ns": 0, "setpoint": null}', "range"),

@@ -17,7 +17,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.autopilot import Autopilot, Mode
-from sim_bridge.mavlink_endpoint import MavlinkEndpoint, int_to_param_float, param_float_to_int, setpoint_from_mavlink
+from sim_bridge.mavlink_endpoint import (MavlinkEndpoint, int_to_param_float, one_setpoint, param_float_to_int,
+                                        setpoint_from_mavlink)
 from sim_bridge.params import Params
 from sim_bridge.setpoints import Frame, PositionNed, TrajectorySetpoint, VelocityBody, VelocityNed
 from sim_bridge.vehicle import F450, Home
@@ -449,11 +450,15 @@ def test_bad_input_is_dropped_and_logged_once_per_kind(link):
                                                            0, 0, 0, 0, math.inf).pack(peer.mav)
     other_sp = peer.mav.set_position_target_local_ned_encode(0, 7, 1, 8, BODY_VEL_MASK, 0, 0, 0, 1, 0, 0,
                                                              0, 0, 0, 0, 0).pack(peer.mav)
+    ok_sp = peer.mav.set_position_target_local_ned_encode(0, 1, 1, 8, BODY_VEL_MASK, 0, 0, 0, 1, 0, 0,
+                                                          0, 0, 0, 0, 0).pack(peer.mav)
+    bad_crc_sp = ok_sp[:-1] + bytes([ok_sp[-1] ^ 0xFF])          # off the setpoint's fast read: the parser's
     att_sp = peer.mav.set_attitude_target_encode(0, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.5).pack(peer.mav)
     for _ in range(20):
         peer.send_raw(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))    # garbage
         peer.send_raw(arm[:9])                                                          # truncated
         peer.send_raw(bad_crc)
+        peer.send_raw(bad_crc_sp)
         peer.send_raw(_v2_packet(0x9999, bytes(20)))                                    # unknown id
         peer.send_raw(nan_sp)
         peer.send_raw(inf_sp)
@@ -482,6 +487,29 @@ def test_bad_input_is_dropped_and_logged_once_per_kind(link):
     while sim.ep.setpoints_received == 0 and time.monotonic() < deadline:
         time.sleep(0.01)
     assert sim.ep.setpoints_received == 1
+
+
+def test_one_setpoint_reads_the_offboard_stream_as_the_parser_does():
+    """MAVSDK's datagram of one SET_POSITION_TARGET_LOCAL_NED, read without the parser: the parser's message field
+    for field (trailing zero bytes trimmed by MAVLink 2 included); anything else is left to the parser."""
+    rng = random.Random(7)
+    mav = mavlink.MAVLink(None, srcSystem=PEER_SYS, srcComponent=PEER_COMP)
+    for i in range(400):
+        floats = [rng.choice([0.0, rng.uniform(-50, 50), rng.choice([NAN, math.inf])]) for _ in range(11)]
+        data = mav.set_position_target_local_ned_encode(
+            rng.getrandbits(32), rng.choice([0, 1, 7]), rng.choice([0, 1]), rng.choice([0, 1, 8]),
+            rng.choice([0, BODY_VEL_MASK, 2552, rng.getrandbits(16)]), *floats).pack(mav)
+        fast, (parsed,) = one_setpoint(data), mavlink.MAVLink(None).parse_buffer(data)
+        assert fast is not None, data.hex()
+        assert repr(fast.to_dict()) == repr(parsed.to_dict())          # repr: NaN == NaN
+        mav.seq = i % 256
+        assert (fast.get_srcSystem(), fast.get_srcComponent(), fast.get_seq()) == (PEER_SYS, PEER_COMP, parsed.get_seq())
+        assert fast.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert len(mav.set_position_target_local_ned_encode(0, 0, 0, 0, 0, *[0.0] * 11).pack(mav)) < 65     # trimmed
+    ping = mav.ping_encode(1, 2, 0, 0).pack(mav)
+    signed = data[:2] + bytes([mavlink.MAVLINK_IFLAG_SIGNED]) + data[3:]
+    for other in (data[:-1], data[:-1] + bytes([data[-1] ^ 1]), data + data, ping, signed, b"\xfe" + data[1:], b""):
+        assert one_setpoint(other) is None
 
 
 def test_endpoint_rejects_bad_ids():
