@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import logging
 import math
+import os
 import threading
 import time
 import weakref
@@ -31,6 +32,12 @@ _live_links: "weakref.WeakSet[VehicleLink]" = weakref.WeakSet()
 def _close_live_links() -> None:
     for link in list(_live_links):
         link.close()
+
+
+# MAVSDK posts every message to its I/O thread, which the kernel wakes on this CPU: yielding it once lets that
+# thread put the setpoint on the wire now rather than after our ack and logging (about 2 ms of work). Measured
+# in bench_companion.py: MAVLink to the bridge p99 2.4-2.7 -> 0.9-1.0 ms, p50 0.63 -> 0.37-0.44 ms.
+_yield_cpu = getattr(os, "sched_yield", lambda: None)
 
 
 class LinkError(RuntimeError):
@@ -247,6 +254,7 @@ class VehicleLink:
             self._need().offboard.set_velocity_body(msg)
         except OffboardError as e:
             raise LinkError(f"setpoint refused: {e.result.name}") from None
+        _yield_cpu()
 
     def start_offboard(self, setpoint=(0.0, 0.0, 0.0, 0.0), attempts: int = 5) -> None:
         """Set a setpoint, then start; on NO_SETPOINT_SET set it again and retry (a heartbeat can reset it)."""

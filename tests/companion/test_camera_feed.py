@@ -76,6 +76,59 @@ def test_frame_arrives_intact(feed):
     assert f.latest(0.05) is None, "a frame is handed out once"
 
 
+def test_a_frame_larger_than_a_zenoh_batch_arrives_intact(sessions):
+    """open_session's low-latency transport still fragments: a 640x480 frame (900 kB, batches are 64 kB)."""
+    pub, sub = sessions
+    key = wire.camera_key("bigcopter")
+    f = CameraFeed(sub, key, expect_size=(640, 480))
+    publisher = pub.declare_publisher(key)
+    try:
+        img = image(3, 640, 480)
+        deadline, seq, got = time.monotonic() + 5, 0, None
+        while got is None and time.monotonic() < deadline:      # until the subscription has reached the publisher
+            send(publisher, seq, img)
+            seq += 1
+            got = f.latest(0.2)
+        assert got is not None, f"no 640x480 frame arrived; rejects {dict(f.rejects)}"
+        np.testing.assert_array_equal(got[1], img)
+    finally:
+        publisher.undeclare()
+        f.close()
+
+
+def test_a_default_zenoh_session_talks_to_ours_both_ways():
+    """Our sessions use Zenoh's low-latency transport (QoS off); a user's tool with Zenoh's defaults still gets
+    and sends messages, as a peer and through our router (the transport is negotiated per link)."""
+    import json
+
+    import zenoh
+
+    def theirs(mode: str, endpoint: str):
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(mode))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        return zenoh.open(c)
+
+    for mode in ("peer", "client"):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        hub = wire.open_session(listen=[endpoint]) if mode == "peer" else wire.open_router([endpoint])
+        ours = hub if mode == "peer" else wire.open_session([endpoint], mode="client")
+        other = theirs(mode, endpoint)
+        got: dict[str, list] = {"ours": [], "theirs": []}
+        subs = [ours.declare_subscriber("t/to-ours", lambda smp: got["ours"].append(smp.payload.to_bytes())),
+                other.declare_subscriber("t/to-theirs", lambda smp: got["theirs"].append(smp.payload.to_bytes()))]
+        try:
+            assert wait_for(lambda: (other.put("t/to-ours", b"a"), ours.put("t/to-theirs", b"b"))
+                            and got["ours"] and got["theirs"], 5.0), (mode, got)
+            assert set(got["ours"]) == {b"a"} and set(got["theirs"]) == {b"b"}
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            for session in {id(s): s for s in (other, ours, hub)}.values():
+                session.close()
+
+
 def test_only_latest_kept_and_gaps_counted(feed):
     f, pub = feed
     for seq in (2000, 2001, 2002, 2005):           # 2003, 2004 never sent: a gap of 2

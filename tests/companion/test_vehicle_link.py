@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 
+from companion import vehicle_link
 from companion.vehicle_link import LinkError, VehicleLink
 
 
@@ -67,6 +68,25 @@ def test_flight_restart_and_link_loss(bridge):
     assert wait_until(lambda: not again.telemetry().connected, 8), "link loss not noticed"
     assert again.link_losses == 1 and "link lost: no heartbeat from the autopilot" in events
     again.close()
+
+
+def test_a_setpoint_yields_the_cpu_to_mavsdks_sender(monkeypatch):
+    """MAVSDK sends from its I/O thread, woken on our CPU: the link yields once right after the call, so the
+    setpoint goes out before the daemon's ack and logging (the gain is measured by bench/bench_companion.py)."""
+    calls = []
+
+    class Offboard:                        # stands in for MAVSDK's plugin (no autopilot needed for the order)
+        def set_velocity_body(self, msg):
+            calls.append(("set_velocity_body", msg.forward_m_s, msg.yawspeed_deg_s))
+
+    link = VehicleLink()
+    link._system, link.offboard = object(), Offboard()
+    monkeypatch.setattr(vehicle_link, "_yield_cpu", lambda: calls.append("yield"))
+    link.send_setpoint([1.0, 0.0, 0.0, math.pi])
+    assert calls == [("set_velocity_body", 1.0, pytest.approx(180.0)), "yield"]
+    with pytest.raises(ValueError, match="4 finite numbers"):
+        link.send_setpoint([1.0, 0.0, 0.0])
+    assert len(calls) == 2
 
 
 def test_no_autopilot_times_out_with_the_url():
