@@ -147,12 +147,6 @@ def _open(mode: str, connect: list[str], listen: list[str]):
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
-    # Zenoh's low-latency transport writes each message from the caller's thread, without the batching
-    # pipeline's own task: a frame reaches the companion in half the time here (bridge publish -> companion
-    # callback p50 0.21-0.25 -> 0.09-0.11 ms in bench_companion.py). It needs QoS off (no priorities; we set
-    # none); a peer without it still connects (negotiated per link).
-    conf.insert_json5("transport/unicast/lowlatency", "true")
-    conf.insert_json5("transport/unicast/qos/enabled", "false")
     return zenoh.open(conf)
 
 

@@ -77,7 +77,7 @@ def test_frame_arrives_intact(feed):
 
 
 def test_a_frame_larger_than_a_zenoh_batch_arrives_intact(sessions):
-    """open_session's low-latency transport still fragments: a 640x480 frame (900 kB, batches are 64 kB)."""
+    """A 640x480 frame (900 kB: Zenoh fragments it, its batches are 64 kB) comes through whole."""
     pub, sub = sessions
     key = wire.camera_key("bigcopter")
     f = CameraFeed(sub, key, expect_size=(640, 480))
@@ -94,39 +94,6 @@ def test_a_frame_larger_than_a_zenoh_batch_arrives_intact(sessions):
     finally:
         publisher.undeclare()
         f.close()
-
-
-def test_a_default_zenoh_session_talks_to_ours_both_ways():
-    """Our sessions use Zenoh's low-latency transport (QoS off); a user's tool with Zenoh's defaults still gets
-    and sends messages, as a peer and through our router (the transport is negotiated per link)."""
-    import json
-
-    import zenoh
-
-    def theirs(mode: str, endpoint: str):
-        c = zenoh.Config()
-        c.insert_json5("mode", json.dumps(mode))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        return zenoh.open(c)
-
-    for mode in ("peer", "client"):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        hub = wire.open_session(listen=[endpoint]) if mode == "peer" else wire.open_router([endpoint])
-        ours = hub if mode == "peer" else wire.open_session([endpoint], mode="client")
-        other = theirs(mode, endpoint)
-        got: dict[str, list] = {"ours": [], "theirs": []}
-        subs = [ours.declare_subscriber("t/to-ours", lambda smp: got["ours"].append(smp.payload.to_bytes())),
-                other.declare_subscriber("t/to-theirs", lambda smp: got["theirs"].append(smp.payload.to_bytes()))]
-        try:
-            assert wait_for(lambda: (other.put("t/to-ours", b"a"), ours.put("t/to-theirs", b"b"))
-                            and got["ours"] and got["theirs"], 5.0), (mode, got)
-            assert set(got["ours"]) == {b"a"} and set(got["theirs"]) == {b"b"}
-        finally:
-            for sub in subs:
-                sub.undeclare()
-            for session in {id(s): s for s in (other, ours, hub)}.values():
-                session.close()
 
 
 def test_only_latest_kept_and_gaps_counted(feed):
