@@ -36,7 +36,7 @@ def _close_live_links() -> None:
 
 # MAVSDK posts every message to its I/O thread, which the kernel wakes on this CPU: yielding it once lets that
 # thread put the setpoint on the wire now rather than after our ack and logging (about 2 ms of work). Measured
-# in bench_companion.py: MAVLink to the bridge p99 2.4-2.7 -> 0.9-1.0 ms, p50 0.63 -> 0.37-0.44 ms.
+# in bench_companion.py, four alternations: MAVLink to the bridge p99 2.30-2.94 -> 1.70-2.43 ms.
 _yield_cpu = getattr(os, "sched_yield", lambda: None)
 
 
