@@ -127,14 +127,16 @@ def gate_command(command: np.ndarray, std: np.ndarray, dispersion: float, thresh
     """
     cmd = np.asarray(command, dtype=float).reshape(-1)
     checked = np.asarray(epistemic_std if thresholds.source == "epistemic" else std, dtype=float).reshape(-1)
+    # Four numbers: Python floats (the same IEEE doubles) cost a tenth of numpy's per-call overhead here.
+    cmd_f, checked_f = cmd.tolist(), checked.tolist()
     bad = []
     if cmd.shape != (4,):
         bad.append(f"command has shape {cmd.shape}, expected 4 values")
-    elif not all(map(math.isfinite, cmd.tolist())):
+    elif not all(map(math.isfinite, cmd_f)):
         bad.append("command is not finite: " + ", ".join(COMMANDS[i] for i in np.flatnonzero(~np.isfinite(cmd))))
     if checked.shape != (4,):
         bad.append(f"{thresholds.source} std has shape {checked.shape}, expected 4 values")
-    elif not all(math.isfinite(x) and x >= 0 for x in checked.tolist()):
+    elif not all(math.isfinite(x) and x >= 0 for x in checked_f):
         bad.append(f"{thresholds.source} std is not finite and >= 0")
     if dispersion is None or not math.isfinite(dispersion) or dispersion < 0:
         bad.append(f"latent dispersion is not finite and >= 0: {dispersion!r}")
@@ -143,7 +145,7 @@ def gate_command(command: np.ndarray, std: np.ndarray, dispersion: float, thresh
 
     reasons = []
     worst = 0.0                                   # largest ratio value / threshold among exceeded ones
-    for name, x, limit in zip(COMMANDS, checked.tolist(), thresholds.std):
+    for name, x, limit in zip(COMMANDS, checked_f, thresholds.std):
         if x > limit:
             reasons.append(f"{name} std {x:.3g} > {limit:.3g}")
             worst = max(worst, x / limit)
@@ -158,11 +160,10 @@ def gate_command(command: np.ndarray, std: np.ndarray, dispersion: float, thresh
     else:
         verdict = "slow"
 
-    # Four numbers: Python floats (the same IEEE doubles) cost a tenth of numpy's per-call overhead here.
     out = [0.0] * 4
     if verdict != "hold":
         factor = thresholds.slow_factor if verdict == "slow" else 1.0
-        for i, (c, lo, hi) in enumerate(zip(cmd.tolist(), limits.low, limits.high)):
+        for i, (c, lo, hi) in enumerate(zip(cmd_f, limits.low, limits.high)):
             v = c * factor
             out[i] = min(max(v, lo), hi)
             if out[i] != v:

@@ -119,8 +119,8 @@ def one_setpoint(data: bytes):
 
     That is MAVSDK's offboard stream, one message per datagram, and the one message on a frame's path to the
     vehicle: read here with pymavlink's own layout, field order and CRC but without its byte-stream parser,
-    which costs three times as much back to back. Anything else, or anything off (signed, cut short, more than one message,
-    a bad CRC), is None and goes through the parser, which says what was wrong.
+    which costs three times as much back to back. Anything else, or anything off (signed, cut short, more than
+    one message, a bad CRC), is None and goes through the parser, which says what was wrong.
     """
     n = len(data)
     if (n < 12 or data[0] != mavlink.PROTOCOL_MARKER_V2 or data[2] != 0 or data[1] + 12 != n

@@ -503,7 +503,8 @@ def test_one_setpoint_reads_the_offboard_stream_as_the_parser_does():
         assert fast is not None, data.hex()
         assert repr(fast.to_dict()) == repr(parsed.to_dict())          # repr: NaN == NaN
         mav.seq = i % 256
-        assert (fast.get_srcSystem(), fast.get_srcComponent(), fast.get_seq()) == (PEER_SYS, PEER_COMP, parsed.get_seq())
+        assert (fast.get_srcSystem(), fast.get_srcComponent(), fast.get_seq()) == \
+            (PEER_SYS, PEER_COMP, parsed.get_seq())
         assert fast.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
     assert len(mav.set_position_target_local_ned_encode(0, 0, 0, 0, 0, *[0.0] * 11).pack(mav)) < 65     # trimmed
     ping = mav.ping_encode(1, 2, 0, 0).pack(mav)
