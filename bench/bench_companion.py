@@ -18,7 +18,7 @@ Baseline measured in the same run: the model's own predict() time on this machin
 2x p50, no frame dropped. Uses the shipped weights when present, random weights otherwise (the latency does
 not depend on the weights' values).
 
-    python bench/bench_companion.py [--seconds 8] [--models M0 M4] [--threads 1]
+    python bench/bench_companion.py [--seconds 8] [--models M0 M4] [--threads 1] [--repeat 1]
 """
 from __future__ import annotations
 
@@ -289,33 +289,48 @@ def weights_for(model: str, tmp: Path) -> tuple[Path, str]:
     return d, "random"
 
 
+def flight_report(model: str, kind: str, weights: Path, tmp: Path, seconds: float, threads: int
+                  ) -> tuple[float, float, float] | None:
+    """One flight after its own predict() baseline, printed; (p50 - paced predict s, p99 / p50, dropped)."""
+    period = 1.0 / RATE_HZ
+    hot, base = predict_baseline(model, weights, threads)
+    probe = fly(tmp, model, weights, seconds, threads)
+    by_seq, dropped, ambiguous = latencies(probe)
+    lat = np.array(list(by_seq.values()))
+    if len(lat) == 0:
+        print(f"{model}: no setpoint matched a frame")
+        return None
+    p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
+    print(f"{model} ({kind} weights): frame->setpoint p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms "
+          f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
+          f"predict() alone {hot * 1e3:.2f} ms back to back, {base * 1e3:.2f} ms paced at {RATE_HZ:g} Hz: "
+          f"p50 - paced predict {(p50 - base) * 1e3:.2f} ms (target <= 1), "
+          f"p99/p50 {p99 / p50:.2f} (target <= 2), p99/frame period {p99 / period:.2f}", flush=True)
+    for name, ms in stage_profile(probe, by_seq):
+        print(f"  {name:<36} p50 {np.percentile(ms, 50) * 1e3:6.2f} ms   p99 {np.percentile(ms, 99) * 1e3:6.2f} ms")
+    return p50 - base, p99 / p50, dropped
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seconds", type=float, default=8.0, help="offboard seconds per flight")
     p.add_argument("--models", nargs="+", default=["M0", "M4"])
     p.add_argument("--threads", type=int, default=1, help="torch threads of the companion ([model] threads)")
+    p.add_argument("--repeat", type=int, default=1, help="flights per model, each after its own predict() "
+                   "baseline; with more than one, the medians are the verdict (this VM's speed drifts)")
     args = p.parse_args(argv)
-    period = 1.0 / RATE_HZ
-    print(f"frame period {period * 1e3:.1f} ms ({RATE_HZ:g} Hz); {os.cpu_count()} CPUs; torch threads {args.threads}")
+    print(f"frame period {1e3 / RATE_HZ:.1f} ms ({RATE_HZ:g} Hz); {os.cpu_count()} CPUs; torch threads {args.threads}")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for model in args.models:
             weights, kind = weights_for(model, tmp)
-            hot, base = predict_baseline(model, weights, args.threads)
-            probe = fly(tmp, model, weights, args.seconds, args.threads)
-            by_seq, dropped, ambiguous = latencies(probe)
-            lat = np.array(list(by_seq.values()))
-            if len(lat) == 0:
-                print(f"{model}: no setpoint matched a frame")
-                continue
-            p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
-            print(f"{model} ({kind} weights): frame->setpoint p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms "
-                  f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
-                  f"predict() alone {hot * 1e3:.2f} ms back to back, {base * 1e3:.2f} ms paced at {RATE_HZ:g} Hz: "
-                  f"p50 - paced predict {(p50 - base) * 1e3:.2f} ms (target <= 1), "
-                  f"p99/p50 {p99 / p50:.2f} (target <= 2), p99/frame period {p99 / period:.2f}")
-            for name, ms in stage_profile(probe, by_seq):
-                print(f"  {name:<36} p50 {np.percentile(ms, 50) * 1e3:6.2f} ms   p99 {np.percentile(ms, 99) * 1e3:6.2f} ms")
+            rounds = [r for _ in range(args.repeat)
+                      if (r := flight_report(model, kind, weights, tmp, args.seconds, args.threads)) is not None]
+            if len(rounds) > 1:
+                extra, ratio, dropped = np.array(rounds).T
+                print(f"{model}, median of {len(rounds)} flights: p50 - paced predict {np.median(extra) * 1e3:.2f} ms "
+                      f"(target <= 1; <= 1 in {int((extra <= 1e-3).sum())} of {len(rounds)}), p99/p50 "
+                      f"{np.median(ratio):.2f} (target <= 2), dropped at most {dropped.max() * 100:.1f}%")
     return 0
 
 
