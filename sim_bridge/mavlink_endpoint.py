@@ -17,7 +17,7 @@ import math
 import socket
 import struct
 import time
-from typing import Callable
+from typing import Callable, Collection
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -136,6 +136,30 @@ def one_setpoint(data: bytes):
     return msg
 
 
+def bind_udp(bind: tuple[str, int], avoid: Collection[int]) -> socket.socket:
+    """A non-blocking UDP socket bound to ``bind``; on port 0, never one of ``avoid`` (the ports the mission's
+    companions listen on: a launcher that probed a free port for a companion releases it before the companion
+    binds it, and the kernel may give it to us meanwhile; the companion could then not bind it, and its frame
+    would be waited for at t = 0)."""
+    held: list[socket.socket] = []             # rejected ports stay bound until we have one, so none comes back
+    try:
+        for _ in range(len(avoid) + 1):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                s.bind(bind)
+            except OSError:
+                s.close()
+                raise
+            if bind[1] != 0 or s.getsockname()[1] not in avoid:
+                s.setblocking(False)
+                return s
+            held.append(s)
+        raise OSError(f"no free UDP port on {bind[0]} outside {sorted(avoid)}")
+    finally:
+        for s in held:
+            s.close()
+
+
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
@@ -185,7 +209,7 @@ class MavlinkEndpoint:
 
     def __init__(self, autopilot: Autopilot, target: tuple[str, int] = ("127.0.0.1", 14540),
                  bind: tuple[str, int] = ("127.0.0.1", 0), sysid: int = 1, compid: int = 1,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, avoid_ports: Collection[int] = ()):
         if not (1 <= sysid <= 254 and 1 <= compid <= 255):
             raise ValueError(f"sysid must be 1-254 and compid 1-255, got {sysid}/{compid}")
         self.autopilot = autopilot
@@ -195,9 +219,7 @@ class MavlinkEndpoint:
         # [faults.link]: direction -> (sim s, drop, delay_s), set by the bridge; None: a perfect link
         self.link_faults: Callable[[str], tuple[float, bool, float]] | None = None
         self._up, self._down = DelayLine(), DelayLine()
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.setblocking(False)
-        self._sock.bind((str(bind[0]), int(bind[1])))
+        self._sock = bind_udp((str(bind[0]), int(bind[1])), {int(target[1]), *avoid_ports})
         self.local_port: int = self._sock.getsockname()[1]
         self._writer = _UdpWriter(self)
         self._mav = mavlink.MAVLink(self._writer, srcSystem=sysid, srcComponent=compid)

@@ -103,7 +103,8 @@ class SimVehicle:
         self.autopilot = Autopilot(self.vehicle, Params(mission.params), on_event=self.vehicle_event)
         # PX4 SITL instance i: MAVLink system id 1 + i on port 14540 + i
         self.endpoint = MavlinkEndpoint(self.autopilot, mission.vehicle_target(entry), mission.mavlink.bind,
-                                        sysid=1 + index, log=log)
+                                        sysid=1 + index, log=log,
+                                        avoid_ports=[v.mavlink_port for v in mission.vehicles])
         self.renderer = Renderer(track, mission.camera, seed=renderer_seed(mission.seed, index))
         self.referee = Referee(track, max_gates=mission.referee.max_gates,
                                gate_timeout_s=mission.referee.gate_timeout_s)

@@ -519,6 +519,38 @@ def test_endpoint_rejects_bad_ids():
         MavlinkEndpoint(ap, sysid=0)
 
 
+def test_the_ephemeral_port_is_never_one_a_companion_will_listen_on(monkeypatch):
+    """The kernel may hand out a port a launcher just probed free for a companion (it was, in a two-vehicle
+    flight: the companion could not bind it and the bridge waited for its first ack for ever). Which port the
+    kernel picks cannot be forced here, so a socket class reports the companion's port for its first bind."""
+    import sim_bridge.mavlink_endpoint as me
+
+    companion_port, made = 14541, []
+
+    class FirstBindGetsTheCompanionsPort(socket.socket):
+        def __init__(self, *a):
+            super().__init__(*a)
+            made.append(self)
+
+        def getsockname(self):
+            host, port = super().getsockname()
+            return (host, companion_port) if self is made[0] else (host, port)
+
+    monkeypatch.setattr(me.socket, "socket", FirstBindGetsTheCompanionsPort)
+    ep = MavlinkEndpoint(Autopilot(F450(HOME)), target=("127.0.0.1", 14540), avoid_ports=[14540, companion_port])
+    try:
+        assert len(made) == 2 and made[0].fileno() == -1           # the rejected socket was let go
+        assert ep.local_port not in (14540, companion_port) and ep.local_port == made[1].getsockname()[1]
+    finally:
+        ep.close()
+    monkeypatch.undo()
+    # a port set in the mission is the user's: bound as given
+    with me.bind_udp(("127.0.0.1", 0), ()) as probe:
+        port = probe.getsockname()[1]
+    with me.bind_udp(("127.0.0.1", port), [port]) as s:
+        assert s.getsockname()[1] == port and not s.getblocking()
+
+
 def _target(frame: int, mask: int, *values: float):
     """A SET_POSITION_TARGET_LOCAL_NED as pymavlink decodes it: x y z vx vy vz afx afy afz yaw yaw_rate."""
     v = list(values) + [0.0] * (11 - len(values))
