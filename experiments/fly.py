@@ -22,6 +22,7 @@ from models.catalog import missing_weights
 from sim_bridge.mission import DEFAULT_MISSION, load_bridge_mission
 
 BRIDGE_START_TIMEOUT_S = 30.0
+COMPANION_POLL_S = 0.2           # how often fly looks whether a companion has exited
 
 
 def companion_command(mission_path: str, model: str | None = None, vehicle: str | None = None
@@ -42,6 +43,22 @@ def companion_command(mission_path: str, model: str | None = None, vehicle: str 
     if model:
         args += ["--model", model]
     return args, f"{who}companion flies {name} from {weights}"
+
+
+def _wait_for_companions(names: list[str], companions: list[Process], timeout_s: float) -> None:
+    """Until every companion has exited, one has failed (the others would wait for it: in lockstep the clock
+    stands at t = 0 until every vehicle's companion has acked a frame) or ``timeout_s`` has passed."""
+    deadline = time.monotonic() + timeout_s
+    while any(c.running() for c in companions):
+        failed = [(n, c.returncode) for n, c in zip(names, companions) if c.returncode not in (None, 0)]
+        if failed:
+            who = ", ".join(f"{n}'s exited {rc}" for n, rc in failed)
+            print(f"fly: a companion failed ({who}; its output is above): stopping the flight", file=sys.stderr)
+            return
+        if time.monotonic() > deadline:
+            print(f"fly: a companion is still running after {timeout_s:.0f} s; stopping it", file=sys.stderr)
+            return
+        time.sleep(COMPANION_POLL_S)
 
 
 def fly(mission_path: str | None = None, model: str | None = None, realtime: bool = False,
@@ -83,11 +100,7 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
         for name, args in zip(names, commands):
             companions.append(Process(args, echo=f"[{name}]" if several else "[companion]"))
         try:
-            deadline = time.monotonic() + timeout_s
-            for c in companions:
-                if c.wait(max(0.0, deadline - time.monotonic())) is None:
-                    print(f"fly: a companion is still running after {timeout_s:.0f} s; stopping it",
-                          file=sys.stderr)
+            _wait_for_companions(names, companions, timeout_s)
         except KeyboardInterrupt:
             pass
     finally:                                   # every process ends with fly, whatever happened

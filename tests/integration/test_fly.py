@@ -142,6 +142,27 @@ def summaries(out: str) -> dict[str, dict]:
     return {s["vehicle"]: s for s in found}
 
 
+@pytest.mark.timeout(300)
+def test_a_companion_that_cannot_start_ends_the_flight_with_its_name(tmp_path):
+    """f450a's MAVLink port is taken by another program, so its companion cannot listen there and exits; the
+    lockstep clock would wait at t = 0 for its first ack for ever, so fly stops the flight and says whose it was
+    (it used to wait for f450b's companion, which waited for frames, until fly's own timeout)."""
+    doc = tomllib.loads((ROOT / "missions" / "multi.toml").read_text())
+    zen = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    for v in doc["vehicles"]:
+        v["mavlink_port"] = free_port(socket.SOCK_DGRAM)
+    doc.update(zenoh={"listen": [zen]}, camera_feed={"connect": [zen]},
+               logging={"rrd": str(tmp_path / "runs" / "{mission}-{vehicle}.rrd")})
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as squatter:
+        squatter.bind(("127.0.0.1", doc["vehicles"][0]["mavlink_port"]))
+        r = run_fly(write_mission(tmp_path / "multi.toml", doc), timeout=240)
+    out = r.stdout + r.stderr
+    assert r.returncode != 0, out[-4000:]
+    assert re.search(r"^fly: a companion failed \(f450a's exited [1-9]\d*; its output is above\): stopping the "
+                     r"flight$", out, re.M), out[-4000:]
+    assert "still running after" not in out, out[-4000:]
+
+
 @pytest.mark.timeout(600)
 @pytest.mark.skipif(bool(missing_weights(FLYING_MODEL, DEFAULT_WEIGHTS)),
                     reason=f"no shipped {FLYING_MODEL} weights in {DEFAULT_WEIGHTS.name}/")
