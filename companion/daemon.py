@@ -191,8 +191,7 @@ class Daemon:
         self._turn = threading.Lock()       # one frame-loop turn at a time: the loop's, or Zenoh's thread's
         self._failed: Exception | None = None   # raised on Zenoh's thread, re-raised by the loop
         self._slow_turns = False            # the last frame's turn took longer than _quick_turn_s
-        realtime = config is not None and not config.lockstep.enabled
-        self._quick_turn_s = config.frame_period_s / 2 if realtime else math.inf
+        self._quick_turn_s = math.inf if config.lockstep.enabled else config.frame_period_s / 2
         self._truth_due: dict[int, tuple[int, float]] = {}   # frame stamp_ns -> (seq, t): true pose not logged
 
     @property

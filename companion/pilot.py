@@ -132,8 +132,8 @@ def quantise(setpoint) -> list[float]:
     try:
         sp = _FLOAT32X4.unpack(_FLOAT32X4.pack(*np.asarray(setpoint, dtype=np.float64).reshape(-1).tolist()))
     except (struct.error, OverflowError):           # not four values, or one beyond float32
-        return [0.0] * 4
-    return list(sp) if all(map(math.isfinite, sp)) else [0.0] * 4
+        return HOVER.tolist()
+    return list(sp) if all(map(math.isfinite, sp)) else HOVER.tolist()
 
 
 def as_received(setpoint: list[float]) -> list[float]:

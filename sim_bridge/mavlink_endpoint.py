@@ -141,9 +141,9 @@ def bind_udp(bind: tuple[str, int], avoid: Collection[int]) -> socket.socket:
     companions listen on: a launcher that probed a free port for a companion releases it before the companion
     binds it, and the kernel may give it to us meanwhile; the companion could then not bind it, and its frame
     would be waited for at t = 0)."""
-    held: list[socket.socket] = []             # rejected ports stay bound until we have one, so none comes back
+    held: list[socket.socket] = []     # rejected ports stay bound until we have one: at most len(avoid) tries
     try:
-        for _ in range(len(avoid) + 1):
+        while True:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
                 s.bind(bind)
@@ -154,7 +154,6 @@ def bind_udp(bind: tuple[str, int], avoid: Collection[int]) -> socket.socket:
                 s.setblocking(False)
                 return s
             held.append(s)
-        raise OSError(f"no free UDP port on {bind[0]} outside {sorted(avoid)}")
     finally:
         for s in held:
             s.close()

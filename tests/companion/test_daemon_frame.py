@@ -33,7 +33,7 @@ class Recorder:
 def test_setpoint_first_then_ack_then_the_next_noise_then_the_log():
     calls: list[str] = []
     step = Step(Phase.OFFBOARD, Decision(np.zeros(4), "pass"), Command.SETPOINT, [1.0, 0.0, 0.0, 0.0])
-    d = daemon.Daemon(None, model=Recorder(calls, "model"), out=calls.append)
+    d = daemon.Daemon(CompanionConfig(Path("m.toml")), model=Recorder(calls, "model"), out=calls.append)
     d.link = Recorder(calls, "link", telemetry=TelemetrySnapshot(connected=True))
     d.pilot = Recorder(calls, "pilot", frame=step)
     d.bus = Recorder(calls, "bus")
@@ -90,7 +90,7 @@ def test_the_true_pose_is_logged_on_the_frame_it_was_taken_at():
         def log_truth(self, pos, at=None):
             logged.append((pos, at))
 
-    d = daemon.Daemon(None, model=None, out=lambda s: None)
+    d = daemon.Daemon(CompanionConfig(Path("m.toml")), model=None, out=lambda s: None)
     d.flog, d.bus = Log(), Recorder([], "bus")
     d.bus.pose = {"stamp_ns": 0, "pos_ned": [0.0, 0.0, 0.0]}
     d._log_truth(1, 0.1, 100)              # frame 1's pose not in yet: nothing
