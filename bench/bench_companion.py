@@ -40,12 +40,6 @@ sys.path.insert(0, str(ROOT))
 RATE_HZ = 15.0
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 # -- the probed bridge (runs in its own process: `bench_companion.py --bridge MISSION OUT.json`) ------------
 
 def run_probed_bridge(mission_path: str, out_path: str) -> int:
@@ -155,6 +149,7 @@ def mission(tmp: Path, model: str, weights: Path, seconds: float, threads: int) 
     from conftest import write_mission
 
     from companion.pilot import OFFBOARD_AFTER_S
+    from experiments.processes import free_port
 
     mav, zen = free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     doc = {"name": f"bench-{model}", "clock": {"mode": "realtime"}, "camera": {"rate_hz": RATE_HZ},

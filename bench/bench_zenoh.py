@@ -17,16 +17,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from companion import wire  # noqa: E402
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from experiments.processes import free_port  # noqa: E402
 
 
 def zenoh_latencies(image: np.ndarray, n: int) -> np.ndarray:
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     got = threading.Event()
     arrival = [0.0]
 

@@ -7,6 +7,7 @@ leaves the child ended whatever state it is in. The processes report to each oth
 """
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import socket
@@ -18,11 +19,36 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+_probes = itertools.count()
+
+
+def ephemeral_port_range() -> tuple[int, int]:
+    """The ports the kernel hands out for port 0 (Linux's setting; elsewhere IANA's dynamic range)."""
+    try:
+        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(low), int(high)
+    except (OSError, ValueError):
+        return 49152, 65535
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port free on 127.0.0.1 now (SOCK_STREAM for Zenoh's tcp, SOCK_DGRAM for MAVLink's udp)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port free on 127.0.0.1 now (SOCK_STREAM for Zenoh's tcp, SOCK_DGRAM for MAVLink's udp), for a child
+    to listen on. It lies below the ephemeral range: a port the kernel can hand out for port 0 (an outgoing
+    connection, a socket bound to port 0) may be taken between this probe and the child's bind, one below it
+    only by a socket that names it. Each call in a process probes the next port, so two calls differ before
+    either is bound; processes start their probes apart (by pid)."""
+    low = ephemeral_port_range()[0]
+    span = min(low - 1024, 16384)            # [low - span, low): above the privileged ports
+    start = os.getpid() * 997
+    for _ in range(span):
+        port = low - span + (start + next(_probes)) % span
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:                  # held (or lingering): the next one
+                continue
+        return port
+    raise OSError(f"no free port on 127.0.0.1 in {low - span}-{low - 1}")
 
 
 class Process:

@@ -1,5 +1,4 @@
 """CameraFeed over two real Zenoh sessions on a loopback TCP port."""
-import socket
 import time
 
 import numpy as np
@@ -7,14 +6,9 @@ import pytest
 
 from companion import wire
 from companion.camera_feed import CameraFeed
+from experiments.processes import free_port
 
 KEY = wire.camera_key("testcopter")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

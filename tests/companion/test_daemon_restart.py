@@ -2,19 +2,13 @@
 from __future__ import annotations
 
 import dataclasses
-import socket
 
 import pytest
 
 from companion import daemon
 from companion.config import load_config
 from companion.vehicle_link import TelemetrySnapshot
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from experiments.processes import free_port
 
 
 class FakeLink:

@@ -22,6 +22,7 @@ from companion.dependability.risk import CRITICAL, HAZARDS, Risk
 from companion.flight_log import COMMANDS, ENTITIES, FlightLog
 from companion.flight_view import MONITOR_SERIES, NO_SETPOINT, RISK_SERIES
 from companion.gating import Decision
+from experiments.processes import free_port
 from rrd_read import blueprint_views, frames_by_entity, read_rrd
 
 FRAMES = 12
@@ -392,12 +393,6 @@ def _wait_listening(port: int, timeout: float = 20.0) -> None:
                 return
         time.sleep(0.1)
     raise RuntimeError(f"no viewer on port {port}")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_no_sink_is_a_quiet_no_op():

@@ -8,12 +8,7 @@ import pytest
 
 from companion import vehicle_link
 from companion.vehicle_link import LinkError, VehicleLink
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from experiments.processes import free_port
 
 
 def wait_until(cond, timeout: float) -> bool:
@@ -90,7 +85,7 @@ def test_a_setpoint_yields_the_cpu_to_mavsdks_sender(monkeypatch):
 
 
 def test_no_autopilot_times_out_with_the_url():
-    url = f"udpin://127.0.0.1:{free_udp_port()}"
+    url = f"udpin://127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
     link = VehicleLink(url)
     t0 = time.monotonic()
     with pytest.raises(LinkError, match="no autopilot on udpin://127.0.0.1"):

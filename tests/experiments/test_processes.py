@@ -1,10 +1,13 @@
 """The one child-process wrapper: output to a file and/or echoed with a prefix, always stopped."""
 from __future__ import annotations
 
+import itertools
 import signal
+import socket
 import time
 
-from experiments.processes import Process
+from experiments import processes
+from experiments.processes import Process, ephemeral_port_range, free_port
 
 CHILD = """import signal, sys, time
 if "stubborn" in sys.argv:
@@ -37,3 +40,18 @@ def test_echo_prefixes_each_line_and_stop_terminates_then_kills(tmp_path, capsys
     assert started(stubborn)
     assert stubborn.stop(0.5) == -signal.SIGKILL, "SIGTERM ignored: killed after the timeout"
     assert (tmp_path / "stubborn.log").read_text() == "up\n"
+
+
+def test_free_ports_lie_below_the_ephemeral_range_differ_until_bound_and_skip_held_ones(monkeypatch):
+    # A port the kernel hands out for port 0 could go to an outgoing connection before the child binds it.
+    low = ephemeral_port_range()[0]
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        ports = [free_port(kind) for _ in range(50)]
+        assert len(set(ports)) == 50 and all(1024 <= p < low for p in ports)
+    monkeypatch.setattr(processes, "_probes", itertools.count())
+    first = free_port()
+    monkeypatch.setattr(processes, "_probes", itertools.count())      # the same probe again, its port now held
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", first))
+        held.listen()
+        assert free_port() != first
