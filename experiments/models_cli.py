@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
 import time
 from dataclasses import replace
@@ -188,10 +189,21 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _dump_path(name: str) -> Path:
+    """--dump-predictions checked before the evaluation's minutes of work, not after them."""
+    path = Path(name)
+    if path.suffix != ".npz":
+        raise ValueError(f"--dump-predictions: {name!r} must end in .npz")
+    if not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+        raise ValueError(f"--dump-predictions: folder {path.parent} does not exist or is not writable")
+    return path
+
+
 def cmd_evaluate(args) -> int:
     import numpy as np
     import torch
 
+    dump_path = _dump_path(args.dump_predictions) if args.dump_predictions else None
     torch.set_num_threads(train.THREADS)
     nets = wt.load_networks(args.weights_dir)
     models = evaluate.models_from(nets, args.seed)
@@ -220,9 +232,11 @@ def cmd_evaluate(args) -> int:
         p = vars(models["M0"].predict(images[0]))
         examples[name] = {**p, "image": images[0]}
     paths = evaluate.write_report(results, args.out, gate_mae, examples, dump)
-    if args.dump_predictions:
-        np.savez_compressed(args.dump_predictions, **dump)
-        paths.append(Path(args.dump_predictions))
+    if dump_path is not None:
+        tmp = dump_path.with_name(dump_path.stem + ".tmp.npz")         # never a half-written file
+        np.savez_compressed(tmp, **dump)
+        os.replace(tmp, dump_path)
+        paths.append(dump_path)
     print(evaluate.markdown_table(results, gate_mae))
     print(f"evaluated in {time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in paths))
     return 0

@@ -125,7 +125,10 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
 
         check_sitl(cfg)                             # what SITL cannot fly is refused before flying
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"results folder {out}: cannot create it ({e.strerror or e})") from None
     main_thread = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     try:

@@ -233,6 +233,13 @@ def test_missing_weights_fail_before_flying(tmp_path, capsys):
     assert not (tmp_path / "out" / "trials.csv").read_text().strip().count("\n")   # header only
 
 
+def test_a_results_folder_that_cannot_be_made_fails_before_flying_with_its_name(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    out = tmp_path / "file" / "out"
+    assert cp.main(["--config", tiny(tmp_path), "--out", str(out), "--no-progress"]) == 2
+    assert f"results folder {out}: cannot create it (Not a directory)" in capsys.readouterr().err
+
+
 def test_sitl_mode_is_refused_and_its_trial_mission_matches_inprocess(tmp_path, capsys):
     from companion.config import load_config
     from sim_bridge.mission import parse_bridge_mission

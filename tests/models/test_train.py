@@ -119,6 +119,16 @@ def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
     assert dump["M0/val/means"].shape == (32, 160, 4)
 
 
+def test_evaluate_refuses_a_dump_path_it_could_not_write_before_evaluating(tmp_path, capsys):
+    # no weights and no data here: the path is checked first, so the error is the path's
+    for bad, why in ((tmp_path / "pred.txt", "must end in .npz"),
+                     (tmp_path / "nowhere" / "pred.npz", "does not exist or is not writable")):
+        assert main(["evaluate", "--data-dir", str(tmp_path / "data"), "--weights-dir", str(tmp_path / "w"),
+                     "--dump-predictions", str(bad)]) == 2
+        assert "--dump-predictions: " in (err := capsys.readouterr().err) and why in err
+    assert not (tmp_path / "data").exists()
+
+
 @pytest.mark.timeout(300)
 def test_evaluate_generates_the_data_it_needs_when_data_is_missing(trained, tmp_path, capsys):
     """A new user checks weights with one command: no data/ yet, so D_c and the sub-sets are generated first."""
