@@ -9,7 +9,10 @@ SITL: `sim-bridge fly --mission` (the bridge and `companion run` as processes), 
 on the bridge's pose topic: the flight runs from the second frame's pose (the first waits while the companion
 starts, arms and takes off) to the last pose before the referee's summary; start-up (processes, model load, MAVSDK discovery, health, take-off) is reported apart.
 
-Target: lockstep at least 0.7x the in-process loop's sim seconds per wall second.
+Target: lockstep at least 0.7x the in-process loop's sim seconds per wall second. Also printed: the wall ms a
+camera frame takes in each, and their difference, lockstep's own cost a frame (the MAVLink telemetry, the
+frame's encoding and put, the setpoint's MAVLink and the Zenoh hops, less the referee, which overlaps the
+companion): it does not shrink with the machine's speed as the rest does, so the ratio falls on a faster one.
 
 --stages: instead, where each lockstep frame's wall time goes, from per-frame monotonic marks in both processes
 (bench_companion.py's probed bridge and companion, on this mission): the bridge's publish, the companion's
@@ -168,10 +171,12 @@ def main(argv: list[str] | None = None) -> int:
         total = sum(ms for _, ms in table)
         print(f"{len(total)} lockstep frames: wall per frame p50 {np.median(total):.2f} ms, mean {total.mean():.2f}")
         for name, ms in table:
-            print(f"  {name:44s} p50 {np.median(ms):5.2f} ms   p90 {np.percentile(ms, 90):5.2f} ms")
+            print(f"  {name:44s} p50 {np.median(ms):5.2f} ms   p90 {np.percentile(ms, 90):5.2f} ms   "
+                  f"mean {ms.mean():5.2f} ms")
         return 0
     best_ip = best_ls = 0.0
-    ratios = []
+    ratios, extra = [], []          # extra: wall ms a frame that lockstep costs beyond the in-process loop
+    frame_s = 1.0 / cfg.flight.camera.rate_hz
     for _ in range(args.repeat):
         # the in-process loop just before and just after each lockstep flight: this VM's speed drifts by 2x
         # within seconds, so the baseline is the two together
@@ -182,13 +187,16 @@ def main(argv: list[str] | None = None) -> int:
         ip, ls = 2 * ip_sim / (wall_a + wall_b), sim_s / wall_s
         best_ip, best_ls = max(best_ip, ip), max(best_ls, ls)
         ratios.append(ls / ip)
+        extra.append((1 / ls - 1 / ip) * frame_s * 1e3)
         print(f"in-process before and after: {ip_sim:.2f} sim s in {wall_a:.2f} and {wall_b:.2f} s = {ip:.2f} "
               f"sim s/s; lockstep sim-bridge fly: {sim_s:.2f} sim s in {wall_s:.2f} s = {ls:.2f} sim s/s "
-              f"({total:.1f} s with start-up); ratio {ls / ip:.2f}x (target >= 0.7x)", flush=True)
+              f"({total:.1f} s with start-up); ratio {ls / ip:.2f}x (target >= 0.7x); per frame "
+              f"{frame_s / ip * 1e3:.2f} ms in-process, {frame_s / ls * 1e3:.2f} ms lockstep ({extra[-1]:+.2f})",
+              flush=True)
     if args.repeat > 1:
         print(f"best of {args.repeat}: in-process {best_ip:.2f} sim s/s, lockstep {best_ls:.2f} sim s/s, "
               f"ratio {best_ls / best_ip:.2f}x; median of the {args.repeat} ratios {np.median(ratios):.2f}x "
-              "(target >= 0.7x)")
+              f"(target >= 0.7x); lockstep's own cost a frame, median {np.median(extra):+.2f} ms")
     return 0
 
 
