@@ -270,7 +270,7 @@ class Daemon:
                  f"{'lockstep' if cfg.lockstep.enabled else 'real time'}")
         path = cfg.rrd_path()
         self.flog = FlightLog(path, cfg.logging.app_id, cfg.logging.live_url or None, cfg.logging.jpeg_quality,
-                              on_error=self._log_failed)
+                              on_error=self._log_failed, dependability=cfg.dependability.enabled)
         self.bus = Bus(cfg)
         factory = self._link_factory or VehicleLink
         self.link = factory(cfg.link.url, on_event=self.event, telemetry_hz=cfg.link.telemetry_hz)

@@ -86,8 +86,9 @@ class FlightLog:
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,
                  jpeg_quality: int = 80, on_error: Callable[[str], None] | None = None,
-                 free_bytes: Callable[[Path], int] = disk_free_bytes):
+                 free_bytes: Callable[[Path], int] = disk_free_bytes, dependability: bool = True):
         self.path = None if path is None else Path(path)
+        self._blueprint = default_blueprint(dependability)     # the framework's views only where it runs
         self._free_bytes = free_bytes
         self.jpeg_quality = jpeg_quality
         self.failed: str | None = None         # the first error, once the log gave up
@@ -123,7 +124,7 @@ class FlightLog:
                 if low:
                     raise OSError(low)
                 rec = rr.RecordingStream(app_id, recording_id=recording_id)
-                rec.save(str(self.path), default_blueprint=default_blueprint())
+                rec.save(str(self.path), default_blueprint=self._blueprint)
                 self._recs["file"] = rec
             except Exception as e:             # noqa: BLE001 -- any failure of the log must stay in the log
                 self._fail("file", e)
@@ -136,7 +137,7 @@ class FlightLog:
     def _connect_live(self, app_id: str, recording_id: str, url: str) -> None:
         try:
             rec = rr.RecordingStream(app_id, recording_id=recording_id)
-            rec.connect_grpc(url, default_blueprint=default_blueprint())
+            rec.connect_grpc(url, default_blueprint=self._blueprint)
             with self._slock:                  # what was static so far, then every log call from now on
                 for entity, archetypes in self._statics.items():
                     for a in archetypes:

@@ -141,9 +141,10 @@ def quat_xyzw(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
             cr * cp * cy + sr * sp * sy]
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """World and camera on the left; the verdict / phase / behaviour lanes, one plot per command, telemetry and the
-    dependability framework's risk and monitors on the right."""
+def default_blueprint(dependability: bool = True) -> rrb.Blueprint:
+    """World and camera on the left; the verdict / phase / behaviour lanes, one plot per command, telemetry and
+    (when the flight runs the dependability framework, so that no view stands empty) its risk and monitors on the
+    right."""
     world = rrb.Spatial3DView(
         origin="world", name="world (NED)",
         line_grid=rrb.LineGrid3D(visible=True, spacing=2.0, color=(120, 120, 120, 90)),
@@ -155,7 +156,8 @@ def default_blueprint() -> rrb.Blueprint:
     events = rrb.TextLogView(origin="log", name="events",
                              rows=rrb.TextLogRows(filter_by_log_level=["INFO", "WARN", "ERROR", "CRITICAL"]))
     whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
-    lanes = rrb.StateTimelineView(origin="timeline", name="verdict, phase and behaviour", time_view=rrb.TimeAxis(view_range=whole))
+    lanes = rrb.StateTimelineView(origin="timeline", name="verdict, phase and behaviour" if dependability else
+                                  "verdict and phase", time_view=rrb.TimeAxis(view_range=whole))
     key = ": sent red, mixture mean ±2σ blue, epistemic ±2σ orange"       # the legends would hide the plots
     axis = rrb.TimeAxis(link="Independent", view_range=whole)             # the whole flight, not the last seconds
     plots = [rrb.TimeSeriesView(origin=ENTITIES[f"cmd_{c}"], name=f"{c} ({UNITS[c]}){key if i == 0 else ''}",
@@ -164,15 +166,17 @@ def default_blueprint() -> rrb.Blueprint:
     telemetry = rrb.Tabs(rrb.TimeSeriesView(origin=ENTITIES["position"], name="position NED (m)", axis_x=axis),
                          rrb.TimeSeriesView(origin=ENTITIES["attitude"], name="attitude (deg)", axis_x=axis),
                          active_tab=0)
-    unit = rrb.ScalarAxis(range=(0.0, 1.0))                               # probabilities and risks
-    dependability = rrb.Tabs(
-        rrb.TimeSeriesView(origin=ENTITIES["risk"], name="risk and P(hazard)", axis_x=axis, axis_y=unit),
-        rrb.TimeSeriesView(origin=ENTITIES["monitors"], name="monitors p(violated)", axis_x=axis, axis_y=unit),
-        active_tab=0)
+    right = [lanes, *plots, telemetry]
+    if dependability:
+        unit = rrb.ScalarAxis(range=(0.0, 1.0))                           # probabilities and risks
+        right.append(rrb.Tabs(
+            rrb.TimeSeriesView(origin=ENTITIES["risk"], name="risk and P(hazard)", axis_x=axis, axis_y=unit),
+            rrb.TimeSeriesView(origin=ENTITIES["monitors"], name="monitors p(violated)", axis_x=axis, axis_y=unit),
+            active_tab=0))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(world, rrb.Horizontal(camera, events, column_shares=[2, 3]), row_shares=[3, 2]),
-            rrb.Vertical(lanes, *plots, telemetry, dependability, row_shares=[3, 3, 3, 3, 3, 3, 3]),
+            rrb.Vertical(*right, row_shares=[3] * len(right)),
             column_shares=[3, 2],
         ),
         # a file opens at its end (the whole path), a live flight follows the newest frame

@@ -222,6 +222,16 @@ def test_default_blueprint_shows_world_camera_plots_lanes_telemetry_events(fligh
         "the behaviour lane and its text are under the lanes' and the events' views"
 
 
+def test_without_the_framework_the_blueprint_has_no_empty_risk_and_monitor_views(tmp_path):
+    path = tmp_path / "plain.rrd"
+    with FlightLog(path, "gatepilot-test", dependability=False) as fl:
+        fl.set_time(0, 0.0)
+        fl.log_image(np.zeros((64, 64, 3), np.uint8))
+    kinds = {(cls, origin) for cls, origin, _ in blueprint_views(path)}
+    assert ("TimeSeries", ENTITIES["position"]) in kinds and ("TimeSeries", ENTITIES["cmd_vx"]) in kinds
+    assert not {("TimeSeries", ENTITIES["risk"]), ("TimeSeries", ENTITIES["monitors"])} & kinds
+
+
 def test_dependability_risk_monitors_behaviour_lane_and_text(flight):
     static, rows = read_rrd(flight[0])
     commanded = list(range(TAKEOFF, FRAMES))

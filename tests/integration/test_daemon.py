@@ -136,7 +136,9 @@ def check_world_and_levels(path: Path, bridge_mission: Path) -> None:
     assert takeoff and {r["TextLog:level"][0] for r in takeoff} == {"DEBUG"}, "the take-off hover is no error"
     phases = [r["StateChange:state"][0] for r in rows[ENTITIES["phase"]]]
     assert phases[:2] == ["takeoff", "offboard"], phases
-    assert {("3D", "world"), ("StateTimeline", "timeline")} <= {(c, o) for c, o, _ in blueprint_views(path)}
+    views = {(c, o) for c, o, _ in blueprint_views(path)}
+    assert {("3D", "world"), ("StateTimeline", "timeline")} <= views
+    assert ("TimeSeries", ENTITIES["risk"]) not in views, "no empty risk view without the dependability framework"
 
 
 # -- check ------------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames
 
 from companion.config import DEFAULT_WEIGHTS
 from companion.flight_log import ENTITIES
-from rrd_read import read_rrd
+from rrd_read import blueprint_views, read_rrd
 from models.catalog import missing_weights
 
 
@@ -130,6 +130,7 @@ def test_the_daemon_runs_the_dependability_framework_in_sitl(tmp_path):
     assert r.returncode == 0, out[-4000:]
     assert summary(out)["kind"] == "summary"
     seen = frames_by_entity(rrd_path(out))
+    assert ("TimeSeries", ENTITIES["risk"]) in {(c, o) for c, o, _ in blueprint_views(rrd_path(out))}
     commanded = seen[ENTITIES["risk"]]
     assert commanded and commanded == seen[ENTITIES["monitors"]]
     assert min(commanded) in seen[ENTITIES["behaviour"]], "the behaviour lane starts with the first tick"
