@@ -19,7 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-_probes = itertools.count()
+RAY_WORKER_PORTS_END = 20000        # Ray's workers bind 10002-19999 unless told otherwise
+_probes = itertools.count()         # free_port's probes in this process, in turn
 
 
 def ephemeral_port_range() -> tuple[int, int]:
@@ -35,20 +36,22 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """A port free on 127.0.0.1 now (SOCK_STREAM for Zenoh's tcp, SOCK_DGRAM for MAVLink's udp), for a child
     to listen on. It lies below the ephemeral range: a port the kernel can hand out for port 0 (an outgoing
     connection, a socket bound to port 0) may be taken between this probe and the child's bind, one below it
-    only by a socket that names it. Each call in a process probes the next port, so two calls differ before
+    only by a socket that names it; and above Ray's worker ports (10002-19999 by default), which Ray's
+    processes bind as they start. Each call in a process probes the next port, so two calls differ before
     either is bound; processes start their probes apart (by pid)."""
     low = ephemeral_port_range()[0]
-    span = min(low - 1024, 16384)            # [low - span, low): above the privileged ports
+    first = RAY_WORKER_PORTS_END if low > RAY_WORKER_PORTS_END + 1024 else 1024
+    span = low - first
     start = os.getpid() * 997
     for _ in range(span):
-        port = low - span + (start + next(_probes)) % span
+        port = first + (start + next(_probes)) % span
         with socket.socket(socket.AF_INET, kind) as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:                  # held (or lingering): the next one
                 continue
         return port
-    raise OSError(f"no free port on 127.0.0.1 in {low - span}-{low - 1}")
+    raise OSError(f"no free port on 127.0.0.1 in {first}-{low - 1}")
 
 
 class Process:

@@ -47,7 +47,7 @@ def test_free_ports_lie_below_the_ephemeral_range_differ_until_bound_and_skip_he
     low = ephemeral_port_range()[0]
     for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
         ports = [free_port(kind) for _ in range(50)]
-        assert len(set(ports)) == 50 and all(1024 <= p < low for p in ports)
+        assert len(set(ports)) == 50 and all(processes.RAY_WORKER_PORTS_END <= p < low for p in ports)
     monkeypatch.setattr(processes, "_probes", itertools.count())
     first = free_port()
     monkeypatch.setattr(processes, "_probes", itertools.count())      # the same probe again, its port now held
