@@ -1,5 +1,6 @@
 """Gating: finite, clamped setpoints; slow / hold on uncertainty with the reason; thresholds from data."""
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -109,7 +110,10 @@ def test_latent_dispersion_and_mode():
     # two clusters of components: the mean sits between them, the mode inside the bigger one
     means = np.array([[-2.0, 0, 0, 0]] * 3 + [[2.0, 0, 0, 0]] * 5)
     mode = mixture_mode(means, np.full_like(means, 0.1))
-    assert mode[0] == 2.0 and means.mean(0)[0] == pytest.approx(0.5)
+    assert mode[0] == 2.0
+    # the mission's [model] setpoint picks which of the two it flies on
+    p = SimpleNamespace(means=means, variances=np.full_like(means, 0.1), mean=means.mean(0))
+    assert command_from_prediction(p, "mode")[0] == 2.0 and command_from_prediction(p, "mean")[0] == 0.5
 
 
 @dataclass

@@ -80,7 +80,18 @@ def test_uncertain_for_long_enough_ends_the_mission_with_its_action():
     end = p.frame(IMAGE, t + 1.1, 2.5)
     assert end.end is not None and end.end.reason == "uncertain" and end.end.action == "land"
     assert end.phase is Phase.ENDED and end.events[-1][1] == "ERROR"
-    # a pass in between restarts the timer; "hold" as the action never ends the mission
+    # a pass in between restarts the timer
+    p3 = MissionPilot(PilotRules(uncertain_action="land", uncertain_for_s=1.0), script)
+    script.decision = FORWARD
+    t = airborne(p3)
+    script.decision = HOLD
+    assert all(p3.frame(IMAGE, t + k / 10, 2.5).end is None for k in range(1, 10))
+    script.decision = FORWARD
+    assert p3.frame(IMAGE, t + 1.0, 2.5).phase is Phase.OFFBOARD
+    script.decision = HOLD
+    assert p3.frame(IMAGE, t + 1.2, 2.5).end is None and p3.frame(IMAGE, t + 2.1, 2.5).end is None
+    assert p3.frame(IMAGE, t + 2.3, 2.5).end.reason == "uncertain"
+    # "hold" as the action never ends the mission
     p2 = MissionPilot(PilotRules(uncertain_action="hold", uncertain_for_s=0.1), script)
     t = airborne(p2)
     assert all(p2.frame(IMAGE, t + k, 2.5).end is None for k in range(1, 10))

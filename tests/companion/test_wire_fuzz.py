@@ -291,7 +291,7 @@ def test_bridge_ack_handling_never_raises(bad):
     t0 = time.monotonic()
     b._wait_for_acks(4, lambda: next(calls) > 3)
     assert b.lockstep_timeouts == 0 and time.monotonic() - t0 < 5.0
-    assert b._acks.take() is None           # everything drained: the good ack after the bad ones was seen
+    assert b.vehicles[0].ack_done() and next(calls) == 1, "the good ack after the bad ones ended the first wait"
     assert b.ack_rejects.total <= len(bad)
 
 

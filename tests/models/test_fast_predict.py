@@ -149,13 +149,13 @@ def test_noise_drawn_ahead_is_the_stream_without_it(nets, frames):
     np.testing.assert_array_equal(ahead.predict(frames[0]).latent, plain.predict(frames[0]).latent)
 
 
-def test_backends_draw_the_same_noise(nets, frames):
+def test_backends_give_the_same_samples_for_the_same_seed(nets, frames):
     models = [nav.build_model("M0", *nets, seed=9, backend=b) for b in BACKENDS]
-    noises = [m.draw_noise(2) for m in models]
-    for other in noises[1:]:
-        for x, y in zip(noises[0], other):
-            np.testing.assert_array_equal(x, y)
-    bits, eps = noises[0]
+    preds = [m.predict(frames[:2]) for m in models]
+    for other in preds[1:]:
+        for k in nav.FIELDS:
+            np.testing.assert_allclose(getattr(other, k), getattr(preds[0], k), atol=ATOL, rtol=RTOL, err_msg=k)
+    bits, eps = nav.build_model("M0", *nets, seed=9).draw_noise(2)
     assert bits.shape == (2, 32, 512) and bits.dtype == np.int32 and eps.shape == (2, 32, 10)
     kept = (bits >= nav.keep_threshold(0.2)).mean()
     assert abs(kept - 0.8) < 0.01                                     # 32768 draws: sd 0.0022

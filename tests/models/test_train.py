@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments.models_cli import main
+from models import calibration as cal
 from models import networks as nw
 from models import train
 from models.navigation import images_to_tensor, load_model
@@ -76,10 +77,15 @@ def test_checkpoint_resumes_and_refuses_another_run(trained, tmp_path):
     with pytest.raises(ValueError, match="checkpoint of a different run"):
         train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
                                train.PerceptionConfig(epochs=3, batch=32), seed=1, progress=False)
+    import torch
+    path = tmp_path / "ck" / "cmvae.ckpt"         # a mark on epoch 1 shows where the resumed run's epoch 1 came from
+    ck = torch.load(path, weights_only=False)
+    ck["history"][1]["marker"] = "from the checkpoint"
+    torch.save(ck, path)
     card2 = train.train_perception(images, gates, tmp_path / "w", tmp_path / "ck",
                                    train.PerceptionConfig(epochs=2, batch=16), seed=1, progress=False)
     assert [h["epoch"] for h in card2["history"]] == [0, 1, 2]
-    assert card2["history"][1] == pcard["history"][1]               # epoch 1 came from the checkpoint
+    assert card2["history"][1] == {**pcard["history"][1], "marker": "from the checkpoint"}
     assert not (tmp_path / "ck" / "cmvae.ckpt").exists()
 
 
@@ -111,12 +117,15 @@ def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
     assert rc == 0
     rows = list(csv.DictReader(open(out / "ece.csv")))
     assert {r["model"] for r in rows} == {"M0", "M1", "M2", "M3", "M4"}
-    assert all(0 <= float(r["ece"]) <= 1 for r in rows)
     assert "| M0 |" in (out / "ece.md").read_text()
     for png in ("reliability.png", "m0_density_one.png", "m0_density_none.png"):
         assert (out / png).stat().st_size > 1000
     dump = np.load(tmp_path / "pred.npz")
     assert dump["M0/val/means"].shape == (32, 160, 4)
+    for r in rows:          # each row's ECE is the models' predictions', as dumped, against the labels
+        name, s = r["model"], r["set"]
+        u = cal.pit(dump[f"{s}/labels"], dump[f"{name}/{s}/means"], dump[f"{name}/{s}/variances"])
+        assert float(r["ece"]) == pytest.approx(cal.ece(u).mean(), abs=1e-6)
 
 
 def test_evaluate_refuses_a_dump_path_it_could_not_write_before_evaluating(tmp_path, capsys):
@@ -157,8 +166,10 @@ def test_calibrate_fits_each_models_variance_scale_on_flights_that_are_not_dc(tr
     doc = json.loads((w / "calibration.json").read_text())
     assert sorted(doc["models"]) == ["M0", "M1", "M2", "M4"]          # M3's components have no variance
     assert doc["data"]["seed"] == 100 and doc["data"]["frames"] == 300
-    for name, ece in doc["ece_on_calibration_flights"].items():
-        assert ece["after"] <= ece["before"], name
+    eces = doc["ece_on_calibration_flights"]
+    assert all(e["after"] <= e["before"] for e in eces.values())    # the grid holds 1.0: never worse
+    assert any(e["after"] < e["before"] for e in eces.values()), "a fit that changed nothing: no scale applied"
+    assert any(s != 1.0 for m in doc["models"].values() for s in m["variance_scale"])
     m4 = load_model("M4", w)
     assert m4.config.variance_scale == tuple(doc["models"]["M4"]["variance_scale"])
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sim_bridge.autopilot import Autopilot, LandedState, Mode
-from sim_bridge.params import PARAM_SPECS, Params
+from sim_bridge.params import Params
 from sim_bridge.setpoints import Frame, PositionNed, TrajectorySetpoint, VelocityBody, VelocityNed
 from sim_bridge.vehicle import F450
 
@@ -360,7 +360,8 @@ def test_armed_reset_in_the_air_holds_there():
 
 def test_params_table_and_checks():
     p = Params()
-    assert p.names() == [s.name for s in PARAM_SPECS]
+    names = p.names()                       # as PARAM_VALUE carries them: its index, a param_id of <= 16 chars
+    assert len(names) == len(set(names)) and all(0 < len(n) <= 16 for n in names)
     for name, value in [("MIS_TAKEOFF_ALT", 2.5), ("COM_OF_LOSS_T", 1.0), ("COM_OBL_RC_ACT", 5),
                         ("COM_DISARM_LAND", 2.0), ("RTL_RETURN_ALT", 5.0)]:
         assert p.get(name) == value

@@ -92,13 +92,14 @@ def test_two_gates_one_behind_the_other_are_two_blobs():
 
 def test_near_gate_in_front_occludes_the_far_one():
     # the far gate straight behind the near one's bar: painter's order keeps the near colour on top
-    track = Track((Gate((8.0, 0.0, -2.0), 0.0), Gate((3.0, 0.0, -2.0), 0.0)))
+    track = Track((Gate((8.0, 2.3, -2.0), 0.0), Gate((3.0, 0.0, -2.0), 0.0)))
     cfg = CameraConfig(randomization=Randomization(ground_colors=False, sky_colors=False, lighting=False,
                                                    gate_jitter=True, blur=False, noise=False))
     r = Renderer(track, cfg, seed=2)
     img = r.render(EYE, LEVEL_NORTH)
     colors = [np.array(c).round().astype(np.uint8) for c in r.last_look["gates"]]
-    near = Renderer(Track((track.gates[1],)), CameraConfig()).gate_mask(EYE, LEVEL_NORTH)
+    near, far = (Renderer(Track((g,)), CameraConfig()).gate_mask(EYE, LEVEL_NORTH) for g in track.gates[::-1])
+    assert (near & far).any(), "the two gates must overlap in the image, or the order decides nothing"
     assert np.all(img[near] == colors[1])
 
 
