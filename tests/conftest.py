@@ -23,6 +23,12 @@ def lockstep_timed_out(bridge_log: str) -> bool:
     return "lockstep: timeout" in bridge_log.split("companion left (its token is gone)")[0]
 
 
+def stayed_in_lockstep(bridge_log: str) -> bool:
+    """The bridge started on the lockstep clock and never left it for real time (which it does when a vehicle is
+    armed with no lockstep companion present): no frame timing out says nothing once the clock is real time."""
+    return "clock: lockstep: after each frame" in bridge_log and "clock: lockstep -> real time" not in bridge_log
+
+
 class LoggedProcess(Process):
     """``python -m ...`` (args start with "-m") run from the repository, its output in a log file; stop()
     always leaves it ended."""

@@ -98,10 +98,9 @@ def test_inprocess_and_sitl_fly_the_same_trial_alike(tmp_path, one_torch_thread)
           "RMS m: " + ", ".join(f"{k} {v:.4f}" for k, v in rms.items()))
     assert moved > 2.0, f"the pilot must move for the comparison to mean something ({moved:.2f} m)"
     assert all(v < TOLERANCE_M for v in rms.values()), rms
-    if not SHIPPED:
-        sp_a = offboard[0][: len(offboard[1]), 5:]
-        sp_b = offboard[1][: len(offboard[0]), 5:]
-        assert np.abs(sp_a - sp_b).max() < 0.1, "the same pilot commands alike (up to its random streams)"
+    sp_a = offboard[0][: len(offboard[1]), 5:]
+    sp_b = offboard[1][: len(offboard[0]), 5:]
+    assert np.nanmax(np.abs(sp_a - sp_b)) < 0.1, "the same pilot commands alike (up to its random streams)"
 
 
 @pytest.mark.timeout(240)
@@ -146,6 +145,9 @@ def test_world_and_camera_faults_fly_alike_in_process_and_in_sitl(tmp_path, one_
     seen = [[(e["fault"], e["state"], round(e["stamp_s"], 3)) for e in r.fault_events] for r in (a, b)]
     assert len(seen[0]) == 5 and seen[0] == seen[1], seen
     assert a.reason == b.reason and abs(a.gates_passed - b.gates_passed) <= 1, (a.reason, b.reason)
+    assert abs(a.sim_time_s - b.sim_time_s) <= END_TOLERANCE_S, (a.sim_time_s, b.sim_time_s)
+    common = np.intersect1d(np.round(a.trajectory[:, 0], 3), np.round(b.trajectory[:, 0], 3))
+    assert len(common) >= len(a.trajectory) - 3, "the RMS below is over nearly the whole flight"
     rms = trajectory_difference(a.trajectory, b.trajectory)
     print(f"faults: gates {a.gates_passed}/{b.gates_passed}, reason {a.reason}/{b.reason}, RMS {rms:.4f} m")
     assert rms < TOLERANCE_M, rms

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, LoggedProcess, free_port, lockstep_timed_out, write_mission
+from conftest import ROOT, LoggedProcess, free_port, lockstep_timed_out, stayed_in_lockstep, write_mission
 
 from rrd_read import blueprint_views, frames_by_entity, read_rrd
 
@@ -199,6 +199,7 @@ def test_lockstep_flight_ends_on_the_referee_summary_with_a_complete_log(tmp_pat
                  "offboard stopped (Hold)", "landed"):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
     assert not lockstep_timed_out(bridge.output()), bridge.output()[-3000:]
+    assert stayed_in_lockstep(bridge.output()), bridge.output()[-3000:]
     seen = frames_by_entity(rrd_path(out))
     flown = flown_frames(seen)
     assert len(flown) > 100, f"{len(flown)} frames flown"

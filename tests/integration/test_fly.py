@@ -5,6 +5,7 @@ Each test writes the default mission with free ports (so tests never collide wit
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import socket
@@ -14,7 +15,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, free_port, lockstep_timed_out, write_mission
+from conftest import ROOT, free_port, lockstep_timed_out, stayed_in_lockstep, write_mission
 from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames_by_entity, rrd_path,
                          save_random_weights)
 
@@ -78,6 +79,7 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     assert "fly: companion flies M4" in out
     assert summary(out)["kind"] == "summary"
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
+    assert stayed_in_lockstep(out), out[-3000:]
     m = re.search(r"^fly: companion: flight log: (\S+\.rrd)$", out, re.M)
     assert m and Path(m.group(1)).name == "default-M4.rrd", out[-3000:]
     check_world_and_levels(Path(m.group(1)), mission)
@@ -102,8 +104,10 @@ def test_shipped_model_flies_all_32_gates_of_the_default_mission_in_lockstep(tmp
     s = summary(out)
     assert s["gates_passed"] == 32, s
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
+    assert stayed_in_lockstep(out), out[-3000:]
     seen = frames_by_entity(rrd_path(out))
     flown = flown_frames(seen)
+    assert len(flown) > 0.9 * s["time_s"] * 15, f"{len(flown)} frames with a prediction in {s['time_s']} s"
     for key in PER_FRAME:
         assert flown <= seen[ENTITIES[key]], ENTITIES[key]
     # frames with referee events: one per gate; the last gate and the summary fall on the same frame
@@ -135,6 +139,12 @@ def test_the_daemon_runs_the_dependability_framework_in_sitl(tmp_path):
     assert commanded and commanded == seen[ENTITIES["monitors"]]
     assert min(commanded) in seen[ENTITIES["behaviour"]], "the behaviour lane starts with the first tick"
     assert commanded <= flown_frames(seen), "the framework ticks on frames with a prediction"
+    _, rows = read_rrd(rrd_path(out))
+    phases = [(r["frame"], r["StateChange:state"][0]) for r in rows[ENTITIES["phase"]]]
+    start = next(f for f, phase in phases if phase == "offboard")
+    end = next((f for f, phase in phases if phase == "ended"), math.inf)
+    want = {f for f in flown_frames(seen) if start <= f < end}
+    assert commanded == want, (phases, sorted(commanded ^ want)[:10])
     assert len(commanded) >= 30, "it ticked on every commanded frame of the flight to gate 2"
 
 

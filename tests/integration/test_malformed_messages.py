@@ -91,7 +91,7 @@ def test_a_flood_of_malformed_messages_kills_nothing(tmp_path, start_bridge):
         def counted() -> bool:
             return (sum(bus.feed.rejects.values()) - feed_rejects_before >= N + 1
                     and bus.rejects["referee"].total >= N and bus.rejects["pose"].total >= N
-                    and recorder.rejects.total >= 5 * N)
+                    and bus.rejects["track"].total >= N and recorder.rejects.total >= 5 * N)
         deadline = time.monotonic() + 90       # 7 x 10^4 callbacks: a loaded machine needs more than 20 s
         while not counted() and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -100,7 +100,9 @@ def test_a_flood_of_malformed_messages_kills_nothing(tmp_path, start_bridge):
         assert {"range", "depth", "json", "encoding", "field"} <= set(bus.feed.wire_rejects.counts)
         assert bus.rejects["referee"].total >= N and bus.rejects["pose"].total >= N, \
             {k: r.counts for k, r in bus.rejects.items()}
-        assert bus.track is None or bus.track.camera_size == (64, 48)         # the bridge's, never a flood's
+        # the bridge re-sends its track only while stepping, so none came before the flood: every flood payload
+        # went through the track decoder, and none was taken for the track
+        assert bus.track is None and bus.rejects["track"].total >= N, bus.rejects["track"].counts
         assert recorder.rejects.total >= 5 * N, recorder.rejects.counts
         assert bus.feed.expect_size == (64, 48) and bus.feed.frames_received == 1
 

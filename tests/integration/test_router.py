@@ -46,7 +46,7 @@ def test_a_router_needs_an_endpoint_it_can_use(capsys):
     from sim_bridge.cli import main
 
     assert main(["router", "--listen", "bogus"]) == 2
-    assert "router" in capsys.readouterr().err
+    assert "bad Zenoh endpoint 'bogus'" in capsys.readouterr().err
 
 
 def test_client_mode_is_checked_where_it_is_written(tmp_path):

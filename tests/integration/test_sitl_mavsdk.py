@@ -255,7 +255,7 @@ def test_silent_companion_triggers_the_loss_failsafe_in_time(drone):
 def test_loss_failsafe_lands_when_com_obl_rc_act_is_4(drone):
     drone.ensure_hovering()
     delay = _loss_failsafe(drone, 4, FlightMode.LAND)
-    assert delay <= COM_OF_LOSS_T + 0.2, delay
+    assert COM_OF_LOSS_T - 0.05 <= delay <= COM_OF_LOSS_T + 0.2, delay
     assert wait_for(lambda: drone.telemetry.landed_state() == LandedState.ON_GROUND, 8.0)
     assert wait_for(lambda: not drone.telemetry.armed(), 4.0), "no auto-disarm after the failsafe landing"
 
