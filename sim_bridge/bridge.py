@@ -11,8 +11,8 @@ MAVLink is served while waiting (heartbeats and commands stay on wall time) and,
 then: a command lands at a frame boundary, not at whichever physics tick it reached.
 Until every vehicle's companion has acked once, the world waits at t = 0.
 A lockstep companion holds a Zenoh liveliness token (``wire.lockstep_token_key``); when a MAVLink client arms
-a vehicle while none of its own is present (a plain MAVSDK script, a ground station), the clock leaves lockstep
-for real time and says so, since nobody would ever ack that vehicle's frames.
+a vehicle before the first acks while none of its own is present (a plain MAVSDK script, a ground station), the
+clock leaves lockstep for real time and says so, since nobody would ever ack that vehicle's frames.
 The mission's [faults] (sim_bridge/faults.py: camera, wind, moved gates, MAVLink link) act on each vehicle by
 sim time from arming (sim_vehicle.py); each start and end is a "fault" event on the referee topic (so in the
 companion's .rrd too). While a vehicle's frames are dropped, its "ack" comes a frame period of wall time later,
@@ -112,7 +112,8 @@ class Bridge:
         tokens = ", ".join(wire.lockstep_token_key(v.name) for v in self.vehicles)
         return (f"clock: lockstep: after each frame sim time waits for each vehicle's lockstep companion's ack (it "
                 f"holds {tokens}); until they have acked, the vehicles wait at t = 0; a MAVLink client that "
-                "arms a vehicle with no lockstep companion of it present switches the clock to real time")
+                "arms a vehicle before the first acks with no lockstep companion of it present switches the clock to "
+                "real time")
 
     def _leave_lockstep(self, why: str) -> None:
         self.log(f"clock: lockstep -> real time: {why}")
