@@ -23,13 +23,12 @@ RAY_WORKER_PORTS_END = 20000        # Ray's workers bind 10002-19999 unless told
 _probes = itertools.count()         # free_port's probes in this process, in turn
 
 
-def ephemeral_port_range() -> tuple[int, int]:
-    """The ports the kernel hands out for port 0 (Linux's setting; elsewhere IANA's dynamic range)."""
+def ephemeral_ports_start() -> int:
+    """The first port the kernel hands out for port 0 (Linux's setting; elsewhere IANA's dynamic range's)."""
     try:
-        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
-        return int(low), int(high)
-    except (OSError, ValueError):
-        return 49152, 65535
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -39,7 +38,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     only by a socket that names it; and above Ray's worker ports (10002-19999 by default), which Ray's
     processes bind as they start. Each call in a process probes the next port, so two calls differ before
     either is bound; processes start their probes apart (by pid)."""
-    low = ephemeral_port_range()[0]
+    low = ephemeral_ports_start()
     first = RAY_WORKER_PORTS_END if low > RAY_WORKER_PORTS_END + 1024 else 1024
     span = low - first
     start = os.getpid() * 997

@@ -25,7 +25,8 @@ def lockstep_timed_out(bridge_log: str) -> bool:
 
 def stayed_in_lockstep(bridge_log: str) -> bool:
     """The bridge started on the lockstep clock and never left it for real time (which it does when a vehicle is
-    armed with no lockstep companion present): no frame timing out says nothing once the clock is real time."""
+    armed before the first acks with no lockstep companion present): once the clock is real time, no frame timing
+    out says nothing."""
     return "clock: lockstep: after each frame" in bridge_log and "clock: lockstep -> real time" not in bridge_log
 
 

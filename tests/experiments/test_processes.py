@@ -7,7 +7,7 @@ import socket
 import time
 
 from experiments import processes
-from experiments.processes import Process, ephemeral_port_range, free_port
+from experiments.processes import Process, ephemeral_ports_start, free_port
 
 CHILD = """import signal, sys, time
 if "stubborn" in sys.argv:
@@ -44,7 +44,7 @@ def test_echo_prefixes_each_line_and_stop_terminates_then_kills(tmp_path, capsys
 
 def test_free_ports_lie_below_the_ephemeral_range_differ_until_bound_and_skip_held_ones(monkeypatch):
     # A port the kernel hands out for port 0 could go to an outgoing connection before the child binds it.
-    low = ephemeral_port_range()[0]
+    low = ephemeral_ports_start()
     for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
         ports = [free_port(kind) for _ in range(50)]
         assert len(set(ports)) == 50 and all(processes.RAY_WORKER_PORTS_END <= p < low for p in ports)

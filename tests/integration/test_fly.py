@@ -133,13 +133,14 @@ def test_the_daemon_runs_the_dependability_framework_in_sitl(tmp_path):
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
     assert summary(out)["kind"] == "summary"
-    seen = frames_by_entity(rrd_path(out))
-    assert ("TimeSeries", ENTITIES["risk"]) in {(c, o) for c, o, _ in blueprint_views(rrd_path(out))}
+    path = rrd_path(out)
+    seen = frames_by_entity(path)
+    assert ("TimeSeries", ENTITIES["risk"]) in {(c, o) for c, o, _ in blueprint_views(path)}
     commanded = seen[ENTITIES["risk"]]
     assert commanded and commanded == seen[ENTITIES["monitors"]]
     assert min(commanded) in seen[ENTITIES["behaviour"]], "the behaviour lane starts with the first tick"
     assert commanded <= flown_frames(seen), "the framework ticks on frames with a prediction"
-    _, rows = read_rrd(rrd_path(out))
+    _, rows = read_rrd(path)
     phases = [(r["frame"], r["StateChange:state"][0]) for r in rows[ENTITIES["phase"]]]
     start = next(f for f, phase in phases if phase == "offboard")
     end = next((f for f, phase in phases if phase == "ended"), math.inf)
