@@ -61,7 +61,8 @@ def one_trial(args: tuple) -> tuple[float, float, int, int]:
     import torch
 
     torch.set_num_threads(1)
-    cfg = replace(cp.load_campaign(), weights=weights, uncertain_for_s=None)   # the pipeline never ends it
+    cfg = cp.load_campaign()
+    cfg = replace(cfg, weights=weights, failsafe=replace(cfg.failsafe, uncertain="hold"))   # the pipeline never ends it
     track = cp.trial_track(1, 0)
     pert = perturbation(0, 1, 0, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
     pilot = cp.trial_pilot(cfg, "expert", 1, 0, 0)

@@ -138,10 +138,6 @@ class CameraFeed:
         with self._cond:
             return time.monotonic() - self._last_arrival if self._last is not None else float("inf")
 
-    @property
-    def last_header(self) -> wire.FrameHeader | None:
-        return self._last
-
     def reset(self) -> None:
         """Forget the sequence history, e.g. after the bridge restarted and counts from 0 again."""
         with self._cond:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import string
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from companion import wire
@@ -97,7 +97,7 @@ class CompanionConfig:
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     lockstep: LockstepConfig = field(default_factory=LockstepConfig)
     dependability: DependabilityConfig = field(default_factory=DependabilityConfig)
-    frame_period_s: float = 1.0 / 15.0       # from the bridge's [camera] rate_hz: what the system monitor expects
+    frame_period_s: float = 1.0 / wire.CAMERA_RATE_HZ   # from the bridge's [camera] rate_hz: the system monitor's
 
     def rrd_path(self, now: float | None = None) -> Path | None:
         """The .rrd file for a flight starting now (relative paths are relative to the working directory)."""
@@ -122,11 +122,10 @@ class CompanionConfig:
 
     def pilot_rules(self) -> PilotRules:
         """What the mission pilot (companion/pilot.py) decides by, from this mission's tables."""
-        f, c, lim = self.failsafe, self.camera_feed, self.limits
+        lim = self.limits
         return PilotRules(self.gating, lim.command, self.model.setpoint, self.link.takeoff_altitude_m,
-                          uncertain_action=f.uncertain, uncertain_for_s=f.uncertain_for_s,
-                          camera_stale_s=c.stale_after_s, camera_lost_s=c.hold_after_s, camera_lost_action=f.camera_lost,
-                          mission_end_action=f.mission_end, max_duration_s=lim.max_duration_s, max_gates=lim.max_gates)
+                          max_duration_s=lim.max_duration_s, max_gates=lim.max_gates,
+                          **failsafe_rules(self.failsafe, self.camera_feed))
 
     def framework(self):
         """The dependability framework for one flight (companion/dependability/), or None when it is off."""
@@ -237,10 +236,11 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
         if scheme == "serial":
             raise s.error("url", "a [[vehicles]] mission gives each vehicle a MAVLink port: use a udp or tcp URL")
         url = with_port(url, entry.mavlink_port)
-    link = LinkConfig(url, s.number("connect_timeout_s", 30.0, 0.1, 3600.0),
-                      s.number("health_timeout_s", 30.0, 0.1, 3600.0),
-                      s.number("takeoff_altitude_m", 2.5, 0.5, 50.0),
-                      s.number("telemetry_hz", LinkConfig.telemetry_hz, 0.0, 250.0))
+    d = LinkConfig
+    link = LinkConfig(url=url, connect_timeout_s=s.number("connect_timeout_s", d.connect_timeout_s, 0.1, 3600.0),
+                      health_timeout_s=s.number("health_timeout_s", d.health_timeout_s, 0.1, 3600.0),
+                      takeoff_altitude_m=s.number("takeoff_altitude_m", d.takeoff_altitude_m, 0.5, 50.0),
+                      telemetry_hz=s.number("telemetry_hz", d.telemetry_hz, 0.0, 250.0))
 
     s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s", "mode"])
     key = s.string("key", wire.camera_key(vehicle))
@@ -250,15 +250,17 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     listen = s.endpoints("listen", ())
     if not connect and not listen:
         raise s.error("connect", "needs at least one endpoint in camera_feed.connect or camera_feed.listen")
-    mode = s.choice("mode", "peer", wire.SESSION_MODES)
+    d = CameraFeedConfig
+    mode = s.choice("mode", d.mode, wire.SESSION_MODES)
     problem = wire.session_problem(mode, connect, listen)
     if problem:
         raise s.error("mode", problem)
-    stale = s.number("stale_after_s", 0.5, 0.01, 60.0)
-    hold_after = s.number("hold_after_s", 2.0, 0.01, 600.0)
+    stale = s.number("stale_after_s", d.stale_after_s, 0.01, 60.0)
+    hold_after = s.number("hold_after_s", d.hold_after_s, 0.01, 600.0)
     if hold_after < stale:
         raise s.error("hold_after_s", f"must be >= stale_after_s ({stale}), got {hold_after}")
-    camera = CameraFeedConfig(key, connect, listen, stale, hold_after, mode)
+    camera = CameraFeedConfig(key=key, connect=connect, listen=listen, stale_after_s=stale, hold_after_s=hold_after,
+                              mode=mode)
 
     s = root.sub("model", ["name", "weights", "seed", "setpoint", "threads"])
     weights = s.string("weights", "")
@@ -268,16 +270,22 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     if weights and not wpath.is_dir():
         raise s.error("weights", f"directory {str(wpath)!r} does not exist; give a directory of weights "
                                  "or leave it out for the shipped ones")
-    model = ModelConfig(s.choice("name", "M0", MODEL_NAMES), wpath, s.integer("seed", seed, 0, 2**32 - 1),
-                        s.choice("setpoint", "mean", SETPOINTS), s.integer("threads", 1, 1, 64))
+    d = ModelConfig
+    model = ModelConfig(name=s.choice("name", d.name, MODEL_NAMES), weights=wpath,
+                        seed=s.integer("seed", seed, 0, 2**32 - 1),
+                        setpoint=s.choice("setpoint", d.setpoint, SETPOINTS),
+                        threads=s.integer("threads", d.threads, 1, 64))
 
     s = root.sub("gating", ["std", "latent_dispersion", "action", "slow_factor", "hold_factor", "source"])
     std = s.numbers("std", list(Thresholds.std), length=4)
     if any(x <= 0 for x in std):
         raise s.error("std", f"must be 4 numbers > 0 (vx, vy, vz, yaw_rate), got {std!r}")
-    gating = Thresholds(tuple(std), s.number("latent_dispersion", 1.0, 1e-6, 1e6), s.choice("action", "slow", ACTIONS),
-                        s.number("slow_factor", 0.5, 0.01, 1.0), s.number("hold_factor", 2.0, 1.0, 100.0),
-                        s.choice("source", "total", SOURCES))
+    d = Thresholds
+    gating = Thresholds(std=tuple(std), latent_dispersion=s.number("latent_dispersion", d.latent_dispersion, 1e-6, 1e6),
+                        action=s.choice("action", d.action, ACTIONS),
+                        slow_factor=s.number("slow_factor", d.slow_factor, 0.01, 1.0),
+                        hold_factor=s.number("hold_factor", d.hold_factor, 1.0, 100.0),
+                        source=s.choice("source", d.source, SOURCES))
 
     s = root.sub("limits", ["max_gates", "max_duration_s", "vx", "vy", "vz", "yaw_rate", "altitude_m"])
     d = Limits()
@@ -286,24 +294,26 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     for c, (a, b) in zip(("vx", "vy", "vz", "yaw_rate"), bands):
         if a > 0 or b < 0:
             raise s.error(c, f"must contain 0 so that the vehicle can hover, got {[a, b]!r}")
-    limits = MissionLimits(s.integer("max_gates", 32, 1, 10000), s.number("max_duration_s", 120.0, 1.0, 86400.0),
-                           Limits(tuple(b[0] for b in bands), tuple(b[1] for b in bands),
-                                  _band(s, "altitude_m", d.altitude, 0.0, 500.0)))
+    limits = MissionLimits(max_gates=s.integer("max_gates", MissionLimits.max_gates, 1, 10000),
+                           max_duration_s=s.number("max_duration_s", MissionLimits.max_duration_s, 1.0, 86400.0),
+                           command=Limits(low=tuple(b[0] for b in bands), high=tuple(b[1] for b in bands),
+                                          altitude=_band(s, "altitude_m", d.altitude, 0.0, 500.0)))
 
     s = root.sub("failsafe", ["camera_lost", "uncertain", "uncertain_for_s", "mission_end", "pipeline_hover_s",
                               "pipeline_hold_s"])
-    failsafe = FailsafeConfig(s.choice("camera_lost", "hold", END_ACTIONS),
-                              s.choice("uncertain", "land", END_ACTIONS),
-                              s.number("uncertain_for_s", 3.0, 0.0, 600.0),
-                              s.choice("mission_end", "land", END_ACTIONS),
-                              s.number("pipeline_hover_s", 0.3, 0.05, 60.0),
-                              s.number("pipeline_hold_s", 0.8, 0.1, 60.0))
+    d = FailsafeConfig
+    failsafe = FailsafeConfig(camera_lost=s.choice("camera_lost", d.camera_lost, END_ACTIONS),
+                              uncertain=s.choice("uncertain", d.uncertain, END_ACTIONS),
+                              uncertain_for_s=s.number("uncertain_for_s", d.uncertain_for_s, 0.0, 600.0),
+                              mission_end=s.choice("mission_end", d.mission_end, END_ACTIONS),
+                              pipeline_hover_s=s.number("pipeline_hover_s", d.pipeline_hover_s, 0.05, 60.0),
+                              pipeline_hold_s=s.number("pipeline_hold_s", d.pipeline_hold_s, 0.1, 60.0))
     if failsafe.pipeline_hold_s <= failsafe.pipeline_hover_s:
         raise s.error("pipeline_hold_s", f"must be > pipeline_hover_s ({failsafe.pipeline_hover_s}), "
                                          f"got {failsafe.pipeline_hold_s}")
 
     s = root.sub("logging", ["rrd", "live_url", "app_id", "jpeg_quality"])
-    live = s.string("live_url", "")
+    live = s.string("live_url", LoggingConfig.live_url)
     if live and "://" not in live:
         raise s.error("live_url", f"must be a viewer URL like 'rerun+http://127.0.0.1:9876/proxy' or \"\", got {live!r}")
     app_id = s.string("app_id", LoggingConfig.app_id)
@@ -313,22 +323,25 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     if rrd and len(doc.get("vehicles") or ()) > 1 and "{vehicle}" not in rrd:
         raise s.error("rrd", f"must contain {{vehicle}} in a mission of several vehicles (each companion writes its "
                              f"own log), got {rrd!r}")
-    logging_ = LoggingConfig(rrd, live, app_id,
-                             s.integer("jpeg_quality", 80, 1, 100))
+    logging_ = LoggingConfig(rrd=rrd, live_url=live, app_id=app_id,
+                             jpeg_quality=s.integer("jpeg_quality", LoggingConfig.jpeg_quality, 1, 100))
 
     s = root.sub("lockstep", ["enabled", "ack_key"])
     clock = doc.get("clock", {})
     bridge_lockstep = isinstance(clock, dict) and clock.get("mode") == "lockstep"
-    lockstep = LockstepConfig(s.boolean("enabled", bridge_lockstep), s.string("ack_key", wire.ack_key(vehicle)))
+    lockstep = LockstepConfig(enabled=s.boolean("enabled", bridge_lockstep),
+                              ack_key=s.string("ack_key", wire.ack_key(vehicle)))
 
     dependability = dependability_from(root.sub("dependability", DEPENDABILITY_FIELDS), path, model.name)
 
     cam = doc.get("camera", {})            # the bridge's table (it validates it): the frame period we expect
-    rate = cam.get("rate_hz", 15.0) if isinstance(cam, dict) else 15.0
-    ok = isinstance(rate, (int, float)) and not isinstance(rate, bool) and 0.1 <= rate <= 240.0
-    period = 1.0 / rate if ok else 1.0 / 15.0
-    config = CompanionConfig(path, mission, vehicle, link, camera, model, gating, limits, failsafe, logging_, lockstep,
-                             dependability, period)
+    rate = cam.get("rate_hz", wire.CAMERA_RATE_HZ) if isinstance(cam, dict) else wire.CAMERA_RATE_HZ
+    lo, hi = wire.CAMERA_RATE_RANGE_HZ
+    ok = isinstance(rate, (int, float)) and not isinstance(rate, bool) and lo <= rate <= hi
+    period = 1.0 / (rate if ok else wire.CAMERA_RATE_HZ)      # a bad rate_hz: the bridge refuses the file
+    config = CompanionConfig(path=path, mission=mission, vehicle=vehicle, link=link, camera_feed=camera, model=model,
+                             gating=gating, limits=limits, failsafe=failsafe, logging=logging_, lockstep=lockstep,
+                             dependability=dependability, frame_period_s=period)
     try:                    # format the pattern as run does, with every field: '{time:x}' fails here, not in flight
         config.rrd_path(0.0)
     except (ValueError, KeyError, IndexError, AttributeError, TypeError) as e:
@@ -338,8 +351,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     return config
 
 
-DEPENDABILITY_FIELDS = ("enabled", "params_dir", "cautious_risk", "cautious_factor", "hover_risk", "search_p",
-                        "search_after_s", "search_yaw_rate", "failsafe_after_s", "failsafe_action", "unresponsive_p")
+DEPENDABILITY_FIELDS = tuple(f.name for f in fields(DependabilityConfig))     # the table's keys: read and written
 
 
 def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfig:
@@ -348,7 +360,7 @@ def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfi
     params_dir = s.string("params_dir", "")
     if params_dir and not Path(params_dir).is_absolute():
         params_dir = str((path.parent / params_dir).resolve())
-    kw = {"enabled": s.boolean("enabled", False), "params_dir": params_dir,
+    kw = {"enabled": s.boolean("enabled", d.enabled), "params_dir": params_dir,
           "failsafe_action": s.choice("failsafe_action", d.failsafe_action, END_ACTIONS)}
     for k in DEPENDABILITY_FIELDS:
         if k not in kw:
@@ -364,6 +376,14 @@ def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfi
 
 
 # -- writers: the tables load_config reads back into the same values (missions made by programs) ---------
+
+def failsafe_rules(f: FailsafeConfig, feed: CameraFeedConfig) -> dict:
+    """The mission pilot's failsafe rules (PilotRules' keywords) from a mission's [failsafe] and [camera_feed]:
+    the daemon's and a campaign's in-process trials'."""
+    return {"uncertain_action": f.uncertain, "uncertain_for_s": f.uncertain_for_s,
+            "camera_stale_s": feed.stale_after_s, "camera_lost_s": feed.hold_after_s,
+            "camera_lost_action": f.camera_lost, "mission_end_action": f.mission_end}
+
 
 def gating_table(t: Thresholds) -> dict:
     """The [gating] table of ``t``."""

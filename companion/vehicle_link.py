@@ -280,9 +280,6 @@ class VehicleLink:
         except OffboardError as e:
             raise LinkError(f"offboard stop failed: {e.result.name}") from None
 
-    def offboard_active(self) -> bool:
-        return bool(self._need().offboard.is_active())
-
     def _action(self, what: str, call) -> None:
         try:
             call(self._need().action)

@@ -9,8 +9,9 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
 - ``sim/<vehicle>/status``: JSON bridge status ``{"stamp_ns", "kind", "text"}``: kind ``"ready"`` once the links are
   open (stamp 0), ``"vehicle"`` for the autopilot's events (text e.g. ``"armed"``, ``"mode OFFBOARD"``).
 - ``companion/<vehicle>/status``: JSON daemon status ``{"stamp_ns", "kind", "text", ...}``: kind ``"phase"`` with
-  ``"phase"`` (the mission pilot's phase), ``"mission_end"`` with ``"reason"`` and ``"action"``, ``"flight_log"``
-  with ``"path"`` and ``"complete"`` once the .rrd is closed.
+  ``"phase"`` (the mission pilot's phase), ``"event"`` with ``"level"`` (each WARN or ERROR the daemon prints),
+  ``"mission_end"`` with ``"reason"`` and ``"action"``, ``"flight_log"`` with ``"path"`` and ``"complete"`` once
+  the .rrd is closed.
   Processes report to each other on these topics, never through parsed console output.
 - ``sim/<vehicle>/track``: JSON ground truth ``{"name", "gates": [{"center_ned", "yaw_rad", "inner_m", "outer_m"}],
   "camera": {"width", "height", "hfov_deg"}}``, the track and camera as the bridge renders them, published at start
@@ -167,6 +168,8 @@ MAX_JSON_DEPTH = 16                 # nesting of arrays / objects in any JSON me
 MAX_FRAME_SIDE = 4096               # px, width and height of a frame
 MAX_STRING = 4096                   # characters of a status text or a referee detail
 MAX_GATES = 10000                   # gates in a track message
+CAMERA_RATE_HZ = 15.0               # frames per second of sim time where a mission's [camera] rate_hz is not given
+CAMERA_RATE_RANGE_HZ = (0.1, 240.0)  # the rates a mission may give (the bridge refuses others)
 INT_RANGE = (0, 2**63)              # seq and stamp_ns: [0, 2**63)
 
 

@@ -335,14 +335,14 @@ def trajectory_difference(a: np.ndarray, b: np.ndarray, tol_s: float = 1e-3) -> 
 # -- pilots -----------------------------------------------------------------------------------------
 
 def flight_rules(track: Track, config: FlightConfig, thresholds: Thresholds | None = None,
-                 limits: Limits | None = None, setpoint: str = "mean", uncertain_action: str = "hold",
-                 uncertain_for_s: float = 3.0) -> PilotRules:
+                 limits: Limits | None = None, setpoint: str = "mean", **failsafe) -> PilotRules:
     """The companion's rules for an in-process trial: its take-off altitude, gates and duration (the trial's
-    time limit counts from arming, as the companion's max_duration_s counts from its first frame)."""
+    time limit counts from arming, as the companion's max_duration_s counts from its first frame); ``failsafe``:
+    PilotRules' failsafe keywords (companion.config.failsafe_rules), by default an uncertain pilot never ends it."""
     return PilotRules(thresholds if thresholds is not None else Thresholds(),
                       limits if limits is not None else Limits(), setpoint, takeoff_altitude(track, config),
-                      config.offboard_after_s, uncertain_action=uncertain_action, uncertain_for_s=uncertain_for_s,
-                      max_duration_s=config.time_limit_s, max_gates=config.max_gates)
+                      config.offboard_after_s, max_duration_s=config.time_limit_s, max_gates=config.max_gates,
+                      **{"uncertain_action": "hold", **failsafe})
 
 
 def model_pilot(model, rules: PilotRules, dependability=None) -> MissionPilot:

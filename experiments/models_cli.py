@@ -29,7 +29,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -243,11 +243,18 @@ def cmd_evaluate(args) -> int:
 
 
 def dependability_frames(data_dir: Path, cfg, weights: str = "") -> Path:
-    """Where the framework's flown frames are kept: named by the flights and the weights' digest (calibration
-    included), so other weights fly them again instead of fitting on another model's predictions."""
-    digest = hashlib.sha256(json.dumps(weights_digest(weights), sort_keys=True).encode()).hexdigest()[:12]
+    """Where the framework's flown frames are kept: named by the flights, the weights' digest (calibration
+    included) and a digest of everything else that decides the flights (every seed, the fault mix), so other
+    weights or settings fly them again instead of fitting on frames that are not theirs."""
+    from experiments.dependability import COLLECT_FAULTS
+
+    def digest(x) -> str:
+        return hashlib.sha256(json.dumps(x, sort_keys=True).encode()).hexdigest()[:12]
+
+    flights = {k: v for k, v in asdict(cfg).items() if k != "workers"} | {"faults": COLLECT_FAULTS}
     return data_dir / "dependability" / (f"frames_{cfg.model}_L{''.join(map(str, cfg.levels))}"
-                                         f"_s{cfg.seeds[0]}-{cfg.seeds[-1]}_t{cfg.trials}_w{digest}.npz")
+                                         f"_s{cfg.seeds[0]}-{cfg.seeds[-1]}_t{cfg.trials}"
+                                         f"_w{digest(weights_digest(weights))}_c{digest(flights)}.npz")
 
 
 def cmd_dependability(args) -> int:
@@ -270,7 +277,9 @@ def cmd_dependability(args) -> int:
         params, risk = dep.fit(data, cfg, args.out, str(frames.name))
         print(f"fitted monitors and risk network for {args.model} -> {args.out}")
         return 0
-    fw = load_framework(DependabilityConfig(params_dir=args.out), args.model, 1.0 / 15.0, (0.5, 10.0))
+    camp = dep.campaign_settings()                # the flights' own camera rate and altitude band
+    fw = load_framework(DependabilityConfig(params_dir=args.out), args.model, 1.0 / camp.flight.camera.rate_hz,
+                        camp.limits.altitude)
     threshold = args.threshold if args.threshold is not None else DependabilityConfig().hover_risk
     res = dep.evaluate(fw.monitors, fw.risk, data, threshold)
     res["tracks"] = {"levels": list(cfg.levels), "seeds": list(seeds), "trials": cfg.trials}

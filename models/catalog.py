@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 COMMANDS = ("vx", "vy", "vz", "yaw_rate")   # what every model predicts: body m/s and rad/s
+LATENT_DIM = 10                              # the CMVAE's latent z (networks.py), which predictions carry
 POLICIES = ("ensemble", "probabilistic", "deterministic")
 AS_TRAINED = (1.0,) * len(COMMANDS)          # variance_scale of a model without recalibration
 

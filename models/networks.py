@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-LATENT_DIM = 10
+from models.catalog import LATENT_DIM
 IMAGE_SIZE = 64
 COMMAND_DIM = 4
 DROPOUT_PLACES = ("trunk", "head")

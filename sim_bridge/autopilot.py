@@ -102,10 +102,6 @@ class Autopilot:
             return LandedState.LANDING
         return LandedState.IN_AIR
 
-    def stream_alive(self) -> bool:
-        """A setpoint came within the last 0.5 s of sim time (a stream faster than 2 Hz)."""
-        return self._offboard.alive(self.vehicle.time_s)
-
     @property
     def prearm_failures(self) -> list[str]:
         return self._commander.prearm_failures()

@@ -31,6 +31,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from companion import wire
 from companion.missionfile import MissionError, Section
 from sim_bridge.world import GATE_INNER_M, GATE_OUTER_M, Track, track_arrays
 
@@ -79,7 +80,7 @@ class CameraConfig:
     width: int = 64
     height: int = 64
     hfov_deg: float = 90.0
-    rate_hz: float = 15.0
+    rate_hz: float = wire.CAMERA_RATE_HZ
     randomization: Randomization | None = None
 
     def __post_init__(self):
@@ -89,8 +90,9 @@ class CameraConfig:
                 raise ValueError(f"camera {k} must be an integer in [{lo}, {hi}], got {v!r}")
         if not (isinstance(self.hfov_deg, (int, float)) and 10.0 <= self.hfov_deg <= 170.0):
             raise ValueError(f"camera hfov_deg must be in [10, 170], got {self.hfov_deg!r}")
-        if not (isinstance(self.rate_hz, (int, float)) and 0.0 < self.rate_hz <= 240.0):
-            raise ValueError(f"camera rate_hz must be in (0, 240], got {self.rate_hz!r}")
+        lo, hi = wire.CAMERA_RATE_RANGE_HZ
+        if not (isinstance(self.rate_hz, (int, float)) and lo <= self.rate_hz <= hi):
+            raise ValueError(f"camera rate_hz must be in [{lo:g}, {hi:g}], got {self.rate_hz!r}")
 
     @property
     def focal_px(self) -> float:
@@ -105,7 +107,7 @@ def camera_from_mission(section) -> CameraConfig:
     width = s.integer("width", 64, MIN_SIZE[0], MAX_SIZE[0])
     height = s.integer("height", 64, MIN_SIZE[1], MAX_SIZE[1])
     hfov = s.number("hfov_deg", 90.0, 10.0, 170.0)
-    rate = s.number("rate_hz", 15.0, 0.1, 240.0)
+    rate = s.number("rate_hz", wire.CAMERA_RATE_HZ, *wire.CAMERA_RATE_RANGE_HZ)
     rnd = None
     if "randomization" in s.table:
         flags = ("ground_colors", "sky_colors", "lighting", "gate_jitter", "blur", "noise", "per_frame")
@@ -396,11 +398,6 @@ class Renderer:
         for _, contours in self._gate_contours(p, r_nc):
             cv2.fillPoly(mask, contours, 255, cv2.LINE_8, _SHIFT)
         return mask > 0
-
-    def horizon_line(self, pos_ned, quat_wxyz) -> np.ndarray:
-        """Line l with l . (u, v, 1) > 0 below the horizon (rays pointing down)."""
-        _, r_nc = self._cam(pos_ned, quat_wxyz)
-        return self.K_inv.T @ r_nc[2]
 
     # --- looks ------------------------------------------------------------------------------------
 

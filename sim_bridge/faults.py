@@ -1,5 +1,7 @@
-"""Camera faults: seeded, time-windowed changes to the rendered frame (the shifts an out-of-distribution monitor
-must notice, and what fault campaigns inject).
+"""Faults a mission injects (its [faults] table; fault campaigns fly one case each): seeded and time-windowed
+camera faults, and world faults (a wind gust, MAVLink loss or latency, a moved gate), below.
+
+Camera faults change the rendered frame (the shifts an out-of-distribution monitor must notice) or its delivery:
 
 | kind | what the frame becomes |
 |---|---|

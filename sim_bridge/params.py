@@ -112,6 +112,3 @@ class Params:
 
     def names(self) -> list[str]:
         return [s.name for s in PARAM_SPECS]
-
-    def as_dict(self) -> dict[str, float]:
-        return dict(self._values)

@@ -35,12 +35,15 @@ from pathlib import Path
 
 import numpy as np
 
+from companion import wire
+from companion.gating import Limits
+from models.catalog import COMMANDS, LATENT_DIM
+
 MONITORS = ("ood", "latent", "no_gate", "several_gates", "aleatoric", "epistemic", "mutual_info", "multimodal",
             "system")
 CALIBRATED = ("ood", "latent", "aleatoric", "epistemic", "mutual_info", "multimodal")   # sigmoid of a score
 VIEWS = ("none", "one", "several")           # the gate-context classes (the paper's validation sub-sets)
-LATENT_DIM = 10
-N_COMMANDS = 4
+N_COMMANDS = len(COMMANDS)
 _VAR_FLOOR = 1e-8
 
 # The raw per-frame features: what data collection stores and the monitors read (one flat float vector).
@@ -268,8 +271,8 @@ class Monitors:
     """The fitted monitors; ``scores`` and ``probabilities`` also work on [N, FEATURES] arrays (fitting,
     evaluation), ``read`` is the per-frame call."""
 
-    def __init__(self, params: MonitorParams, camera_period_s: float = 1.0 / 15.0,
-                 altitude_band: tuple[float, float] = (0.5, 10.0)):
+    def __init__(self, params: MonitorParams, camera_period_s: float = 1.0 / wire.CAMERA_RATE_HZ,
+                 altitude_band: tuple[float, float] = Limits.altitude):
         self.params = params
         self.camera_period_s = float(camera_period_s)
         self.altitude_band = altitude_band
@@ -295,9 +298,9 @@ class Monitors:
         x = (view_inputs(features) - self._vm) / self._vs
         return softmax(x @ self._vw[:-1] + self._vw[-1])
 
-    def probabilities(self, features: np.ndarray, scores: dict | None = None) -> dict[str, np.ndarray]:
+    def probabilities(self, features: np.ndarray) -> dict[str, np.ndarray]:
         """Every monitor but "system" (which needs the system state)."""
-        s = self.scores(features) if scores is None else scores
+        s = self.scores(features)
         out = {k: self.params.calibration[k].p(s[k]) for k in CALIBRATED}
         view = self.view_probabilities(features)
         out["no_gate"], out["several_gates"] = view[..., 0], view[..., 2]

@@ -66,6 +66,9 @@ def structure():
     bn.add(gum.LabelizedVariable("gate_view", "gates in view", list(VIEWS)))
     for a, b in _ARCS:
         bn.addArc(a, b)
+    orphans = [f"m_{m}" for m in MONITORS if not bn.parents(f"m_{m}")]
+    if orphans:          # a root's table is the same in every state: its evidence would cancel out of assess()
+        raise RiskError(f"monitor nodes {orphans} have no parent in _ARCS: their verdicts would change nothing")
     return bn
 
 

@@ -1,8 +1,11 @@
 """A campaign's settings: the campaign file (missions/campaign.toml) read and validated, and the command
 line's overrides; errors name the file, the field and what is allowed.
 
-The file's [model] setpoint, [gating], [limits], [failsafe], [params], [camera] and [home] tables are a mission
-file's own (read by the companion's and the bridge's readers), so a trial's SITL mission is made from them.
+The file's [model] setpoint, [gating], [limits], [failsafe], [camera_feed] stale_after_s and hold_after_s,
+[params], [camera] and [home] tables are a mission file's own (read by the companion's and the bridge's readers),
+so a trial's SITL mission is made from them and its in-process pilot flies by them. What a campaign sets per
+trial itself (the companion's [link], [logging] and [lockstep], the model's name, weights and seed, the Zenoh
+endpoints) is refused in a campaign file, naming what sets it.
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Iterable
 
-from companion.config import load_config as load_companion
+from companion.config import CameraFeedConfig, FailsafeConfig, load_config as load_companion
 from companion.dependability import DependabilityConfig, framework_files, missing_files
 from companion.gating import Limits, Thresholds
 from companion.missionfile import MissionError, Section, load_toml
@@ -32,7 +35,20 @@ MODES = ("inprocess", "sitl")
 UNTRAINED = "untrained"
 MAX_THREADS = 64
 TABLES = ("campaign", "flight", "perturbation", "model", "gating", "limits", "failsafe", "params", "camera",
-          "home", "link", "camera_feed", "logging", "lockstep", "dependability", "faults")
+          "home", "camera_feed", "dependability", "faults")
+SET_PER_TRIAL = {      # mission-file fields a campaign sets itself for each trial: refused in its file
+    "link": "a trial's MAVLink link is set by the campaign (the take-off altitude is [flight] takeoff_altitude_m)",
+    "logging": "a SITL trial's flight log is kept in the results folder",
+    "lockstep": "SITL trials always fly in lockstep",
+    "model.name": "the models flown are [campaign] models",
+    "model.weights": "the weights are [campaign] weights",
+    "model.seed": "each trial's model seed comes from its track seed, level and trial",
+    "model.threads": "torch threads are [campaign] threads",
+    "camera_feed.key": "a trial's Zenoh keys are its vehicle's",
+    "camera_feed.connect": "a trial's Zenoh endpoints are chosen per trial",
+    "camera_feed.listen": "a trial's Zenoh endpoints are chosen per trial",
+    "camera_feed.mode": "a trial's companion is a Zenoh peer of its bridge",
+}
 NO_FAULT = "none"                         # a fault campaign's baseline: the same trials without a fault
 TOP_LEVEL = ("name", "vehicle", "seed")
 
@@ -56,7 +72,8 @@ class CampaignConfig:
     setpoint: str = "mean"
     thresholds: Thresholds | None = None
     limits: Limits | None = None
-    uncertain_for_s: float | None = 3.0   # companion failsafe.uncertain; None when it is "hold"
+    failsafe: FailsafeConfig = FailsafeConfig()        # the mission file's [failsafe] table
+    camera_feed: CameraFeedConfig = CameraFeedConfig()  # its [camera_feed] (only the stale and hold times used)
     threads: int = 1                      # torch threads per trial (the torch backend's samples differ with it)
     dependability: DependabilityConfig = DependabilityConfig()   # the mission file's [dependability] table
     engine: str = "local"                 # where trials run (experiments/pool.py ENGINES): not in the fingerprint
@@ -85,7 +102,9 @@ class CampaignConfig:
                 "perturbation": {"start_position_m": self.start_position_m, "start_yaw_deg": self.start_yaw_deg,
                                  "image_noise_std": self.image_noise_std},
                 "pipeline": {"setpoint": self.setpoint, "thresholds": asdict(self.thresholds),
-                             "limits": asdict(self.limits), "uncertain_for_s": self.uncertain_for_s,
+                             "limits": asdict(self.limits), "failsafe": asdict(self.failsafe),
+                             "camera_stale_s": self.camera_feed.stale_after_s,
+                             "camera_lost_s": self.camera_feed.hold_after_s,
                              "dependability": dependability_fingerprint(self.dependability)},
                 "fault": None if self.fault is None else {"name": self.fault[0], "start_s": self.fault_start_s,
                                                            **faults_table(self.fault[1])}}
@@ -159,10 +178,16 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     path = Path(path) if path else DEFAULT_CONFIG
     doc = load_toml(path)
     for key, value in doc.items():
+        if key in SET_PER_TRIAL:
+            raise MissionError(path, key, f"is not read from a campaign file: {SET_PER_TRIAL[key]}")
         if isinstance(value, dict) and key not in TABLES:
             raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}")
         if not isinstance(value, dict) and key not in TOP_LEVEL:
             raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
+        for field in value if isinstance(value, dict) else ():
+            if f"{key}.{field}" in SET_PER_TRIAL:
+                raise MissionError(path, f"{key}.{field}",
+                                   f"is not read from a campaign file: {SET_PER_TRIAL[f'{key}.{field}']}")
     top = Section(path, "", doc)
     c = top.sub("campaign", ("models", "levels", "seeds", "trials", "mode", "workers", "threads", "weights", "ece",
                              "out", "engine", "address"))
@@ -196,7 +221,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     except ValueError as e:
         raise c.error(*str(e).split(": ", 1)) from None
 
-    comp = load_companion(path, TABLES)                      # [model] [gating] [limits] [failsafe], validated
+    comp = load_companion(path, TABLES)          # [model] [gating] [limits] [failsafe] [camera_feed], validated
     f = top.sub("flight", ("takeoff_altitude_m", "offboard_after_s", "physics_hz", "time_limit_s"))
     takeoff = f.number("takeoff_altitude_m", 0.0, 0.0, 100.0)
     if 0.0 < takeoff < 0.5:
@@ -213,12 +238,16 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
                           offboard_after, comp.limits.max_gates, time_limit, params, home)
     pt = top.sub("perturbation", ("start_position_m", "start_yaw_deg", "image_noise_std"))
     faults = _fault_cases(top.sub("faults"))
+    d = CampaignConfig
     return CampaignConfig(
-        str(path), models, levels, seeds, trials, mode, workers, weights, ece, out, flight,
-        pt.number("start_position_m", 0.3, 0.0, 2.0), pt.number("start_yaw_deg", 5.0, 0.0, 45.0),
-        pt.number("image_noise_std", 4.0, 0.0, 100.0), comp.model.setpoint, comp.gating, comp.limits.command,
-        comp.failsafe.uncertain_for_s if comp.failsafe.uncertain != "hold" else None, threads, comp.dependability,
-        engine, address, faults)
+        path=str(path), models=models, levels=levels, seeds=seeds, trials=trials, mode=mode, workers=workers,
+        weights=weights, ece=ece, out=out, flight=flight,
+        start_position_m=pt.number("start_position_m", d.start_position_m, 0.0, 2.0),
+        start_yaw_deg=pt.number("start_yaw_deg", d.start_yaw_deg, 0.0, 45.0),
+        image_noise_std=pt.number("image_noise_std", d.image_noise_std, 0.0, 100.0),
+        setpoint=comp.model.setpoint, thresholds=comp.gating, limits=comp.limits.command, failsafe=comp.failsafe,
+        camera_feed=comp.camera_feed, threads=threads, dependability=comp.dependability, engine=engine,
+        address=address, faults=faults)
 
 
 def _fault_cases(sec: Section) -> tuple[tuple[str, FaultPlan], ...]:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import (FailsafeConfig, MissionLimits, dependability_table, failsafe_table, gating_table,
+from companion.config import (MissionLimits, dependability_table, failsafe_table, gating_table,
                               limits_table)
 from companion.missionfile import write_toml
 from companion.pilot import OFFBOARD_AFTER_S
@@ -57,8 +57,6 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
     (n, e, _), yaw = start_pose(track, pert)
     f = cfg.flight
     alt = f.takeoff_altitude_m if f.takeoff_altitude_m is not None else track.gates[0].height_m
-    failsafe = (FailsafeConfig(uncertain="land", uncertain_for_s=cfg.uncertain_for_s)
-                if cfg.uncertain_for_s is not None else FailsafeConfig(uncertain="hold"))
     doc = {
         "name": f"campaign-{model}-L{level}-s{seed}-t{trial}", "vehicle": SITL_VEHICLE, "seed": pert.seed,
         "home": asdict(f.home),
@@ -71,12 +69,13 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
         "camera": camera_table(noise_camera(f.camera, pert.image_noise_std)),
         "referee": {"max_gates": f.max_gates},
         "link": {"takeoff_altitude_m": alt},
-        "camera_feed": {"connect": [zenoh_listen]},
+        "camera_feed": {"connect": [zenoh_listen], "stale_after_s": cfg.camera_feed.stale_after_s,
+                        "hold_after_s": cfg.camera_feed.hold_after_s},
         "model": {"name": model if model != "expert" else "M0", "seed": pert.seed, "setpoint": cfg.setpoint,
                   "threads": cfg.threads},
         "gating": gating_table(cfg.thresholds),
         "limits": limits_table(MissionLimits(f.max_gates, f.time_limit_s, cfg.limits)),
-        "failsafe": failsafe_table(failsafe),
+        "failsafe": failsafe_table(cfg.failsafe),
         "lockstep": {"enabled": True},
         "dependability": dependability_table(cfg.dependability),
     }

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.dependability.risk import CRITICAL
-from companion.pilot import PilotRules
+from companion.config import failsafe_rules
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
 from experiments.inprocess import expert_pilot, flight_rules, fly_trial, model_pilot, perturbation
 from sim_bridge.faults import FaultPlan, seeded
@@ -77,9 +77,8 @@ def trial_pilot(cfg: CampaignConfig, model: str, level: int, seed: int, trial: i
     The one place a campaign makes a pilot."""
 
     track = trial_track(level, seed)
-    uncertain = ("land", cfg.uncertain_for_s) if cfg.uncertain_for_s is not None else (
-        "hold", PilotRules.uncertain_for_s)
-    rules = flight_rules(track, cfg.flight, cfg.thresholds, cfg.limits, cfg.setpoint, *uncertain)
+    rules = flight_rules(track, cfg.flight, cfg.thresholds, cfg.limits, cfg.setpoint,
+                         **failsafe_rules(cfg.failsafe, cfg.camera_feed))
     if model == "expert":
         return expert_pilot(track, rules)
     pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)

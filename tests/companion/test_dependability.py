@@ -78,6 +78,15 @@ def test_posterior_with_soft_evidence_matches_enumeration_and_pyagrum():
     assert got.total == max(got.risk.values())
 
 
+def test_a_monitor_left_out_of_the_arcs_is_refused_not_silently_ignored(monkeypatch):
+    from companion.dependability import risk
+
+    assert all(structure().parents(f"m_{m}") for m in MONITORS)
+    monkeypatch.setattr(risk, "_ARCS", [a for a in risk._ARCS if a[1] != "m_ood"])
+    with pytest.raises(risk.RiskError, match=r"\['m_ood'\] have no parent"):
+        structure()
+
+
 def test_unresponsive_posterior_by_hand():
     """Only the system monitor speaks (every other likelihood is [0.5, 0.5], which is no evidence):
     P(U | e) = 0.01 L1 / (0.01 L1 + 0.99 L0), L = P(e | U) with the analysis's 0.95 / 0.002."""

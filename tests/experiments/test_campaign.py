@@ -265,6 +265,33 @@ def test_sitl_mode_is_refused_and_its_trial_mission_matches_inprocess(tmp_path, 
     assert comp.model.threads == cfg.threads and comp.limits.max_duration_s == cfg.flight.time_limit_s
 
 
+def test_a_campaigns_failsafe_and_camera_timeouts_reach_both_modes_and_per_trial_fields_are_refused(tmp_path):
+    """[failsafe] and [camera_feed]'s stale/hold times are the companion's own: the in-process pilot flies by
+    them and the SITL trial's companion is given them; what the campaign sets per trial is refused, named."""
+    from companion.config import load_config
+
+    doc = {"campaign": {"models": ["M0"], "seeds": [900]},
+           "failsafe": {"camera_lost": "land", "uncertain": "hold", "mission_end": "hold"},
+           "camera_feed": {"stale_after_s": 0.25, "hold_after_s": 1.25}}
+    cfg = cp.load_campaign(write_mission(tmp_path / "c.toml", doc))
+    rules = cp.trial_pilot(cfg, "expert", 1, 900, 0).rules
+    assert (rules.camera_lost_action, rules.uncertain_action, rules.mission_end_action) == ("land", "hold", "hold")
+    assert (rules.camera_stale_s, rules.camera_lost_s) == (0.25, 1.25)
+    comp = load_config(write_mission(tmp_path / "trial.toml", cp.trial_mission(cfg, "M0", 1, 900, 0)))
+    assert comp.failsafe == cfg.failsafe and comp.pilot_rules().camera_lost_action == "land"
+    assert (comp.camera_feed.stale_after_s, comp.camera_feed.hold_after_s) == (0.25, 1.25)
+
+    for table, fields, why in (("link", {"takeoff_altitude_m": 3.0}, r"\[flight\] takeoff_altitude_m"),
+                               ("lockstep", {"enabled": False}, "always fly in lockstep"),
+                               ("logging", {"rrd": ""}, "results folder"),
+                               ("model", {"name": "M4"}, r"\[campaign\] models"),
+                               ("model", {"seed": 3}, "track seed"),
+                               ("camera_feed", {"connect": ["tcp/127.0.0.1:1"]}, "endpoints")):
+        name = table if table in ("link", "lockstep", "logging") else f"{table}.{next(iter(fields))}"
+        with pytest.raises(MissionError, match=rf"\[{name}\] is not read from a campaign file: .*{why}"):
+            cp.load_campaign(write_mission(tmp_path / "bad.toml", {**doc, table: fields}))
+
+
 def test_one_campaign_per_folder(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
@@ -341,6 +368,5 @@ def test_the_shipped_fault_campaign_names_every_fault_kind():
     assert next(iter(plans)) == "none" and not plans["none"] and cfg.dependability.enabled
     kinds = {f.kind for p in plans.values() for f in p.camera} | {f"link_{f.kind}" for p in plans.values()
                                                                      for f in p.link}
-    assert {"blackout", "freeze", "noise_burst", "occlusion", "dropped", "delayed", "link_loss",
-            "link_latency"} <= kinds and kinds - {"link_loss", "link_latency"} <= set(CAMERA_FAULTS)
+    assert kinds == set(CAMERA_FAULTS) | {"link_loss", "link_latency"}
     assert any(p.wind for p in plans.values()) and any(p.gates for p in plans.values())

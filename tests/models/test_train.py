@@ -188,7 +188,7 @@ def test_the_ece_table_says_which_models_fly_recalibrated(trained):
         evaluate.markdown_table(results)
 
 
-def test_dependability_frames_are_flown_again_for_other_weights_or_calibration(tmp_path):
+def test_dependability_frames_are_flown_again_for_other_weights_calibration_seeds_or_faults(tmp_path, monkeypatch):
     from experiments.dependability import CollectConfig
     from experiments.models_cli import dependability_frames
 
@@ -202,6 +202,11 @@ def test_dependability_frames_are_flown_again_for_other_weights_or_calibration(t
     paths.append(dependability_frames(tmp_path, CollectConfig(), str(w)))
     assert len(set(paths)) == 3 and all(p.name.startswith("frames_M0_L012_s100-111_t2_w") for p in paths)
     assert dependability_frames(tmp_path, CollectConfig(), str(w)) == paths[-1]
+    assert dependability_frames(tmp_path, CollectConfig(workers=7), str(w)) == paths[-1]   # not a setting of them
+    other = [CollectConfig(seeds=(100, 105, 111)), CollectConfig(fault_fraction=0.3)]
+    assert len({paths[-1], *(dependability_frames(tmp_path, c, str(w)) for c in other)}) == 3
+    monkeypatch.setattr("experiments.dependability.COLLECT_FAULTS", ("blackout",))
+    assert dependability_frames(tmp_path, CollectConfig(), str(w)) != paths[-1]
 
 
 def test_training_refuses_bad_data(tmp_path):
