@@ -29,10 +29,16 @@ class CameraFeed:
 
     ``expect_size`` (width, height) fixes the frame size; with ``lock_size`` and no expect_size the first
     accepted frame's size becomes the expected one (until ``reset()``), so a stream never changes size mid-flight.
+    When well-formed frames have been refused, with none accepted, for ``RESTART_AFTER_S``, they are a new stream
+    (a restarted bridge, or frames behind one stray message with a huge seq or another size): its size, sequence
+    and stamps start over, so one bad message cannot lock the camera out for the rest of a flight, while a lone
+    stray frame is still refused.
 
     ``on_frame``, when set, is called on Zenoh's thread right after a frame is accepted (it must not raise); a
     frame it does not take with ``latest()`` then wakes whoever waits in ``latest()`` or ``wait()``.
     """
+
+    RESTART_AFTER_S = 1.0       # wall s: under the camera-loss failsafe's default 2 s, over its 0.5 s hover
 
     def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None,
                  lock_size: bool = False, log_period_s: float = 5.0):
@@ -51,6 +57,7 @@ class CameraFeed:
         self._frame: tuple[wire.FrameHeader, np.ndarray] | None = None
         self._last: wire.FrameHeader | None = None
         self._last_arrival = 0.0
+        self._refused_since: float | None = None   # the first refusal since the last accepted frame
         self.on_frame: Callable[[], None] | None = None
         self._sub = session.declare_subscriber(key, self._on_sample)
 
@@ -85,25 +92,38 @@ class CameraFeed:
             self.rejects["wire"] += 1
             self.wire_rejects.error(e)
             return False
-        if self.expect_size is None and self._locked_size:
-            with self._cond:
-                if self.expect_size is None:
-                    self.expect_size = (header.width, header.height)
-                    log.info("camera frames are %dx%d", header.width, header.height)
-        if self.expect_size is not None and (header.width, header.height) != tuple(self.expect_size):
-            self._reject("size", f"{header.width}x{header.height}, expected {self.expect_size[0]}x{self.expect_size[1]}")
+        refused = self._accept(header, image)
+        last = self._last
+        resent = last is not None and (header.seq, header.stamp_ns) == (last.seq, last.stamp_ns)
+        if refused and not resent:          # a lockstep bridge re-sends its first frame until it is acked
+            now = time.monotonic()
+            self._refused_since = self._refused_since or now
+            if now - self._refused_since >= self.RESTART_AFTER_S:
+                log.warning("camera: frames refused for %.1f s, none accepted (%s): a new stream",
+                            now - self._refused_since, refused[1])
+                self.reset()
+                refused = self._accept(header, image)
+        if refused:
+            self._reject(*refused)
             return False
+        return True
+
+    def _accept(self, header: wire.FrameHeader, image: np.ndarray) -> tuple[str, str] | None:
+        """Make the frame the latest one, or (reason, detail) why not."""
         with self._cond:
+            if self.expect_size is None and self._locked_size:
+                self.expect_size = (header.width, header.height)
+                log.info("camera frames are %dx%d", header.width, header.height)
+            if self.expect_size is not None and (header.width, header.height) != tuple(self.expect_size):
+                return "size", f"{header.width}x{header.height}, expected {self.expect_size[0]}x{self.expect_size[1]}"
             last = self._last
             if last is not None and header.seq == 0 and last.seq > 0:      # a restarted bridge counts from 0
                 log.warning("camera stream restarted (seq 0 after %d)", last.seq)
                 last = None
             if last is not None and header.seq <= last.seq:
-                self._reject("seq", f"seq {header.seq} after {last.seq}")
-                return False
+                return "seq", f"seq {header.seq} after {last.seq}"
             if last is not None and header.stamp_ns <= last.stamp_ns:
-                self._reject("stamp", f"stamp_ns {header.stamp_ns} not after {last.stamp_ns}")
-                return False
+                return "stamp", f"stamp_ns {header.stamp_ns} not after {last.stamp_ns}"
             if last is not None:
                 self.frames_dropped += header.seq - last.seq - 1
             if self._frame is not None:
@@ -111,8 +131,9 @@ class CameraFeed:
             self._last = header
             self._frame = (header, image)
             self._last_arrival = time.monotonic()
+            self._refused_since = None
             self.frames_received += 1
-        return True
+        return None
 
     def latest(self, timeout_s: float = 0.0) -> tuple[wire.FrameHeader, np.ndarray] | None:
         """The newest frame not handed out yet, waiting up to timeout_s for one; None if none came."""
@@ -141,7 +162,7 @@ class CameraFeed:
     def reset(self) -> None:
         """Forget the sequence history, e.g. after the bridge restarted and counts from 0 again."""
         with self._cond:
-            self._last, self._frame = None, None
+            self._last, self._frame, self._refused_since = None, None, None
             if self._locked_size:
                 self.expect_size = None
 

@@ -35,6 +35,8 @@ def _check(args: argparse.Namespace) -> int:
         raise MissionError(config.path, "model.weights", str(e)) from None
     print(config.describe())
     print(f"# model {model.describe()}: weights in {config.model.weights} loaded and verified against their cards")
+    if config.log_problem():
+        print(f"companion: warning: {config.log_problem()}; run would fly without a log", file=sys.stderr)
     return 0
 
 
@@ -80,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
     if args.command is None:
-        p.print_help()
-        return 0
+        p.print_help(sys.stderr)
+        return 2
     try:
         return args.func(args)
     except MissionError as e:

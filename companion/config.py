@@ -7,6 +7,7 @@ the shared top-level fields `name`, `vehicle` and `seed` (the bridge validates t
 """
 from __future__ import annotations
 
+import os
 import string
 import time
 from dataclasses import dataclass, field, fields, replace
@@ -15,8 +16,8 @@ from pathlib import Path
 from companion import wire
 from companion.dependability import DependabilityConfig, DependabilityError, missing_files
 from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
-from companion.missionfile import (MissionError, Section, VehicleEntry, check_tables, endpoint_host, exposure_warning,
-                                   load_toml, vehicles_from_mission, with_port)
+from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
+                                   exposure_warning, load_toml, vehicles_from_mission, with_port)
 from companion.pilot import END_ACTIONS, PilotRules
 from models.catalog import MODEL_NAMES
 
@@ -106,6 +107,20 @@ class CompanionConfig:
         stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(time.time() if now is None else now))
         return Path(self.logging.rrd.format(mission=self.mission, time=stamp, vehicle=self.vehicle,
                                             model=self.model.name))
+
+    def log_problem(self) -> str:
+        """'' when the flight log's file can be made, else why not (run then flies without a log: a passenger)."""
+        path = self.rrd_path(0.0)
+        if path is None:
+            return ""
+        if path.is_dir():
+            return f"flight log {path}: is a directory"
+        folder = path.parent
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent                 # run makes the missing folders
+        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+            return f"flight log {path}: {folder} is not a writable folder"
+        return ""
 
     def exposure_warnings(self) -> list[str]:
         """A warning for each address this mission listens on that is not loopback ([link] url, camera_feed.listen)."""
@@ -225,7 +240,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     entry = _pick_vehicle(path, doc, vehicle)       # shared with the bridge: names the Zenoh keys
     vehicle = entry.name
     mission = root.string("name", path.stem)
-    seed = root.integer("seed", 0, 0, 2**32 - 1)
+    seed = root.integer("seed", 0, 0, MAX_SEED)
 
     s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m", "telemetry_hz"])
     url = s.string("url", LinkConfig.url)
@@ -244,8 +259,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
 
     s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s", "mode"])
     key = s.string("key", wire.camera_key(vehicle))
-    if not key or any(c in key for c in "*$#?") or key.startswith("/") or key.endswith("/"):
-        raise s.error("key", f"must be a plain Zenoh key expression without wildcards, got {key!r}")
+    if wire.key_problem(key):
+        raise s.error("key", wire.key_problem(key))
     connect = s.endpoints("connect", CameraFeedConfig.connect)
     listen = s.endpoints("listen", ())
     if not connect and not listen:
@@ -272,7 +287,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                                  "or leave it out for the shipped ones")
     d = ModelConfig
     model = ModelConfig(name=s.choice("name", d.name, MODEL_NAMES), weights=wpath,
-                        seed=s.integer("seed", seed, 0, 2**32 - 1),
+                        seed=s.integer("seed", seed, 0, MAX_SEED),
                         setpoint=s.choice("setpoint", d.setpoint, SETPOINTS),
                         threads=s.integer("threads", d.threads, 1, 64))
 
@@ -298,13 +313,18 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                            max_duration_s=s.number("max_duration_s", MissionLimits.max_duration_s, 1.0, 86400.0),
                            command=Limits(low=tuple(b[0] for b in bands), high=tuple(b[1] for b in bands),
                                           altitude=_band(s, "altitude_m", d.altitude, 0.0, 500.0)))
+    low, high = limits.command.altitude
+    if not low <= link.takeoff_altitude_m <= high:
+        raise root.sub("link").error("takeoff_altitude_m", f"must lie in [limits] altitude_m [{low}, {high}] "
+                                                           f"(the band offboard flight keeps), "
+                                                           f"got {link.takeoff_altitude_m}")
 
     s = root.sub("failsafe", ["camera_lost", "uncertain", "uncertain_for_s", "mission_end", "pipeline_hover_s",
                               "pipeline_hold_s"])
     d = FailsafeConfig
     failsafe = FailsafeConfig(camera_lost=s.choice("camera_lost", d.camera_lost, END_ACTIONS),
                               uncertain=s.choice("uncertain", d.uncertain, END_ACTIONS),
-                              uncertain_for_s=s.number("uncertain_for_s", d.uncertain_for_s, 0.0, 600.0),
+                              uncertain_for_s=s.number("uncertain_for_s", d.uncertain_for_s, 0.01, 600.0),
                               mission_end=s.choice("mission_end", d.mission_end, END_ACTIONS),
                               pipeline_hover_s=s.number("pipeline_hover_s", d.pipeline_hover_s, 0.05, 60.0),
                               pipeline_hold_s=s.number("pipeline_hold_s", d.pipeline_hold_s, 0.1, 60.0))
@@ -331,8 +351,15 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     bridge_lockstep = isinstance(clock, dict) and clock.get("mode") == "lockstep"
     lockstep = LockstepConfig(enabled=s.boolean("enabled", bridge_lockstep),
                               ack_key=s.string("ack_key", wire.ack_key(vehicle)))
+    if wire.key_problem(lockstep.ack_key):
+        raise s.error("ack_key", wire.key_problem(lockstep.ack_key))
 
     dependability = dependability_from(root.sub("dependability", DEPENDABILITY_FIELDS), path, model.name)
+    yaw_limit = min(-limits.command.low[3], limits.command.high[3])
+    if dependability.enabled and dependability.search_yaw_rate > yaw_limit:
+        raise root.sub("dependability").error(
+            "search_yaw_rate", f"must be within [limits] yaw_rate (+-{yaw_limit} rad/s: the search turns either "
+                               f"way), got {dependability.search_yaw_rate}")
 
     cam = doc.get("camera", {})            # the bridge's table (it validates it): the frame period we expect
     rate = cam.get("rate_hz", wire.CAMERA_RATE_HZ) if isinstance(cam, dict) else wire.CAMERA_RATE_HZ

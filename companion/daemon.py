@@ -43,6 +43,18 @@ NO_FRAME_WALL_S = 30.0        # wall time without any frame at the end before gi
 LANDING_MODES = ("LAND", "RETURN_TO_LAUNCH")   # MAVSDK flight modes in which a restarted daemon leaves the vehicle be
 
 Out = Callable[[str], None]
+MODE_WAIT_S = 3.0          # a restarted daemon waits this long for the flight mode of a vehicle in the air
+
+
+def _console(out: Out) -> Out:
+    """The console is a passenger too: a stdout that fails (a journal gone, a closed pipe) must not skip the safe
+    end of a flight or the close of its links."""
+    def write(text: str) -> None:
+        try:
+            out(text)
+        except (OSError, ValueError):       # ValueError: a closed file
+            pass
+    return write
 
 
 class DaemonError(RuntimeError):
@@ -97,21 +109,26 @@ class Bus:
 
         c = config.camera_feed
         self.session = wire.open_session(c.connect, c.listen, c.mode)
-        # The companion's config has no camera size: the first frame's size is the flight's, a change is a reject.
-        self.feed = CameraFeed(self.session, c.key, lock_size=True)
         self._lock = threading.Lock()
         self._events: list[dict] = []
         self.pose: dict | None = None
         self.track: wire.TrackInfo | None = None
         self.rejects = {k: wire.Rejects(f"{k} message", log.warning) for k in ("referee", "pose", "track")}
-        self._subs = [self.session.declare_subscriber(wire.referee_key(config.vehicle), self._on_referee),
-                      self.session.declare_subscriber(wire.pose_key(config.vehicle), self._on_pose),
-                      self.session.declare_subscriber(wire.track_key(config.vehicle), self._on_track)]
-        self._acks = (self.session.declare_publisher(config.lockstep.ack_key) if config.lockstep.enabled else None)
-        # held from before arming: a lockstep bridge then keeps its clock waiting for our acks
-        self._token = (self.session.liveliness().declare_token(wire.lockstep_token_key(config.vehicle))
-                       if config.lockstep.enabled else None)
-        self._status = self.session.declare_publisher(wire.companion_status_key(config.vehicle))
+        try:        # a session left open keeps the process from exiting: closed if any declaration fails
+            # The companion's config has no camera size: the first frame's size is the flight's, a change a reject.
+            self.feed = CameraFeed(self.session, c.key, lock_size=True)
+            self._subs = [self.session.declare_subscriber(wire.referee_key(config.vehicle), self._on_referee),
+                          self.session.declare_subscriber(wire.pose_key(config.vehicle), self._on_pose),
+                          self.session.declare_subscriber(wire.track_key(config.vehicle), self._on_track)]
+            self._acks = (self.session.declare_publisher(config.lockstep.ack_key) if config.lockstep.enabled
+                          else None)
+            # held from before arming: a lockstep bridge then keeps its clock waiting for our acks
+            self._token = (self.session.liveliness().declare_token(wire.lockstep_token_key(config.vehicle))
+                           if config.lockstep.enabled else None)
+            self._status = self.session.declare_publisher(wire.companion_status_key(config.vehicle))
+        except BaseException:
+            self.session.close()
+            raise
 
     # Zenoh's threads call these: each decodes with a total decoder, counts a reject, and never raises.
     def _on_referee(self, sample) -> None:
@@ -164,7 +181,7 @@ class Daemon:
     def __init__(self, config: CompanionConfig, model=None, out: Out | None = None, link_factory=None):
         self.config = config
         self.model = model
-        self.out = out or (lambda s: print(f"companion: {s}", flush=True))
+        self.out = _console(out or (lambda s: print(f"companion: {s}", flush=True)))
         self._link_factory = link_factory
         self.stop_requested = False
         self._commanded = False             # once the vehicle got a command, a signal must not abort mid-way
@@ -272,6 +289,7 @@ class Daemon:
         self.flog = FlightLog(path, cfg.logging.app_id, cfg.logging.live_url or None, cfg.logging.jpeg_quality,
                               on_error=self._log_failed, dependability=cfg.dependability.enabled)
         self.bus = Bus(cfg)
+        rules = cfg.pilot_rules()               # before the vehicle is touched: a bad rule must not wait until airborne
         factory = self._link_factory or VehicleLink
         self.link = factory(cfg.link.url, on_event=self.event, telemetry_hz=cfg.link.telemetry_hz)
         try:
@@ -284,6 +302,10 @@ class Daemon:
             self._commanded = True
             if in_air:
                 mode = self._landing_mode()
+                if mode == "UNKNOWN":             # it may be landing or returning: not ours to take over
+                    self.event(f"vehicle in the air, its flight mode unknown after {MODE_WAIT_S:g} s: not taking "
+                               "it over", "ERROR")
+                    return 1
                 if mode:
                     return self._resume_landing(mode)
                 self.event("vehicle already in the air: not arming, not taking off")
@@ -294,7 +316,6 @@ class Daemon:
                 self.link.takeoff(cfg.link.takeoff_altitude_m)
         except LinkError as e:
             raise DaemonError(str(e)) from None
-        rules = cfg.pilot_rules()
         f = cfg.failsafe
         if not cfg.lockstep.enabled:           # in lockstep the bridge's clock waits for each decision
             self.deadline = PipelineDeadline(f.pipeline_hover_s, f.pipeline_hold_s, self._deadline_hover,
@@ -305,10 +326,11 @@ class Daemon:
         return 0
 
     def _landing_mode(self) -> str:
-        """The vehicle's flight mode when it is landing or returning (a failsafe or a mission end), else ''."""
+        """The vehicle's flight mode when it is landing or returning (a failsafe or a mission end), "UNKNOWN" when
+        its mode did not arrive, else ''."""
         wait_for = getattr(self.link, "wait_for", None)
-        if wait_for is not None:
-            wait_for("flight_mode", 3.0)
+        if wait_for is not None and not wait_for("flight_mode", MODE_WAIT_S):
+            return "UNKNOWN"
         mode = self.link.telemetry().flight_mode
         return mode if mode in LANDING_MODES else ""
 

@@ -108,7 +108,8 @@ class Section:
     def number(self, key: str, default: float, lo: float = -math.inf, hi: float = math.inf) -> float:
         v = self.table.get(key, default)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.error(key, f"must be a finite number in [{lo}, {hi}], got {v!r}")
+            bounds = f" in [{lo}, {hi}]" if (lo, hi) != (-math.inf, math.inf) else ""
+            raise self.error(key, f"must be a finite number{bounds}, got {v!r}")
         if not lo <= v <= hi:
             raise self.error(key, f"must be in [{lo}, {hi}], got {v!r}")
         return float(v)
@@ -158,6 +159,7 @@ class Section:
         return [float(x) for x in v]
 
 
+MAX_SEED = 2**32 - 1             # the top-level seed both processes read (numpy's SeedSequence takes any)
 MAVLINK_BASE_PORT = 14540       # PX4 SITL: instance i's offboard API port is 14540 + i
 MAX_VEHICLES = 16
 

@@ -155,6 +155,8 @@ class MissionPilot:
         self.phase = Phase.HELD if resumed else Phase.TAKEOFF
         self._why_offboard = "resumed in the air" if resumed else "take-off done"
         self.t_first: float | None = None
+        self._t_last: float | None = None          # the last frame's time, on the pilot's own clock
+        self._t_shift = 0.0                        # added to frame stamps once a stream restarted behind them
         self._uncertain_since: float | None = None
         self._hover_sent = False
         self._link_was_up = True
@@ -171,6 +173,9 @@ class MissionPilot:
               flight_mode: str | None = None) -> Step:
         """Decide on one frame stamped ``t`` (sim s); altitude above home from telemetry (None: unknown);
         ``connected`` / ``flight_mode``: the link to the vehicle, to notice that it left offboard meanwhile."""
+        if self._t_last is not None and t + self._t_shift < self._t_last:
+            self._t_shift = self._t_last - t       # a restarted stream counts from 0 again: time goes on from here
+        t = self._t_last = t + self._t_shift       # so every timer (uncertain, duration, framework) keeps running
         if self.t_first is None:
             self.t_first = t
         events = list(self._check_link(connected, flight_mode))
@@ -204,6 +209,10 @@ class MissionPilot:
                 events.append((decision.text, "ERROR"))
             else:
                 decision = tick.decision
+                if tick.behaviour != "fly":         # its own setpoints (a search's turn) keep the mission's limits too
+                    lim = self.rules.limits
+                    decision = Decision(np.clip(decision.setpoint, lim.low, lim.high), decision.verdict,
+                                        decision.reasons)
                 if tick.started:
                     events.append((f"dependability: {tick.behaviour} ({decision.text})", "WARN"))
                 end = self._safe_stop(tick, events) or end

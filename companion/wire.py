@@ -49,6 +49,18 @@ def valid_vehicle_name(vehicle: str) -> bool:
     return bool(re.fullmatch(r"[A-Za-z0-9_-]+", vehicle))
 
 
+def key_problem(key: str) -> str:
+    """'' for a plain Zenoh key expression (what a subscriber may be given), else what is wrong with it: Zenoh
+    itself raises on an empty chunk (``a//b``) or a leading or trailing slash, mid-start."""
+    if not key:
+        return "must not be empty"
+    if any(c in key for c in "*$#?"):
+        return f"must be a plain Zenoh key expression without wildcards, got {key!r}"
+    if key.startswith("/") or key.endswith("/") or "//" in key:
+        return f"must be '/'-separated non-empty parts (no leading, trailing or double '/'), got {key!r}"
+    return ""
+
+
 def camera_key(vehicle: str) -> str:
     return f"sim/{vehicle}/camera/front"
 
@@ -98,6 +110,10 @@ def endpoint_problem(endpoint: object) -> str:
     if not sep or proto not in ZENOH_PROTOCOLS or not addr or '"' in endpoint or any(c.isspace() for c in endpoint):
         return (f"bad Zenoh endpoint {endpoint!r}; expected <protocol>/<address>, e.g. 'tcp/127.0.0.1:7447' "
                 f"(protocols: {', '.join(ZENOH_PROTOCOLS)})")
+    if proto in ("tcp", "udp", "quic", "tls", "ws"):
+        host, colon, port = addr.split("?", 1)[0].split("#", 1)[0].rpartition(":")   # before metadata, config
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            return f"bad Zenoh endpoint {endpoint!r}: expected HOST:PORT with a port in [0, 65535] after '{proto}/'"
     return ""
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -53,6 +54,16 @@ def _positive(text: str, least: int = 1) -> int:
 
 def _count(text: str) -> int:
     return _positive(text, 0)
+
+
+def _fraction(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}")
+    return x
 
 
 def _data_cfgs(args):
@@ -298,17 +309,17 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("what", choices=("perception", "control", "dagger", "subsets"),
                    help="dagger: D_c flights partly flown by --driver (shipped weights), labelled by the expert")
     g.add_argument("--driver", default="M4", help="dagger: the model that flies")
-    g.add_argument("--driver-p", type=float, default=0.5, help="dagger: fraction of segments it flies")
-    g.add_argument("--round", type=int, default=1, help="dagger: the round (each adds data_dir/control_dagger<N>)")
+    g.add_argument("--driver-p", type=_fraction, default=0.5, help="dagger: fraction of segments it flies")
+    g.add_argument("--round", type=_positive, default=1, help="dagger: the round (each adds data_dir/control_dagger<N>)")
     add_engine_arguments(g, note="; subsets are made in this process")
     t = sub.add_parser("train", help="train the CMVAE or the policies (resumable)")
     t.add_argument("what", choices=("perception", "control"))
-    t.add_argument("--epochs", type=int, default=None)
+    t.add_argument("--epochs", type=_positive, default=None)
     t.add_argument("--out", default=str(wt.DEFAULT_DIR), help="where weights and cards go")
     t.add_argument("--weights-dir", default=None,
                    help="control: where cmvae.pt is read (default --out); the refitted one goes to --out")
     t.add_argument("--ckpt-dir", default=None, help="default DATA_DIR/checkpoints")
-    t.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
+    t.add_argument("--threads", type=_positive, default=2, help="torch threads (1 on a busy machine)")
     for p in (g, t):
         p.add_argument("--count", type=_positive, default=None, help="images to generate")
         p.add_argument("--flight-count", type=_count, default=0,
@@ -325,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--weights-dir", default=None, help="the weights to calibrate; calibration.json goes there")
     c.add_argument("--count", type=_positive, default=None, help=f"calibration frames (default {CALIBRATION_FRAMES})")
     c.add_argument("--workers", type=_positive, default=None, help="generation processes")
-    c.add_argument("--seed", type=int, default=CALIBRATION_SEED, help="the calibration flights' seed stream")
+    c.add_argument("--seed", type=_count, default=CALIBRATION_SEED, help="the calibration flights' seed stream")
     d = sub.add_parser("dependability", help="fit / evaluate the runtime framework on validation flights")
     d.add_argument("what", choices=("fit", "evaluate"))
     d.add_argument("--model", default="M0")
@@ -341,12 +352,12 @@ def main(argv: list[str] | None = None) -> int:
     for p in (g, t, e, c, d):
         p.add_argument("--data-dir", default="data")
     for p in (g, t, e, d):
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--seed", type=_count, default=0)
     args = ap.parse_args(argv)
     try:
         return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate,
                 "calibrate": cmd_calibrate, "dependability": cmd_dependability}[args.cmd](args)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
+    except (ValueError, OSError, RuntimeError) as e:        # OSError: a path that is not a folder, unwritable...
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -116,11 +116,11 @@ def camera_from_mission(section) -> CameraConfig:
         if r.boolean("enabled", False):
             kw = {k: r.boolean(k, True) for k in flags}
             b = r.numbers("brightness", [0.6, 1.4], 2)
+            numbers = {"gate_jitter_std": r.number("gate_jitter_std", 30.0, 0.0, 100.0),
+                       "blur_sigma_max": r.number("blur_sigma_max", 1.0, 0.0, 100.0),
+                       "noise_std": r.number("noise_std", 6.0, 0.0, 100.0)}      # each names its own field
             try:
-                rnd = Randomization(**kw, brightness=(b[0], b[1]),
-                                    gate_jitter_std=r.number("gate_jitter_std", 30.0, 0.0, 100.0),
-                                    blur_sigma_max=r.number("blur_sigma_max", 1.0, 0.0, 100.0),
-                                    noise_std=r.number("noise_std", 6.0, 0.0, 100.0))
+                rnd = Randomization(**kw, brightness=(b[0], b[1]), **numbers)
             except ValueError as e:
                 raise MissionError(r.path, r.name, str(e)) from None
     return CameraConfig(width, height, hfov, rate, rnd)

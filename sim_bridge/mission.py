@@ -5,18 +5,20 @@ companion's (``[link]``, ``[model]``, ...), which the companion validates itself
 """
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from companion import wire
-from companion.missionfile import (MissionError, Section, VehicleEntry, check_tables, endpoint_host,
+from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
                                    exposure_warning, load_toml, vehicles_from_mission)
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
 TOP_LEVEL = ("name", "vehicle", "seed", "vehicles")
+MIN_START_GAP_M = 1.0       # two vehicles' starts: two F450s (0.45 m across) side by side, with room
 
 
 @dataclass(frozen=True)
@@ -87,11 +89,18 @@ class BridgeMission:
         return [w for w in out if w]
 
 
-def _host_port(sec: Section, key: str, default: tuple[str, int]) -> tuple[str, int]:
+def _host_port(sec: Section, key: str, default: tuple[str, int], least_port: int = 0) -> tuple[str, int]:
+    """A UDP 'host:port' that resolves (a bad one would fail every send of the flight, not the start)."""
+    import socket
+
     text = sec.string(key, f"{default[0]}:{default[1]}")
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise sec.error(key, f"must be 'host:port' with port 0-65535, got {text!r}")
+    if not sep or not host or not port.isdigit() or not least_port <= int(port) <= 65535:
+        raise sec.error(key, f"must be 'host:port' with port {least_port}-65535, got {text!r}")
+    try:
+        socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise sec.error(key, f"host {host!r} does not resolve ({e}), got {text!r}") from None
     return host, int(port)
 
 
@@ -115,9 +124,13 @@ def params_from_mission(sec: Section) -> dict[str, float]:
             raise sec.error(k, f"must be a number, got {v!r}")
         params[k] = float(v)
     try:
-        Params(params)
+        p = Params(params)
     except (KeyError, ValueError) as e:
         raise MissionError(sec.path, sec.name, str(e).strip("'\"")) from None
+    thrust = [p.get(k) for k in ("MPC_THR_MIN", "MPC_THR_HOVER", "MPC_THR_MAX")]
+    if not thrust[0] < thrust[1] < thrust[2]:
+        raise sec.error("MPC_THR_HOVER", f"collectives must rise: MPC_THR_MIN < MPC_THR_HOVER < MPC_THR_MAX, got "
+                                         f"{' / '.join(f'{x:g}' for x in thrust)}")
     return params
 
 
@@ -136,7 +149,8 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
                         c.number("physics_hz", 250.0, 250.0, 2000.0),
                         c.number("lockstep_timeout_s", 0.5, 0.01, 60.0))
     m = top.sub("mavlink", ["target", "bind"])
-    mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target), _host_port(m, "bind", MavlinkConfig.bind))
+    mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target, least_port=1),
+                        _host_port(m, "bind", MavlinkConfig.bind))
     params = params_from_mission(top.sub("params"))
     z = top.sub("zenoh", ["enabled", "listen", "connect", "mode"])
     zen = ZenohConfig(z.boolean("enabled", True), z.endpoints("listen", ZenohConfig.listen),
@@ -155,11 +169,19 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
         except ValueError as e:
             raise MissionError(path, name, str(e)) from None
     vehicles = vehicles_from_mission(path, doc, default_port=mav.target[1])
+    starts = []
     for i, v in enumerate(vehicles):
         if v.first_gate >= len(tables["track"]):
             raise MissionError(path, f"vehicles[{i}].first_gate", f"must be a gate of the track (0-"
                                                                   f"{len(tables['track']) - 1}), got {v.first_gate}")
-    seed = top.integer("seed", 0, 0)
+        here = tables["track"].starting_at(v.first_gate, v.start).start_ned
+        for j, there in enumerate(starts):
+            gap = math.dist(here[:2], there[:2])
+            if gap < MIN_START_GAP_M:
+                raise MissionError(path, f"vehicles[{i}]", f"starts {gap:.2f} m from {vehicles[j].name} (at least "
+                                                           f"{MIN_START_GAP_M:g} m apart: give one another start)")
+        starts.append(here)
+    seed = top.integer("seed", 0, 0, MAX_SEED)
     faults = faults_from_mission(top.sub("faults"), seed)
     try:
         FlightFaults(faults, tables["track"])

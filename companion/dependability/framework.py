@@ -8,7 +8,7 @@ by ``python -m models dependability``); ``Dependability.tick`` is the per-frame 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -76,8 +76,7 @@ class DependabilityConfig:
                                      f"got {self.failsafe_action!r}", "failsafe_action")
 
     def tree_params(self) -> TreeParams:
-        return TreeParams(self.cautious_risk, self.cautious_factor, self.hover_risk, self.search_p,
-                          self.search_after_s, self.search_yaw_rate, self.failsafe_after_s, self.unresponsive_p)
+        return TreeParams(**{f.name: getattr(self, f.name) for f in fields(TreeParams)})
 
 
 def missing_files(config: DependabilityConfig, model: str) -> str:

@@ -34,6 +34,7 @@ LEVELS = {0: "circle", 1: "level1", 2: "level2"}
 MODES = ("inprocess", "sitl")
 UNTRAINED = "untrained"
 MAX_THREADS = 64
+MAX_SEED, MAX_TRIALS, MAX_WORKERS = 2**31 - 1, 1000, 256    # the file's bounds and the command line's
 TABLES = ("campaign", "flight", "perturbation", "model", "gating", "limits", "failsafe", "params", "camera",
           "home", "camera_feed", "dependability", "faults")
 SET_PER_TRIAL = {      # mission-file fields a campaign sets itself for each trial: refused in its file
@@ -199,10 +200,10 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     except ValueError as e:
         raise c.error("models", str(e).split(": ", 1)[1]) from None
     levels = _int_list(c, "levels", CampaignConfig.levels, 0, 2)
-    seeds = _int_list(c, "seeds", CampaignConfig.seeds, 0, 2**31 - 1)
-    trials = c.integer("trials", CampaignConfig.trials, 1, 1000)
+    seeds = _int_list(c, "seeds", CampaignConfig.seeds, 0, MAX_SEED)
+    trials = c.integer("trials", CampaignConfig.trials, 1, MAX_TRIALS)
     mode = c.choice("mode", CampaignConfig.mode, MODES)
-    workers = c.integer("workers", CampaignConfig.workers, 0, 256)
+    workers = c.integer("workers", CampaignConfig.workers, 0, MAX_WORKERS)
     threads = c.integer("threads", CampaignConfig.threads, 1, MAX_THREADS)
     weights = c.string("weights", "")
     if weights and weights != UNTRAINED:
@@ -214,6 +215,8 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         weights = str(wp)
     ece = c.string("ece", "")
     out = c.string("out", CampaignConfig.out)
+    if not out.strip():
+        raise c.error("out", "must name a results folder")
     engine = c.choice("engine", CampaignConfig.engine, ENGINES)
     address = c.string("address", CampaignConfig.address)
     try:
@@ -226,6 +229,10 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     takeoff = f.number("takeoff_altitude_m", 0.0, 0.0, 100.0)
     if 0.0 < takeoff < 0.5:
         raise f.error("takeoff_altitude_m", f"must be 0 (the first gate's height) or in [0.5, 100] m, got {takeoff}")
+    low, high = comp.limits.command.altitude
+    if takeoff and not low <= takeoff <= high:
+        raise f.error("takeoff_altitude_m", f"must lie in [limits] altitude_m [{low}, {high}] (the band offboard "
+                                            f"flight keeps), got {takeoff}")
     offboard_after = f.number("offboard_after_s", 6.0, 1.0, 60.0)
     time_limit = f.number("time_limit_s", offboard_after + comp.limits.max_duration_s, offboard_after + 1.0, 86400.0)
     params = params_from_mission(top.sub("params"))
@@ -237,7 +244,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     flight = FlightConfig(f.number("physics_hz", 250.0, 250.0, 2000.0), camera, takeoff or None,
                           offboard_after, comp.limits.max_gates, time_limit, params, home)
     pt = top.sub("perturbation", ("start_position_m", "start_yaw_deg", "image_noise_std"))
-    faults = _fault_cases(top.sub("faults"))
+    faults = _fault_cases(top.sub("faults"), time_limit)
     d = CampaignConfig
     return CampaignConfig(
         path=str(path), models=models, levels=levels, seeds=seeds, trials=trials, mode=mode, workers=workers,
@@ -250,9 +257,10 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         address=address, faults=faults)
 
 
-def _fault_cases(sec: Section) -> tuple[tuple[str, FaultPlan], ...]:
+def _fault_cases(sec: Section, time_limit_s: float) -> tuple[tuple[str, FaultPlan], ...]:
     """[faults.NAME] tables, each a mission's [faults] table (camera, wind, gate, link lists): a fault campaign
-    flies every trial once per case; [faults.none] (empty) is the baseline. Seeded per trial when flown."""
+    flies every trial once per case; [faults.none] (empty) is the baseline. Seeded per trial when flown. A fault
+    that starts after the trials' time limit would never fire and read as survived: refused."""
     cases = []
     track = make_track(LEVELS[0])                  # every level's tracks have as many gates
     for name, table in sec.table.items():
@@ -267,6 +275,12 @@ def _fault_cases(sec: Section) -> tuple[tuple[str, FaultPlan], ...]:
             raise sec.error(f"{name}.gate", str(e)) from None
         if name == NO_FAULT and plan:
             raise sec.error(name, f"[faults.{NO_FAULT}] is the baseline: it must be empty")
+        groups = {"camera": plan.camera, "wind": plan.wind, "gate": plan.gates, "link": plan.link}
+        late = [f"{kind}[{i}]" for kind, group in groups.items() for i, f in enumerate(group)
+                if f.start_s >= time_limit_s]
+        if late:
+            raise sec.error(f"{name}.{late[0]}", f"starts at or after the trials' time limit ({time_limit_s:g} s "
+                                                 "from arming, [flight] time_limit_s): it would never fire")
         cases.append((name, plan))
     return tuple(cases)
 
@@ -282,18 +296,18 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
             raise ValueError(f"--levels: each of {sorted(LEVELS)} at most once, got {args.levels}")
         kw["levels"] = tuple(args.levels)
     if args.seeds is not None:
-        if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
-            raise ValueError(f"--seeds: distinct non-negative integers, got {args.seeds}")
+        if any(not 0 <= s <= MAX_SEED for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
+            raise ValueError(f"--seeds: distinct integers in [0, {MAX_SEED}], got {args.seeds}")
         kw["seeds"] = tuple(args.seeds)
     if args.trials is not None:
-        if args.trials < 1:
-            raise ValueError(f"--trials must be >= 1, got {args.trials}")
+        if not 1 <= args.trials <= MAX_TRIALS:
+            raise ValueError(f"--trials must be in [1, {MAX_TRIALS}], got {args.trials}")
         kw["trials"] = args.trials
     if args.mode is not None:
         kw["mode"] = args.mode
     if args.workers is not None:
-        if args.workers < 0:
-            raise ValueError(f"--workers must be >= 0 (0: one per core), got {args.workers}")
+        if not 0 <= args.workers <= MAX_WORKERS:
+            raise ValueError(f"--workers must be in [0, {MAX_WORKERS}] (0: one per core), got {args.workers}")
         kw["workers"] = args.workers
     if args.weights is not None:
         if args.weights and args.weights != UNTRAINED and not Path(args.weights).is_dir():
@@ -302,6 +316,8 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
     if args.ece is not None:
         kw["ece"] = args.ece
     if args.out is not None:
+        if not args.out.strip():
+            raise ValueError("--out must name a results folder, got ''")
         kw["out"] = args.out
     if getattr(args, "dependability", None) is not None:
         kw["dependability"] = replace(cfg.dependability, enabled=args.dependability == "on")

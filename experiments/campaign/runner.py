@@ -124,6 +124,8 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
         from experiments.campaign.sitl import check_sitl
 
         check_sitl(cfg)                             # what SITL cannot fly is refused before flying
+    for m in sorted(set(cfg.models) - {"expert"}):
+        navigation_model(m, cfg.weights)            # missing weights: one clear line, before any folder is made
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -172,8 +174,6 @@ def _run_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
     done = {_row_key(r) for r in rows}
     keys = trial_keys(cfg)
     todo = [k for k in keys if k not in done]
-    for m in {k[0] for k in todo} - {"expert"}:
-        navigation_model(m, cfg.weights)            # fail here, in one clear line, when weights are missing
     n_workers = workers_for(cfg, len(todo))
     if n_workers == 1:
         set_threads(cfg.threads)                    # the trials run here, as a worker would run them

@@ -148,6 +148,40 @@ def test_a_restarted_bridge_is_followed(feed):
     assert f.latest(1.0)[0].seq == 1 and not f.rejects
 
 
+def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
+    """A frame with a huge seq, or a first frame of another size, would have every real frame after it refused
+    for the rest of the flight; once nothing was accepted for RESTART_AFTER_S, the real frames are a new stream."""
+    monkeypatch.setattr(CameraFeed, "RESTART_AFTER_S", 0.3)
+    pub, sub = sessions
+    f = CameraFeed(sub, KEY, lock_size=True)
+    publisher = pub.declare_publisher(KEY)
+    try:
+        seq = 1
+        while f.latest(0.05) is None:                       # the subscription reached the publisher
+            send(publisher, seq, image(seq))
+            seq += 1
+        send(publisher, 2**63 - 1, image(0), stamp_ns=10**17)  # stray: the newest seq there can be
+        assert f.latest(2.0)[0].seq == 2**63 - 1
+        t0 = time.monotonic()
+        while f.latest(0.0) is None and time.monotonic() - t0 < 3.0:
+            seq += 1
+            send(publisher, seq, image(seq), stamp_ns=10**18 + seq)
+            time.sleep(0.05)
+        assert f.rejects["seq"] >= 3 and 0.3 <= time.monotonic() - t0 < 1.5     # refused, then taken up
+        f.reset()
+        send(publisher, seq + 1, image(1, w=2, h=2), stamp_ns=10**17)   # stray first frame of another size
+        assert f.latest(2.0)[0].width == 2
+        t0 = time.monotonic()
+        while f.latest(0.0) is None and time.monotonic() - t0 < 3.0:
+            seq += 2
+            send(publisher, seq, image(seq), stamp_ns=10**18 + seq)
+            time.sleep(0.05)
+        assert f.rejects["size"] >= 3 and f.expect_size == (8, 6)
+    finally:
+        publisher.undeclare()
+        f.close()
+
+
 def test_on_frame_runs_on_delivery_and_a_frame_it_leaves_wakes_the_waiter(feed):
     """The lockstep daemon handles a frame on Zenoh's thread as it arrives; one it leaves (the loop was busy)
     must still reach whoever waits in latest(), and rejected frames never call it."""

@@ -120,6 +120,12 @@ enabled = true
     ("[camera_feed]\nconnect = ['127.0.0.1:7447']", "camera_feed.connect", "tcp/127.0.0.1:7447"),
     ("[camera_feed]\nconnect = []", "camera_feed.connect", "at least one endpoint"),
     ("[camera_feed]\nkey = 'sim/**'", "camera_feed.key", "without wildcards"),
+    ("[camera_feed]\nkey = 'sim//camera'", "camera_feed.key", "no leading, trailing or double '/'"),
+    ("[camera_feed]\nconnect = ['tcp/127.0.0.1:99999']", "camera_feed.connect", "port in [0, 65535]"),
+    ("[lockstep]\nack_key = 'companion/f450/ack/'", "lockstep.ack_key", "no leading, trailing or double '/'"),
+    ("[failsafe]\nuncertain_for_s = 0", "failsafe.uncertain_for_s", "[0.01, 600.0]"),
+    ("[link]\ntakeoff_altitude_m = 20\n[limits]\naltitude_m = [0.5, 10.0]", "link.takeoff_altitude_m",
+     "[limits] altitude_m [0.5, 10.0]"),
     ("[camera_feed]\nmode = 'client'\nlisten = ['tcp/127.0.0.1:7000']", "camera_feed.mode", "listen = []"),
     ("[camera_feed]\nmode = 'router'", "camera_feed.mode", "peer, client"),
     ("[camera_feed]\nstale_after_s = 1.0\nhold_after_s = 0.5", "camera_feed.hold_after_s", ">= stale_after_s"),
@@ -228,3 +234,14 @@ def test_check_refuses_what_run_would_refuse(tmp_path, capsys):
     assert cli.main(["check", "--mission", str(p)]) == 2
     err = capsys.readouterr().err
     assert "deterministic.json" in err and "not UTF-8" in err, err
+
+
+def test_a_flight_log_path_that_cannot_be_written_is_named_before_the_flight(tmp_path):
+    """run flies on without its log (a passenger); check says so first, naming the path and why."""
+    (tmp_path / "file").write_text("")
+    (tmp_path / "folder.rrd").mkdir()
+    assert load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/new/a.rrd'\n")).log_problem() == ""
+    assert load_config(mission(tmp_path, "[logging]\nrrd = ''\n")).log_problem() == ""
+    assert "is a directory" in load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/folder.rrd'\n")).log_problem()
+    under_a_file = load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/file/x/a.rrd'\n")).log_problem()
+    assert f"{tmp_path}/file is not a writable folder" in under_a_file

@@ -73,3 +73,56 @@ def test_restart_in_the_air_otherwise_still_resumes(config):
     assert d.run() == 0, out
     assert "vehicle already in the air: not arming, not taking off" in "\n".join(out)
     assert d.pilot is not None and "arm" not in link.calls and "takeoff" not in link.calls
+
+
+def test_a_console_that_fails_mid_flight_does_not_skip_the_safe_end(config):
+    """stdout gone (a journal stopped, a pipe closed) while offboard: the error is still handled, offboard
+    stopped and the links closed (a raising print left the vehicle in offboard and the process hung)."""
+    link = FakeLink("HOLD")
+
+    def out(text):
+        if d.offboard:
+            raise BrokenPipeError(32, "Broken pipe")
+
+    def fly():
+        d.offboard = True
+        raise RuntimeError("a bug mid-flight")
+
+    d = daemon.Daemon(config, model=object(), out=out, link_factory=link)
+    d._fly = fly
+    assert d.run() == 1
+    assert "stop_offboard" in link.calls and link.calls[-1] == "close", link.calls
+
+
+def test_a_zenoh_declaration_that_fails_at_start_does_not_leave_the_process_hanging(config, tmp_path):
+    """The session was left open when a declaration after it raised: `companion run` printed its error and
+    then never exited (systemd's stop timeout, or forever under a plain shell)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "start.py"
+    script.write_text(f"""
+import dataclasses, sys
+sys.path[:0] = [{str(Path(__file__).resolve().parents[2])!r}, {str(Path(__file__).resolve().parent)!r}]
+from companion import daemon
+from companion.config import load_config
+from test_daemon_restart import FakeLink
+cfg = load_config({str(config.path)!r})
+cfg = dataclasses.replace(cfg, lockstep=dataclasses.replace(cfg.lockstep, enabled=True, ack_key="bad/"))
+d = daemon.Daemon(cfg, model=object(), out=print, link_factory=FakeLink("HOLD"))
+print("rc", d.run())
+""")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "rc 1" in r.stdout and "Invalid Key Expr" in r.stdout, r.stdout + r.stderr
+
+
+def test_restart_in_the_air_with_the_flight_mode_unknown_leaves_the_vehicle_be(config):
+    """No flight mode within MODE_WAIT_S: it may be landing or returning, so the daemon neither resumes offboard
+    (the mode read as UNKNOWN, i.e. not landing, did before) nor commands anything; exit 1 (systemd retries)."""
+    link, out = FakeLink("UNKNOWN"), []
+    link.wait_for = lambda what, timeout_s: False
+    d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
+    assert d.run() == 1
+    assert link.calls == ["connect", "wait_healthy", "close"], link.calls
+    assert "flight mode unknown" in "\n".join(out)

@@ -16,7 +16,7 @@ from companion.dependability.framework import Dependability
 from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, CameraCheck, MonitorParams, Monitors,
                                               Readout, SystemState, fit_monitors, multimodality)
 from companion.dependability.risk import CRITICAL, HAZARD_NODE, HAZARDS, LEARNED, RiskModel, learn_network, structure
-from companion.gating import Decision
+from companion.gating import Decision, Limits
 from companion.missionfile import MissionError
 from companion.pilot import Command, MissionPilot, Phase, PilotRules
 
@@ -360,6 +360,23 @@ def test_mission_pilot_ends_in_a_safe_stop_when_the_framework_says_so():
     end = next(s.end for s in steps if s.end is not None)
     assert end.reason == "safe_stop" and end.action == "land"
     assert pilot.phase is Phase.ENDED
+
+
+class GateLost(FixedMonitors):
+    def read(self, prediction, system):
+        return readout(no_gate=0.99)
+
+
+def test_the_frameworks_own_setpoints_keep_the_missions_limits():
+    """A search turns at search_yaw_rate (0.4 rad/s here); a mission that allows 0.2 rad/s gets 0.2."""
+    fw = Dependability(CFG, GateLost(), FixedRisk([0.0] * 40))
+    rules = PilotRules(offboard_after_s=0.1, takeoff_altitude_m=1.0,
+                       limits=Limits((-1.0, -3.0, -3.0, -0.2), (7.0, 3.0, 3.0, 0.2)))
+    pilot = MissionPilot(rules, lambda img, alt: (Decision(SP.copy(), "pass"), None), dependability=fw)
+    rng = np.random.default_rng(0)                  # a sound camera: frames that are neither black nor frozen
+    steps = [pilot.frame(rng.integers(0, 256, (64, 64, 3), np.uint8), i / 10.0, 1.0) for i in range(20)]
+    searching = [s for s in steps if s.dependability is not None and s.dependability.behaviour == "search"]
+    assert searching and all(s.setpoint == [0.0, 0.0, 0.0, pytest.approx(0.2)] for s in searching)
 
 
 # -- the [dependability] table --------------------------------------------------------------------------

@@ -69,6 +69,23 @@ def test_takeoff_that_never_climbs_fails_with_the_altitude():
         p.frame(IMAGE, TAKEOFF_TIMEOUT_S, 0.3)
 
 
+def test_a_stream_that_restarts_at_time_zero_keeps_every_timer_running():
+    """A restarted bridge stamps its frames from 0 again: the pilot's clock goes on, so an uncertain pilot still
+    ends the mission after uncertain_for_s and max_duration_s still counts (negative elapsed times kept both off)."""
+    script = Script()
+    p = MissionPilot(PilotRules(uncertain_action="land", uncertain_for_s=0.95), script)
+    t = airborne(p)
+    script.decision = HOLD
+    assert p.frame(IMAGE, t + 0.5, 2.5).end is None                       # uncertain from here
+    ends = [p.frame(IMAGE, k / 10, 2.5).end for k in range(15)]           # the stream restarted
+    first = next(i for i, e in enumerate(ends) if e is not None)
+    assert first == 10 and ends[first].reason == "uncertain"
+    long = MissionPilot(PilotRules(max_duration_s=20.0), Script())
+    t = airborne(long)
+    ends = [long.frame(IMAGE, k / 10, 2.5).end for k in range(0, 250)]
+    assert next(i for i, e in enumerate(ends) if e is not None) == pytest.approx(10 * (20.0 - t), abs=1)
+
+
 def test_uncertain_for_long_enough_ends_the_mission_with_its_action():
     script = Script()
     p = MissionPilot(PilotRules(uncertain_action="land", uncertain_for_s=1.0), script)

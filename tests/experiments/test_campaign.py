@@ -222,6 +222,19 @@ def test_config_errors_name_the_field(tmp_path):
         cp.config_from_args(parser.parse_args(["--models", "M7"]))
     with pytest.raises(ValueError, match="--levels"):
         cp.config_from_args(parser.parse_args(["--levels", "1", "1"]))
+    for argv, match in ((["--seeds", "3000000000"], r"--seeds: distinct integers in \[0, 2147483647\]"),
+                        (["--trials", "100000000"], r"--trials must be in \[1, 1000\]"),
+                        (["--workers", "100000"], r"--workers must be in \[0, 256\]"),
+                        (["--out", ""], "--out must name a results folder")):
+        with pytest.raises(ValueError, match=match):
+            cp.config_from_args(parser.parse_args(argv))
+    with pytest.raises(MissionError, match=r"\[campaign.out\] must name a results folder"):
+        cp.load_campaign(bad({"campaign": {"out": " "}}))
+    with pytest.raises(MissionError, match=r"\[flight.takeoff_altitude_m\] must lie in \[limits\] altitude_m"):
+        cp.load_campaign(bad({"flight": {"takeoff_altitude_m": 90.0}}))
+    late = {"faults": {"late": {"camera": [{"kind": "blackout", "start_s": 500.0, "duration_s": 1.0}]}}}
+    with pytest.raises(MissionError, match=r"\[faults.late.camera\[0\]\] starts at or after .* never fire"):
+        cp.load_campaign(bad(late))
 
 
 def test_missing_weights_fail_before_flying(tmp_path, capsys):
@@ -230,7 +243,7 @@ def test_missing_weights_fail_before_flying(tmp_path, capsys):
     cfg = tiny(tmp_path, models=["M0"], weights=str(empty))
     assert cp.main(["--config", cfg, "--no-progress"]) == 2
     assert "weights file missing" in capsys.readouterr().err
-    assert not (tmp_path / "out" / "trials.csv").read_text().strip().count("\n")   # header only
+    assert not (tmp_path / "out").exists()                      # refused before any results folder was made
 
 
 def test_a_results_folder_that_cannot_be_made_fails_before_flying_with_its_name(tmp_path, capsys):

@@ -291,3 +291,25 @@ def test_train_control_writes_the_refitted_cmvae_beside_the_policies(trained, tm
     assert card["kind"] == "cmvae" and "history" in card
     import torch
     assert torch.equal(loaded.encoder.fc3.weight, cmvae.encoder.fc3.weight)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "perception", "--epochs", "0"], "--epochs: must be an integer >= 1, got '0'"),
+    (["train", "control", "--threads", "0"], "--threads: must be an integer >= 1, got '0'"),
+    (["generate", "dagger", "--driver-p", "nan"], "--driver-p: must be a number in [0, 1], got 'nan'"),
+    (["generate", "dagger", "--driver-p", "1.5"], "--driver-p: must be a number in [0, 1], got '1.5'"),
+    (["generate", "perception", "--seed", "-1"], "--seed: must be an integer >= 0, got '-1'"),
+])
+def test_bad_options_are_refused_by_name_before_any_work(tmp_path, capsys, argv, message):
+    """Before, --epochs 0 wrote an untrained network over the weights and --seed -1 left a data folder that
+    then refused the corrected command."""
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--data-dir", str(tmp_path / "data")])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()
+
+
+def test_a_data_folder_that_is_a_file_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "data").write_text("")
+    assert main(["generate", "perception", "--count", "4", "--data-dir", str(tmp_path / "data")]) == 2
+    assert "Not a directory" in capsys.readouterr().err

@@ -28,7 +28,12 @@ def run_bridge(mission) -> subprocess.CompletedProcess:
     ({"clock": {"mode": "fast"}}, "clock.mode", "lockstep"),
     ({"params": {"COM_OF_LOSS_T": -1.0}}, "params", "COM_OF_LOSS_T"),
     ({"params": {"NO_SUCH_PARAM": 1.0}}, "params", "NO_SUCH_PARAM"),
+    ({"params": {"MPC_THR_MIN": 0.5, "MPC_THR_HOVER": 0.3}}, "params.MPC_THR_HOVER", "MPC_THR_MIN < MPC_THR_HOVER"),
+    ({"seed": 2**40}, "seed", "[0, 4294967295]"),
     ({"mavlink": {"target": "localhost"}}, "mavlink.target", "host:port"),
+    ({"mavlink": {"target": "127.0.0.1:0"}}, "mavlink.target", "port 1-65535"),
+    ({"mavlink": {"target": "no such host!:14540"}}, "mavlink.target", "does not resolve"),
+    ({"mavlink": {"bind": "999.1.1.1:0"}}, "mavlink.bind", "does not resolve"),
     ({"home": {"lat_deg": 123.0}}, "home.lat_deg", "[-90"),
     ({"camera": {"widht": 64}}, "camera.widht", "unknown field"),
 ])

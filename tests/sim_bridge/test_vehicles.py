@@ -122,3 +122,17 @@ def test_a_vehicle_may_start_where_its_table_says(tmp_path):
     with pytest.raises(MissionError, match=r"vehicles\[1\].start.north.*needs north and east"):
         load_bridge_mission(write_mission(tmp_path / "bad.toml", {"vehicles": [
             {"name": "a"}, {"name": "b", "first_gate": 1, "start": {"east": 1.0}}]}))
+
+
+def test_two_vehicles_starting_on_one_spot_are_refused(tmp_path):
+    """Different first gates or starts a few cm apart passed the duplicate check and put two vehicles inside
+    each other; the bridge computes every start and wants them MIN_START_GAP_M apart."""
+    from sim_bridge.mission import MIN_START_GAP_M
+
+    track = load_bridge_mission(write_mission(tmp_path / "one.toml", {"vehicles": [{"name": "a"}]})).track
+    n, e, _ = track.start_ned
+    for second in ({"name": "b", "first_gate": 3, "start": {"north": n, "east": e}},
+                   {"name": "b", "start": {"north": n + 0.1, "east": e}}):
+        with pytest.raises(MissionError, match=rf"\[vehicles\[1\]\] starts 0\.\d+ m from a \(at least "
+                                               rf"{MIN_START_GAP_M:g} m apart"):
+            load_bridge_mission(write_mission(tmp_path / "bad.toml", {"vehicles": [{"name": "a"}, second]}))
