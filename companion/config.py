@@ -12,6 +12,7 @@ import string
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companion import wire
 from companion.dependability import DependabilityConfig, DependabilityError, missing_files
@@ -20,6 +21,9 @@ from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry
                                    exposure_warning, load_toml, vehicles_from_mission, with_port)
 from companion.pilot import END_ACTIONS, PilotRules
 from models.catalog import MODEL_NAMES
+
+if TYPE_CHECKING:
+    from companion.dependability import Dependability
 
 PATH_FIELDS = ("mission", "time", "vehicle", "model")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "models" / "weights"
@@ -142,7 +146,7 @@ class CompanionConfig:
                           max_duration_s=lim.max_duration_s, max_gates=lim.max_gates,
                           **failsafe_rules(self.failsafe, self.camera_feed))
 
-    def framework(self):
+    def framework(self) -> Dependability | None:
         """The dependability framework for one flight (companion/dependability/), or None when it is off."""
         if not self.dependability.enabled:
             return None

@@ -61,7 +61,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     from companion.daemon import Bus
     from companion.vehicle_link import LinkError, VehicleLink
 
-    for name, v, lo, hi in (("speed", speed, 0.0, 10.0), ("side_s", side_s, 0.1, 60.0), ("sides", sides, 1, 16)):
+    for name, v, lo, hi in (("--speed", speed, 0.0, 10.0), ("--side-s", side_s, 0.1, 60.0), ("--sides", sides, 1, 16)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
     say = out or (lambda s: print(f"companion demo: {s}", flush=True))

@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from models.catalog import COMMANDS
+
+if TYPE_CHECKING:
+    from models.navigation import Prediction
 
 VERDICTS = ("pass", "slow", "hold")
 ACTIONS = ("slow", "hold", "log")   # "log": pass the command, only report what exceeded
@@ -182,7 +186,7 @@ def gate_command(command: np.ndarray, std: np.ndarray, dispersion: float, thresh
     return Decision(np.array(out), verdict, tuple(reasons))
 
 
-def gate_prediction(prediction, thresholds: Thresholds, limits: Limits, setpoint: str = "mean",
+def gate_prediction(prediction: Prediction, thresholds: Thresholds, limits: Limits, setpoint: str = "mean",
                     altitude_m: float | None = None) -> Decision:
     """gate_command on a models Prediction (mean, variance, epistemic, latent, means, variances)."""
     try:

@@ -41,8 +41,8 @@ def check_tables(path: str | Path, doc: dict[str, Any], other_tables: tuple[str,
 def load_toml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
+        data = path.read_bytes()
+        return tomllib.loads(data.removeprefix(b"\xef\xbb\xbf").decode("utf-8"))   # a BOM: some editors write one
     except FileNotFoundError:
         raise MissionError(path, "-", "file not found") from None
     except IsADirectoryError:

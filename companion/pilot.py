@@ -27,11 +27,14 @@ import math
 import struct
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from companion.gating import HOVER, Decision, Limits, Thresholds, gate_prediction
+
+if TYPE_CHECKING:
+    from models.navigation import NavigationModel
 
 OFFBOARD_AFTER_S = 6.0        # sim time from the first frame (take-off command) to the offboard switch
 ALTITUDE_TOLERANCE_M = 0.3    # take-off is done within this of the take-off altitude
@@ -111,7 +114,7 @@ class Step:
 Decide = Callable[[np.ndarray, "float | None"], tuple[Decision, object]]
 
 
-def model_decider(model, rules: PilotRules) -> Decide:
+def model_decider(model: NavigationModel, rules: PilotRules) -> Decide:
     """The Bayesian pipeline's decision: predict, then gate; a model that fails on a frame holds."""
     def decide(image: np.ndarray, altitude_m: float | None) -> tuple[Decision, object]:
         try:

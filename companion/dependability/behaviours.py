@@ -22,10 +22,14 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from companion.gating import HOVER
+
+if TYPE_CHECKING:
+    import py_trees
 
 BEHAVIOURS = ("failsafe", "blind", "search", "hover", "cautious", "fly")
 _namespaces = itertools.count()
@@ -69,7 +73,7 @@ def _py_trees():
     return py_trees
 
 
-def build_tree(params: TreeParams):
+def build_tree(params: TreeParams) -> tuple[py_trees.behaviour.Behaviour, py_trees.blackboard.Client]:
     """(root, blackboard client) of the tree in the module doc; one blackboard namespace per tree."""
     py_trees = _py_trees()
     Access, Status = py_trees.common.Access, py_trees.common.Status

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from companion.dependability.monitors import (CameraCheck, MonitorError, Monitor
 from companion.dependability.risk import Risk, RiskError, RiskModel
 from companion.gating import Decision
 from companion.pilot import END_ACTIONS
+
+if TYPE_CHECKING:
+    from models.navigation import Prediction
 
 FAILSAFE_ACTIONS = END_ACTIONS
 STOPPED = ("blind", "hover", "search")   # behaviours that stop the flight; lasting failsafe_after_s ends it
@@ -126,7 +130,7 @@ class Dependability:
         self.peak_risk = 0.0
         self.frames: dict[str, int] = {}
 
-    def tick(self, t: float, decision: Decision, prediction, connected: bool = True,
+    def tick(self, t: float, decision: Decision, prediction: Prediction | None, connected: bool = True,
              altitude_m: float | None = None, image: np.ndarray | None = None) -> Tick:
         """One frame: the pipeline's decision and prediction on it, the link, the altitude, and the image (None:
         no camera check)."""

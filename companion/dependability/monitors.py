@@ -32,12 +32,16 @@ import math
 import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from companion import wire
 from companion.gating import Limits
 from models.catalog import COMMANDS, LATENT_DIM
+
+if TYPE_CHECKING:
+    from models.navigation import Prediction
 
 MONITORS = ("ood", "latent", "no_gate", "several_gates", "aleatoric", "epistemic", "mutual_info", "multimodal",
             "system")
@@ -76,7 +80,7 @@ def multimodality(means: np.ndarray, variances: np.ndarray, mean: np.ndarray | N
     return (m3 * m3 / (m2 * m2 * m2) + 1.0) / (m4 / (m2 * m2))
 
 
-def frame_features(prediction) -> np.ndarray:
+def frame_features(prediction: Prediction) -> np.ndarray:
     """The raw features (``FEATURES``) of one models ``Prediction``; float64, finite for a finite prediction."""
     z, means = prediction.latent, prediction.means
     if z.ndim != 2 or z.shape[1] != LATENT_DIM or means.ndim != 2 or means.shape[1] != N_COMMANDS:
@@ -318,7 +322,7 @@ class Monitors:
             p = max(p, 0.9)
         return p, late
 
-    def read(self, prediction, system: SystemState) -> Readout:
+    def read(self, prediction: Prediction | None, system: SystemState) -> Readout:
         """One frame. A prediction that cannot be read (None, wrong shapes, NaN) violates every calibrated monitor."""
         try:
             f = frame_features(prediction)

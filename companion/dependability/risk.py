@@ -23,10 +23,14 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from companion.dependability.monitors import MONITORS, VIEWS, Readout
+
+if TYPE_CHECKING:
+    import pyagrum
 
 # name: (severity, what it is); severity in [0, 1], 1 = loss of the vehicle
 HAZARDS = {
@@ -57,7 +61,7 @@ def _gum():
     return gum
 
 
-def structure():
+def structure() -> pyagrum.BayesNet:
     """The network of the module doc with uniform tables."""
     gum = _gum()
     bn = gum.BayesNet("gate_navigation_risk")
@@ -82,7 +86,7 @@ def _set_fixed_tables(bn) -> None:
             bn.cpt(CRITICAL)[{"collision": c, "miss": m}] = [0.0, 1.0] if "yes" in (c, m) else [1.0, 0.0]
 
 
-def learn_network(rows: dict[str, np.ndarray], smoothing: float = 1.0):
+def learn_network(rows: dict[str, np.ndarray], smoothing: float = 1.0) -> pyagrum.BayesNet:
     """Learn the tables from labelled frames: ``rows`` maps every name of ``LEARNED`` to an int array (0 no /
     1 yes; gate_view 0, 1, 2 for none, one, several), monitors as their verdicts. Laplace smoothing keeps every
     entry away from 0 and 1."""

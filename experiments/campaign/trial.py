@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.dependability.risk import CRITICAL
 from companion.config import failsafe_rules
+from companion.dependability import Dependability, DependabilityConfig, load_framework
+from companion.dependability.risk import CRITICAL
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
 from experiments.inprocess import expert_pilot, flight_rules, fly_trial, model_pilot, perturbation
 from sim_bridge.faults import FaultPlan, seeded
@@ -86,12 +87,11 @@ def trial_pilot(cfg: CampaignConfig, model: str, level: int, seed: int, trial: i
                        framework(cfg.dependability, model, cfg.flight.camera.rate_hz, cfg.limits.altitude))
 
 
-def framework(config, model: str, rate_hz: float, altitude_band):
+def framework(config: DependabilityConfig, model: str, rate_hz: float,
+              altitude_band: tuple[float, float]) -> Dependability | None:
     """A fresh dependability framework for one trial (its fitted parts loaded once per process), or None."""
     if not config.enabled:
         return None
-    from companion.dependability import Dependability, load_framework
-
     key = ("framework", config.params_dir, model, rate_hz, tuple(altitude_band))
     if key not in _cache:
         _cache[key] = load_framework(config, model, 1.0 / rate_hz, tuple(altitude_band))

@@ -245,3 +245,17 @@ def test_a_flight_log_path_that_cannot_be_written_is_named_before_the_flight(tmp
     assert "is a directory" in load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/folder.rrd'\n")).log_problem()
     under_a_file = load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/file/x/a.rrd'\n")).log_problem()
     assert f"{tmp_path}/file is not a writable folder" in under_a_file
+
+
+def test_a_mission_saved_with_a_byte_order_mark_reads_as_without(tmp_path):
+    p = tmp_path / "bom.toml"
+    p.write_bytes(b"\xef\xbb\xbfname = 'bom'\n[model]\nname = 'M4'\n")
+    c = load_config(p)
+    assert c.mission == "bom" and c.model.name == "M4"
+
+
+def test_demo_options_out_of_range_are_named_as_typed(capsys):
+    from companion.cli import main
+
+    assert main(["demo", "--speed", "-1"]) == 2
+    assert "companion demo: --speed must be in [0.0, 10.0], got -1.0" in capsys.readouterr().err
