@@ -95,7 +95,8 @@ class CameraFeed:
         refused = self._accept(header, image)
         last = self._last
         resent = last is not None and (header.seq, header.stamp_ns) == (last.seq, last.stamp_ns)
-        if refused and not resent:          # a lockstep bridge re-sends its first frame until it is acked
+        curable = refused is not None and (refused[0] != "size" or self._locked_size)   # a fixed size stays
+        if curable and not resent:          # a lockstep bridge re-sends its first frame until it is acked
             now = time.monotonic()
             self._refused_since = self._refused_since or now
             if now - self._refused_since >= self.RESTART_AFTER_S:

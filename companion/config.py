@@ -230,9 +230,11 @@ def _pick_vehicle(path: Path, doc: dict, vehicle: str | None) -> VehicleEntry:
     return entries[names.index(vehicle)]
 
 
-def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: str | None = None
-                ) -> CompanionConfig:
+def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: str | None = None,
+                own_takeoff: bool = True) -> CompanionConfig:
     """Read and validate the companion's tables; raises MissionError naming file, field and what is allowed.
+    ``own_takeoff`` False: the take-off altitude comes from elsewhere (a campaign's trials), so [link]'s is not
+    checked against the altitude band.
 
     ``vehicle`` picks one of a [[vehicles]] mission's vehicles (required there): its name keys the Zenoh
     topics and its mavlink_port replaces the port of [link] url."""
@@ -263,8 +265,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
 
     s = root.sub("camera_feed", ["key", "connect", "listen", "stale_after_s", "hold_after_s", "mode"])
     key = s.string("key", wire.camera_key(vehicle))
-    if wire.key_problem(key):
-        raise s.error("key", wire.key_problem(key))
+    if problem := wire.key_problem(key):
+        raise s.error("key", problem)
     connect = s.endpoints("connect", CameraFeedConfig.connect)
     listen = s.endpoints("listen", ())
     if not connect and not listen:
@@ -318,7 +320,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                            command=Limits(low=tuple(b[0] for b in bands), high=tuple(b[1] for b in bands),
                                           altitude=_band(s, "altitude_m", d.altitude, 0.0, 500.0)))
     low, high = limits.command.altitude
-    if not low <= link.takeoff_altitude_m <= high:
+    if own_takeoff and not low <= link.takeoff_altitude_m <= high:
         raise root.sub("link").error("takeoff_altitude_m", f"must lie in [limits] altitude_m [{low}, {high}] "
                                                            f"(the band offboard flight keeps), "
                                                            f"got {link.takeoff_altitude_m}")
@@ -355,8 +357,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     bridge_lockstep = isinstance(clock, dict) and clock.get("mode") == "lockstep"
     lockstep = LockstepConfig(enabled=s.boolean("enabled", bridge_lockstep),
                               ack_key=s.string("ack_key", wire.ack_key(vehicle)))
-    if wire.key_problem(lockstep.ack_key):
-        raise s.error("ack_key", wire.key_problem(lockstep.ack_key))
+    if problem := wire.key_problem(lockstep.ack_key):
+        raise s.error("ack_key", problem)
 
     dependability = dependability_from(root.sub("dependability", DEPENDABILITY_FIELDS), path, model.name)
     yaw_limit = min(-limits.command.low[3], limits.command.high[3])

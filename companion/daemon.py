@@ -302,9 +302,9 @@ class Daemon:
             self._commanded = True
             if in_air:
                 mode = self._landing_mode()
-                if mode == "UNKNOWN":             # it may be landing or returning: not ours to take over
-                    self.event(f"vehicle in the air, its flight mode unknown after {MODE_WAIT_S:g} s: not taking "
-                               "it over", "ERROR")
+                if mode is None:                  # it may be landing or returning: not ours to take over
+                    self.event(f"vehicle in the air, its flight mode unknown (none named within {MODE_WAIT_S:g} "
+                               "s): not taking it over", "ERROR")
                     return 1
                 if mode:
                     return self._resume_landing(mode)
@@ -325,14 +325,14 @@ class Daemon:
         self._end()
         return 0
 
-    def _landing_mode(self) -> str:
-        """The vehicle's flight mode when it is landing or returning (a failsafe or a mission end), "UNKNOWN" when
-        its mode did not arrive, else ''."""
+    def _landing_mode(self) -> str | None:
+        """The vehicle's flight mode when it is landing or returning (a failsafe or a mission end), None when it
+        is not known (none arrived, or MAVSDK cannot name it), else ''."""
         wait_for = getattr(self.link, "wait_for", None)
         if wait_for is not None and not wait_for("flight_mode", MODE_WAIT_S):
-            return "UNKNOWN"
+            return None
         mode = self.link.telemetry().flight_mode
-        return mode if mode in LANDING_MODES else ""
+        return None if mode == "UNKNOWN" else mode if mode in LANDING_MODES else ""
 
     def _resume_landing(self, mode: str) -> int:
         """Restarted while the vehicle lands or returns: never take it back into offboard; ack frames until landed."""

@@ -112,7 +112,7 @@ def endpoint_problem(endpoint: object) -> str:
                 f"(protocols: {', '.join(ZENOH_PROTOCOLS)})")
     if proto in ("tcp", "udp", "quic", "tls", "ws"):
         host, colon, port = addr.split("?", 1)[0].split("#", 1)[0].rpartition(":")   # before metadata, config
-        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        if not colon or not host or not (port.isascii() and port.isdigit()) or not 0 <= int(port) <= 65535:
             return f"bad Zenoh endpoint {endpoint!r}: expected HOST:PORT with a port in [0, 65535] after '{proto}/'"
     return ""
 

@@ -339,10 +339,11 @@ def flight_rules(track: Track, config: FlightConfig, thresholds: Thresholds | No
     """The companion's rules for an in-process trial: its take-off altitude, gates and duration (the trial's
     time limit counts from arming, as the companion's max_duration_s counts from its first frame); ``failsafe``:
     PilotRules' failsafe keywords (companion.config.failsafe_rules), by default an uncertain pilot never ends it."""
+    failsafe.setdefault("uncertain_action", "hold")
     return PilotRules(thresholds if thresholds is not None else Thresholds(),
                       limits if limits is not None else Limits(), setpoint, takeoff_altitude(track, config),
                       config.offboard_after_s, max_duration_s=config.time_limit_s, max_gates=config.max_gates,
-                      **{"uncertain_action": "hold", **failsafe})
+                      **failsafe)
 
 
 def model_pilot(model, rules: PilotRules, dependability=None) -> MissionPilot:

@@ -95,7 +95,7 @@ def _host_port(sec: Section, key: str, default: tuple[str, int], least_port: int
 
     text = sec.string(key, f"{default[0]}:{default[1]}")
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not least_port <= int(port) <= 65535:
+    if not sep or not host or not (port.isascii() and port.isdigit()) or not least_port <= int(port) <= 65535:
         raise sec.error(key, f"must be 'host:port' with port {least_port}-65535, got {text!r}")
     try:
         socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)

@@ -5,7 +5,7 @@ The file's [model] setpoint, [gating], [limits], [failsafe], [camera_feed] stale
 [params], [camera] and [home] tables are a mission file's own (read by the companion's and the bridge's readers),
 so a trial's SITL mission is made from them and its in-process pilot flies by them. What a campaign sets per
 trial itself (the companion's [link], [logging] and [lockstep], the model's name, weights and seed, the Zenoh
-endpoints) is refused in a campaign file, naming what sets it.
+endpoints), or its trials never use, is refused in a campaign file, naming why (NOT_READ).
 """
 from __future__ import annotations
 
@@ -34,10 +34,10 @@ LEVELS = {0: "circle", 1: "level1", 2: "level2"}
 MODES = ("inprocess", "sitl")
 UNTRAINED = "untrained"
 MAX_THREADS = 64
-MAX_SEED, MAX_TRIALS, MAX_WORKERS = 2**31 - 1, 1000, 256    # the file's bounds and the command line's
+MAX_TRACK_SEED, MAX_TRIALS, MAX_WORKERS = 2**31 - 1, 1000, 256    # the file's bounds and the command line's
 TABLES = ("campaign", "flight", "perturbation", "model", "gating", "limits", "failsafe", "params", "camera",
           "home", "camera_feed", "dependability", "faults")
-SET_PER_TRIAL = {      # mission-file fields a campaign sets itself for each trial: refused in its file
+NOT_READ = {      # mission-file fields a campaign sets itself for each trial, or its trials never use: refused
     "link": "a trial's MAVLink link is set by the campaign (the take-off altitude is [flight] takeoff_altitude_m)",
     "logging": "a SITL trial's flight log is kept in the results folder",
     "lockstep": "SITL trials always fly in lockstep",
@@ -49,6 +49,8 @@ SET_PER_TRIAL = {      # mission-file fields a campaign sets itself for each tri
     "camera_feed.connect": "a trial's Zenoh endpoints are chosen per trial",
     "camera_feed.listen": "a trial's Zenoh endpoints are chosen per trial",
     "camera_feed.mode": "a trial's companion is a Zenoh peer of its bridge",
+    "failsafe.pipeline_hover_s": "the hung-pipeline deadline runs only off lockstep: no trial uses it",
+    "failsafe.pipeline_hold_s": "the hung-pipeline deadline runs only off lockstep: no trial uses it",
 }
 NO_FAULT = "none"                         # a fault campaign's baseline: the same trials without a fault
 TOP_LEVEL = ("name", "vehicle", "seed")
@@ -179,16 +181,13 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     path = Path(path) if path else DEFAULT_CONFIG
     doc = load_toml(path)
     for key, value in doc.items():
-        if key in SET_PER_TRIAL:
-            raise MissionError(path, key, f"is not read from a campaign file: {SET_PER_TRIAL[key]}")
+        for name in (key, *(f"{key}.{field}" for field in (value if isinstance(value, dict) else ()))):
+            if name in NOT_READ:
+                raise MissionError(path, name, f"is not read from a campaign file: {NOT_READ[name]}")
         if isinstance(value, dict) and key not in TABLES:
             raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}")
         if not isinstance(value, dict) and key not in TOP_LEVEL:
             raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
-        for field in value if isinstance(value, dict) else ():
-            if f"{key}.{field}" in SET_PER_TRIAL:
-                raise MissionError(path, f"{key}.{field}",
-                                   f"is not read from a campaign file: {SET_PER_TRIAL[f'{key}.{field}']}")
     top = Section(path, "", doc)
     c = top.sub("campaign", ("models", "levels", "seeds", "trials", "mode", "workers", "threads", "weights", "ece",
                              "out", "engine", "address"))
@@ -200,7 +199,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     except ValueError as e:
         raise c.error("models", str(e).split(": ", 1)[1]) from None
     levels = _int_list(c, "levels", CampaignConfig.levels, 0, 2)
-    seeds = _int_list(c, "seeds", CampaignConfig.seeds, 0, MAX_SEED)
+    seeds = _int_list(c, "seeds", CampaignConfig.seeds, 0, MAX_TRACK_SEED)
     trials = c.integer("trials", CampaignConfig.trials, 1, MAX_TRIALS)
     mode = c.choice("mode", CampaignConfig.mode, MODES)
     workers = c.integer("workers", CampaignConfig.workers, 0, MAX_WORKERS)
@@ -224,15 +223,11 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     except ValueError as e:
         raise c.error(*str(e).split(": ", 1)) from None
 
-    comp = load_companion(path, TABLES)          # [model] [gating] [limits] [failsafe] [camera_feed], validated
+    comp = load_companion(path, TABLES, own_takeoff=False)   # [model] [gating] [limits] [failsafe] [camera_feed]
     f = top.sub("flight", ("takeoff_altitude_m", "offboard_after_s", "physics_hz", "time_limit_s"))
     takeoff = f.number("takeoff_altitude_m", 0.0, 0.0, 100.0)
     if 0.0 < takeoff < 0.5:
         raise f.error("takeoff_altitude_m", f"must be 0 (the first gate's height) or in [0.5, 100] m, got {takeoff}")
-    low, high = comp.limits.command.altitude
-    if takeoff and not low <= takeoff <= high:
-        raise f.error("takeoff_altitude_m", f"must lie in [limits] altitude_m [{low}, {high}] (the band offboard "
-                                            f"flight keeps), got {takeoff}")
     offboard_after = f.number("offboard_after_s", 6.0, 1.0, 60.0)
     time_limit = f.number("time_limit_s", offboard_after + comp.limits.max_duration_s, offboard_after + 1.0, 86400.0)
     params = params_from_mission(top.sub("params"))
@@ -246,7 +241,7 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     pt = top.sub("perturbation", ("start_position_m", "start_yaw_deg", "image_noise_std"))
     faults = _fault_cases(top.sub("faults"), time_limit)
     d = CampaignConfig
-    return CampaignConfig(
+    cfg = CampaignConfig(
         path=str(path), models=models, levels=levels, seeds=seeds, trials=trials, mode=mode, workers=workers,
         weights=weights, ece=ece, out=out, flight=flight,
         start_position_m=pt.number("start_position_m", d.start_position_m, 0.0, 2.0),
@@ -255,6 +250,22 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         setpoint=comp.model.setpoint, thresholds=comp.gating, limits=comp.limits.command, failsafe=comp.failsafe,
         camera_feed=comp.camera_feed, threads=threads, dependability=comp.dependability, engine=engine,
         address=address, faults=faults)
+    if takeoff_problem(cfg):
+        raise f.error("takeoff_altitude_m", takeoff_problem(cfg))
+    return cfg
+
+
+def takeoff_problem(cfg: CampaignConfig) -> str:
+    """'' when every trial takes off inside the altitude band offboard flight keeps, else the first that does not
+    ([flight] takeoff_altitude_m, or 0: each track's first gate height)."""
+    low, high = cfg.limits.altitude
+    for level in cfg.levels:
+        for seed in cfg.seeds:
+            alt = cfg.flight.takeoff_altitude_m or make_track(LEVELS[level], seed).gates[0].height_m
+            if not low <= alt <= high:
+                where = "" if cfg.flight.takeoff_altitude_m else f" (level {level} seed {seed}'s first gate height)"
+                return f"the take-off altitude {alt:.2f} m{where} must lie in [limits] altitude_m [{low}, {high}]"
+    return ""
 
 
 def _fault_cases(sec: Section, time_limit_s: float) -> tuple[tuple[str, FaultPlan], ...]:
@@ -296,8 +307,8 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
             raise ValueError(f"--levels: each of {sorted(LEVELS)} at most once, got {args.levels}")
         kw["levels"] = tuple(args.levels)
     if args.seeds is not None:
-        if any(not 0 <= s <= MAX_SEED for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
-            raise ValueError(f"--seeds: distinct integers in [0, {MAX_SEED}], got {args.seeds}")
+        if any(not 0 <= s <= MAX_TRACK_SEED for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
+            raise ValueError(f"--seeds: distinct integers in [0, {MAX_TRACK_SEED}], got {args.seeds}")
         kw["seeds"] = tuple(args.seeds)
     if args.trials is not None:
         if not 1 <= args.trials <= MAX_TRIALS:
@@ -327,5 +338,7 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
         kw["address"] = args.address
     cfg = replace(cfg, **kw)
     check_engine(cfg.engine, cfg.address, ("--engine", "--address"))   # the file's own were checked on reading
+    if takeoff_problem(cfg):                                           # other --levels or --seeds
+        raise ValueError(takeoff_problem(cfg))
     check_dependability(cfg)
     return cfg

@@ -182,6 +182,25 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
         f.close()
 
 
+def test_re_sent_frames_and_a_fixed_size_never_start_a_new_stream(feed, monkeypatch):
+    """A lockstep bridge re-sends its first frame until it is acked: however long, it is the same frame, never
+    taken again. Frames of another size than a fixed expect_size stay refused and leave the staleness clock as is."""
+    monkeypatch.setattr(CameraFeed, "RESTART_AFTER_S", 0.2)
+    f, pub = feed
+    send(pub, 5, image(5))
+    assert f.latest(2.0)[0].seq == 5
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.6:
+        send(pub, 5, image(5))
+        time.sleep(0.05)
+    assert wait_for(lambda: f.rejects["seq"] >= 8) and f.frames_received == 1 and f.latest(0.1) is None
+    for k in range(12):
+        send(pub, 6 + k, image(k, w=4, h=4))
+        time.sleep(0.05)
+    assert wait_for(lambda: f.rejects["size"] >= 12) and f.frames_received == 1
+    assert f.seconds_since_frame() >= 1.0                  # counted from seq 5, not restarted
+
+
 def test_on_frame_runs_on_delivery_and_a_frame_it_leaves_wakes_the_waiter(feed):
     """The lockstep daemon handles a frame on Zenoh's thread as it arrives; one it leaves (the loop was busy)
     must still reach whoever waits in latest(), and rejected frames never call it."""

@@ -122,6 +122,7 @@ enabled = true
     ("[camera_feed]\nkey = 'sim/**'", "camera_feed.key", "without wildcards"),
     ("[camera_feed]\nkey = 'sim//camera'", "camera_feed.key", "no leading, trailing or double '/'"),
     ("[camera_feed]\nconnect = ['tcp/127.0.0.1:99999']", "camera_feed.connect", "port in [0, 65535]"),
+    ("[camera_feed]\nconnect = ['tcp/127.0.0.1:\u00b2']", "camera_feed.connect", "port in [0, 65535]"),
     ("[lockstep]\nack_key = 'companion/f450/ack/'", "lockstep.ack_key", "no leading, trailing or double '/'"),
     ("[failsafe]\nuncertain_for_s = 0", "failsafe.uncertain_for_s", "[0.01, 600.0]"),
     ("[link]\ntakeoff_altitude_m = 20\n[limits]\naltitude_m = [0.5, 10.0]", "link.takeoff_altitude_m",

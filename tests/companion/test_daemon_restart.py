@@ -88,10 +88,19 @@ def test_a_console_that_fails_mid_flight_does_not_skip_the_safe_end(config):
         d.offboard = True
         raise RuntimeError("a bug mid-flight")
 
+    import signal
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     d = daemon.Daemon(config, model=object(), out=out, link_factory=link)
     d._fly = fly
-    assert d.run() == 1
-    assert "stop_offboard" in link.calls and link.calls[-1] == "close", link.calls
+    try:
+        assert d.run() == 1
+        assert "stop_offboard" in link.calls and link.calls[-1] == "close", link.calls
+    finally:                        # without the fix run() raises first: leave no session or handler behind
+        if d.bus is not None and "close" not in link.calls:
+            d.bus.close()
+        for s, h in handlers.items():
+            signal.signal(s, h)
 
 
 def test_a_zenoh_declaration_that_fails_at_start_does_not_leave_the_process_hanging(config, tmp_path):
@@ -117,11 +126,12 @@ print("rc", d.run())
     assert r.returncode == 0 and "rc 1" in r.stdout and "Invalid Key Expr" in r.stdout, r.stdout + r.stderr
 
 
-def test_restart_in_the_air_with_the_flight_mode_unknown_leaves_the_vehicle_be(config):
-    """No flight mode within MODE_WAIT_S: it may be landing or returning, so the daemon neither resumes offboard
-    (the mode read as UNKNOWN, i.e. not landing, did before) nor commands anything; exit 1 (systemd retries)."""
+@pytest.mark.parametrize("arrived", [False, True])      # none within MODE_WAIT_S; one MAVSDK cannot name
+def test_restart_in_the_air_with_the_flight_mode_unknown_leaves_the_vehicle_be(config, arrived):
+    """It may be landing or returning, so the daemon neither resumes offboard (the mode read as UNKNOWN, i.e. not
+    landing, did before) nor commands anything; exit 1 (systemd retries)."""
     link, out = FakeLink("UNKNOWN"), []
-    link.wait_for = lambda what, timeout_s: False
+    link.wait_for = lambda what, timeout_s: arrived
     d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
     assert d.run() == 1
     assert link.calls == ["connect", "wait_healthy", "close"], link.calls

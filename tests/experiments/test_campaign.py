@@ -230,8 +230,13 @@ def test_config_errors_name_the_field(tmp_path):
             cp.config_from_args(parser.parse_args(argv))
     with pytest.raises(MissionError, match=r"\[campaign.out\] must name a results folder"):
         cp.load_campaign(bad({"campaign": {"out": " "}}))
-    with pytest.raises(MissionError, match=r"\[flight.takeoff_altitude_m\] must lie in \[limits\] altitude_m"):
+    with pytest.raises(MissionError, match=r"\[flight.takeoff_altitude_m\] the take-off altitude 90.00 m must lie"):
         cp.load_campaign(bad({"flight": {"takeoff_altitude_m": 90.0}}))
+    narrow = {"campaign": {"levels": [0]}, "limits": {"altitude_m": [2.5, 10.0]}}     # the circle's gates: 2 m
+    with pytest.raises(MissionError, match=r"2.00 m \(level 0 seed 0's first gate height\) must lie"):
+        cp.load_campaign(bad(narrow))
+    high = cp.load_campaign(bad({**narrow, "flight": {"takeoff_altitude_m": 4.0}}))   # [link]'s 2.5 m is not it
+    assert high.flight.takeoff_altitude_m == 4.0
     late = {"faults": {"late": {"camera": [{"kind": "blackout", "start_s": 500.0, "duration_s": 1.0}]}}}
     with pytest.raises(MissionError, match=r"\[faults.late.camera\[0\]\] starts at or after .* never fire"):
         cp.load_campaign(bad(late))
@@ -299,7 +304,8 @@ def test_a_campaigns_failsafe_and_camera_timeouts_reach_both_modes_and_per_trial
                                ("logging", {"rrd": ""}, "results folder"),
                                ("model", {"name": "M4"}, r"\[campaign\] models"),
                                ("model", {"seed": 3}, "track seed"),
-                               ("camera_feed", {"connect": ["tcp/127.0.0.1:1"]}, "endpoints")):
+                               ("camera_feed", {"connect": ["tcp/127.0.0.1:1"]}, "endpoints"),
+                               ("failsafe", {"pipeline_hold_s": 0.9}, "only off lockstep")):
         name = table if table in ("link", "lockstep", "logging") else f"{table}.{next(iter(fields))}"
         with pytest.raises(MissionError, match=rf"\[{name}\] is not read from a campaign file: .*{why}"):
             cp.load_campaign(write_mission(tmp_path / "bad.toml", {**doc, table: fields}))
