@@ -104,10 +104,11 @@ def camera_from_mission(section) -> CameraConfig:
     the sub-table is given with enabled = true."""
     s = Section(section.path, section.name, section.table,
                 ("width", "height", "hfov_deg", "rate_hz", "randomization"))
-    width = s.integer("width", 64, MIN_SIZE[0], MAX_SIZE[0])
-    height = s.integer("height", 64, MIN_SIZE[1], MAX_SIZE[1])
-    hfov = s.number("hfov_deg", 90.0, 10.0, 170.0)
-    rate = s.number("rate_hz", wire.CAMERA_RATE_HZ, *wire.CAMERA_RATE_RANGE_HZ)
+    d = CameraConfig
+    width = s.integer("width", d.width, MIN_SIZE[0], MAX_SIZE[0])
+    height = s.integer("height", d.height, MIN_SIZE[1], MAX_SIZE[1])
+    hfov = s.number("hfov_deg", d.hfov_deg, 10.0, 170.0)
+    rate = s.number("rate_hz", d.rate_hz, *wire.CAMERA_RATE_RANGE_HZ)
     rnd = None
     if "randomization" in s.table:
         flags = ("ground_colors", "sky_colors", "lighting", "gate_jitter", "blur", "noise", "per_frame")
@@ -123,7 +124,7 @@ def camera_from_mission(section) -> CameraConfig:
                 rnd = Randomization(**kw, brightness=(b[0], b[1]), **numbers)
             except ValueError as e:
                 raise MissionError(r.path, r.name, str(e)) from None
-    return CameraConfig(width, height, hfov, rate, rnd)
+    return CameraConfig(width=width, height=height, hfov_deg=hfov, rate_hz=rate, randomization=rnd)
 
 
 def camera_table(camera: CameraConfig) -> dict:

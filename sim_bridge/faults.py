@@ -371,8 +371,13 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
         if (kind == "delayed") != ("delay_s" in t):
             raise f.error("delay_s", "is required for kind = \"delayed\" (sim seconds each frame comes late)"
                           if kind == "delayed" else "only applies to kind = \"delayed\"")
-        camera.append(ImageFault(kind, f.number("start_s", 0.0, 0.0, 1e6), f.number("duration_s", 1.0, 1e-3, 1e6),
-                                 delay_s=f.number("delay_s", 0.0, 1e-3, 10.0) if kind == "delayed" else 0.0))
+        fault = ImageFault(kind, f.number("start_s", 0.0, 0.0, 1e6), f.number("duration_s", 1.0, 1e-3, 1e6),
+                           delay_s=f.number("delay_s", 0.0, 1e-3, 10.0) if kind == "delayed" else 0.0)
+        for j, other in enumerate(camera):       # the camera shows one fault at a time: the first would win
+            if fault.start_s < other.start_s + other.duration_s and other.start_s < fault.start_s + fault.duration_s:
+                raise f.error("start_s", f"overlaps camera[{j}] ({other.kind}, {other.start_s:g}-"
+                                         f"{other.start_s + other.duration_s:g} s): one camera fault at a time")
+        camera.append(fault)
     wind = []
     for i, t in tables("wind"):
         f = Section(sec.path, sec._field(f"wind[{i}]"), t, ("start_s", "duration_s", "north_mps", "east_mps",
@@ -398,7 +403,8 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
         if kind == "loss" and "latency_s" in t:
             raise f.error("latency_s", "only applies to kind = \"latency\"")
         link.append(LinkFault(kind, f.choice("direction", "both", LINK_DIRECTIONS), f.number("start_s", 0.0, 0.0, 1e6),
-                              f.number("duration_s", 1.0, 1e-3, 1e6), f.number("latency_s", 0.0, 0.0, 10.0)))
+                              f.number("duration_s", 1.0, 1e-3, 1e6),
+                              f.number("latency_s", 0.0, 1e-3 if kind == "latency" else 0.0, 10.0)))
     return seeded(FaultPlan(tuple(camera), tuple(wind), tuple(gates), tuple(link)), seed)
 
 

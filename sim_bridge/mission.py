@@ -145,21 +145,25 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
             raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
     home = home_from_mission(top.sub("home"))
     c = top.sub("clock", ["mode", "physics_hz", "lockstep_timeout_s"])
-    clock = ClockConfig(c.choice("mode", "realtime", ["realtime", "lockstep"]),
-                        c.number("physics_hz", 250.0, 250.0, 2000.0),
-                        c.number("lockstep_timeout_s", 0.5, 0.01, 60.0))
+    d = ClockConfig
+    clock = ClockConfig(mode=c.choice("mode", d.mode, ["realtime", "lockstep"]),
+                        physics_hz=c.number("physics_hz", d.physics_hz, 250.0, 2000.0),
+                        lockstep_timeout_s=c.number("lockstep_timeout_s", d.lockstep_timeout_s, 0.01, 60.0))
     m = top.sub("mavlink", ["target", "bind"])
     mav = MavlinkConfig(_host_port(m, "target", MavlinkConfig.target, least_port=1),
                         _host_port(m, "bind", MavlinkConfig.bind))
     params = params_from_mission(top.sub("params"))
     z = top.sub("zenoh", ["enabled", "listen", "connect", "mode"])
-    zen = ZenohConfig(z.boolean("enabled", True), z.endpoints("listen", ZenohConfig.listen),
-                      z.endpoints("connect", ()), z.choice("mode", "peer", wire.SESSION_MODES))
+    d = ZenohConfig
+    zen = ZenohConfig(enabled=z.boolean("enabled", d.enabled), listen=z.endpoints("listen", d.listen),
+                      connect=z.endpoints("connect", d.connect), mode=z.choice("mode", d.mode, wire.SESSION_MODES))
     problem = wire.session_problem(zen.mode, zen.connect, zen.listen)
     if zen.enabled and problem:
         raise z.error("mode", problem)
     r = top.sub("referee", ["max_gates", "gate_timeout_s"])
-    referee = RefereeConfig(r.integer("max_gates", 32, 1, 10000), r.number("gate_timeout_s", 15.0, 1.0, 3600.0))
+    d = RefereeConfig
+    referee = RefereeConfig(max_gates=r.integer("max_gates", d.max_gates, 1, 10000),
+                            gate_timeout_s=r.number("gate_timeout_s", d.gate_timeout_s, 1.0, 3600.0))
     tables = {}
     for name, reader in (("track", track_from_mission), ("camera", camera_from_mission)):
         try:

@@ -70,3 +70,21 @@ def test_the_faults_table_reads_back_as_the_plan(tmp_path):
                      link=(LinkFault("latency", "up", 1.0, 2.0, 0.2), LinkFault("loss", "both", 9.0, 0.5)))
     assert faults_from_mission(Section(tmp_path / "m.toml", "faults", faults_table(plan)), seed=7) == plan
     assert faults_table(FaultPlan()) == {}
+
+
+def test_overlapping_camera_faults_and_a_zero_latency_are_refused_by_name(tmp_path):
+    """Only the first of two overlapping camera faults would show; a latency fault of 0 s would do nothing."""
+    from companion.missionfile import MissionError, Section
+    from sim_bridge.faults import faults_from_mission
+
+    def read(table):
+        return faults_from_mission(Section(tmp_path / "m.toml", "faults", table), seed=0)
+
+    back_to_back = {"camera": [{"kind": "blackout", "start_s": 10.0, "duration_s": 2.0},
+                               {"kind": "freeze", "start_s": 12.0, "duration_s": 1.0}]}
+    assert len(read(back_to_back).camera) == 2
+    overlap = {"camera": [back_to_back["camera"][0], {"kind": "freeze", "start_s": 11.0, "duration_s": 1.0}]}
+    with pytest.raises(MissionError, match=r"\[faults.camera\[1\].start_s\] overlaps camera\[0\] \(blackout, 10-12 s\)"):
+        read(overlap)
+    with pytest.raises(MissionError, match=r"\[faults.link\[0\].latency_s\] must be in \[0.001, 10.0\]"):
+        read({"link": [{"kind": "latency", "start_s": 1.0, "latency_s": 0.0}]})
