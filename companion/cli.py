@@ -18,7 +18,7 @@ DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default
 def _config(args: argparse.Namespace):
     from companion.config import load_config, with_model
 
-    config = load_config(args.mission or DEFAULT_MISSION, vehicle=args.vehicle)
+    config = load_config(DEFAULT_MISSION if args.mission is None else args.mission, vehicle=args.vehicle)
     for w in config.exposure_warnings():
         print(f"companion: warning: {w}", file=sys.stderr, flush=True)
     return with_model(config, getattr(args, "model", None))

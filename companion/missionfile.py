@@ -39,6 +39,8 @@ def check_tables(path: str | Path, doc: dict[str, Any], other_tables: tuple[str,
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
+    if str(path) in ("", "."):                   # e.g. --mission "$UNSET": never the default in its place
+        raise MissionError(Path(path), "-", "an empty path names no mission file")
     path = Path(path)
     try:
         data = path.read_bytes()

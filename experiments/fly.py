@@ -13,7 +13,6 @@ import json
 import socket
 import sys
 import time
-from pathlib import Path
 
 from companion.config import load_config, with_model
 from experiments.processes import Process, free_port
@@ -64,7 +63,7 @@ def _wait_for_companions(names: list[str], companions: list[Process], timeout_s:
 def fly(mission_path: str | None = None, model: str | None = None, realtime: bool = False,
         companion_args: list[str] | None = None, timeout_s: float = 600.0) -> int:
     """Fly one mission end to end, one companion per vehicle; returns 0 when every process ended cleanly."""
-    mission_path = str(Path(mission_path) if mission_path else DEFAULT_MISSION)
+    mission_path = str(DEFAULT_MISSION if mission_path is None else mission_path)
     mission = load_bridge_mission(mission_path)          # fail early, with the file's own error
     if not mission.zenoh.enabled:
         print(f"fly: {mission_path}: [zenoh] enabled = false: the companion would get no camera frames",

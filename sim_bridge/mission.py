@@ -200,7 +200,7 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
 
 def load_bridge_mission(path: str | Path | None = None, warn: bool = True) -> BridgeMission:
     """The bridge's mission; with `warn`, each non-loopback bind is printed to stderr (not an error)."""
-    path = Path(path) if path else DEFAULT_MISSION
+    path = DEFAULT_MISSION if path is None else Path(path)
     doc = load_toml(path)
     check_tables(path, doc)
     mission = parse_bridge_mission(path, doc)

@@ -178,7 +178,7 @@ def check_models(models: Iterable[str], where: str = "models") -> tuple[str, ...
 def load_campaign(path: str | Path | None = None) -> CampaignConfig:
     """Read and validate a campaign file (missions/campaign.toml by default); errors name file and field."""
 
-    path = Path(path) if path else DEFAULT_CONFIG
+    path = DEFAULT_CONFIG if path is None else Path(path)
     doc = load_toml(path)
     for key, value in doc.items():
         for name in (key, *(f"{key}.{field}" for field in (value if isinstance(value, dict) else ()))):

@@ -260,3 +260,16 @@ def test_demo_options_out_of_range_are_named_as_typed(capsys):
 
     assert main(["demo", "--speed", "-1"]) == 2
     assert "companion demo: --speed must be in [0.0, 10.0], got -1.0" in capsys.readouterr().err
+
+
+def test_an_empty_mission_path_is_an_error_not_the_default_mission(capsys):
+    """`--mission "$UNSET"` flew missions/default.toml; every reader now says no file was named."""
+    from companion.cli import main as companion
+    from experiments.campaign.config import load_campaign
+    from sim_bridge.mission import load_bridge_mission
+
+    assert companion(["check", "--mission", ""]) == 2
+    assert "an empty path names no mission file" in capsys.readouterr().err
+    for load in (load_bridge_mission, load_campaign, load_config):
+        with pytest.raises(MissionError, match="an empty path names no mission file"):
+            load("")
