@@ -93,9 +93,11 @@ class CameraFeed:
             self.wire_rejects.error(e)
             return False
         refused = self._accept(header, image)
+        if refused is None:
+            return True
         last = self._last
         resent = last is not None and (header.seq, header.stamp_ns) == (last.seq, last.stamp_ns)
-        curable = refused is not None and (refused[0] != "size" or self._locked_size)   # a fixed size stays
+        curable = refused[0] != "size" or self._locked_size        # a size fixed by expect_size stays
         if curable and not resent:          # a lockstep bridge re-sends its first frame until it is acked
             now = time.monotonic()
             self._refused_since = self._refused_since or now

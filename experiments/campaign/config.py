@@ -20,7 +20,7 @@ from companion.config import CameraFeedConfig, FailsafeConfig, load_config as lo
 from companion.dependability import DependabilityConfig, framework_files, missing_files
 from companion.gating import Limits, Thresholds
 from companion.missionfile import MissionError, Section, load_toml
-from experiments.inprocess import FlightConfig
+from experiments.inprocess import FlightConfig, takeoff_altitude
 from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
 from sim_bridge.camera import camera_from_mission
@@ -250,8 +250,8 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
         setpoint=comp.model.setpoint, thresholds=comp.gating, limits=comp.limits.command, failsafe=comp.failsafe,
         camera_feed=comp.camera_feed, threads=threads, dependability=comp.dependability, engine=engine,
         address=address, faults=faults)
-    if takeoff_problem(cfg):
-        raise f.error("takeoff_altitude_m", takeoff_problem(cfg))
+    if problem := takeoff_problem(cfg):
+        raise f.error("takeoff_altitude_m", problem)
     return cfg
 
 
@@ -261,7 +261,7 @@ def takeoff_problem(cfg: CampaignConfig) -> str:
     low, high = cfg.limits.altitude
     for level in cfg.levels:
         for seed in cfg.seeds:
-            alt = cfg.flight.takeoff_altitude_m or make_track(LEVELS[level], seed).gates[0].height_m
+            alt = takeoff_altitude(make_track(LEVELS[level], seed), cfg.flight)
             if not low <= alt <= high:
                 where = "" if cfg.flight.takeoff_altitude_m else f" (level {level} seed {seed}'s first gate height)"
                 return f"the take-off altitude {alt:.2f} m{where} must lie in [limits] altitude_m [{low}, {high}]"
@@ -338,7 +338,7 @@ def config_from_args(args: argparse.Namespace) -> CampaignConfig:
         kw["address"] = args.address
     cfg = replace(cfg, **kw)
     check_engine(cfg.engine, cfg.address, ("--engine", "--address"))   # the file's own were checked on reading
-    if takeoff_problem(cfg):                                           # other --levels or --seeds
-        raise ValueError(takeoff_problem(cfg))
+    if problem := takeoff_problem(cfg):                                # other --levels or --seeds
+        raise ValueError(problem)
     check_dependability(cfg)
     return cfg

@@ -22,7 +22,7 @@ from companion.missionfile import write_toml
 from companion.pilot import OFFBOARD_AFTER_S
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
 from experiments.campaign.trial import networks, trial_track
-from experiments.inprocess import TrialResult, _lap_time, noise_camera, perturbation, start_pose
+from experiments.inprocess import TrialResult, _lap_time, noise_camera, perturbation, start_pose, takeoff_altitude
 from experiments.processes import ROOT, Process, free_port
 from experiments.recorder import FlightRecorder
 from sim_bridge.camera import camera_table
@@ -56,7 +56,7 @@ def trial_mission(cfg: CampaignConfig, model: str, level: int, seed: int, trial:
     pert = perturbation(seed, level, trial, cfg.start_position_m, cfg.start_yaw_deg, cfg.image_noise_std)
     (n, e, _), yaw = start_pose(track, pert)
     f = cfg.flight
-    alt = f.takeoff_altitude_m if f.takeoff_altitude_m is not None else track.gates[0].height_m
+    alt = takeoff_altitude(track, f)
     doc = {
         "name": f"campaign-{model}-L{level}-s{seed}-t{trial}", "vehicle": SITL_VEHICLE, "seed": pert.seed,
         "home": asdict(f.home),
