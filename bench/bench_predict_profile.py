@@ -139,7 +139,7 @@ def after_steps(model: nav.NavigationModel, image: np.ndarray, marks: list) -> N
     marks.append(time.perf_counter())
     batch = nav.check_images(image)
     marks.append(time.perf_counter())
-    noise = model.draw_noise(batch.shape[0])
+    noise = model._runner.prepare(model.draw_noise(batch.shape[0]))
     marks.append(time.perf_counter())
     arrays, finite = model._runner.run(batch, noise)
     marks.append(time.perf_counter())
@@ -155,7 +155,7 @@ def ort_stage_profile(model: nav.NavigationModel, image: np.ndarray, runs: int) 
         sess = backends.ort_session(model._runner.graph, torch.get_num_threads(), profile=os.path.join(d, "ort"))
         feeds_names = model._runner.feeds
         for _ in range(runs):
-            sess.run(None, dict(zip(feeds_names, (image[None], *model.draw_noise(1)))))
+            sess.run(None, dict(zip(feeds_names, (image[None], *model._runner.prepare(model.draw_noise(1))))))
         events = json.loads(Path(sess.end_profiling()).read_text())
     per = collections.defaultdict(list)
     runs_us = []
@@ -260,7 +260,7 @@ def main() -> int:
         print(f"    {k:18} {v:7.3f}")
     for backend in dict.fromkeys((auto, "torch")):
         mb = nav.build_model("M0", *nets, backend=backend)
-        names = ("frame check", "noise draw", f"{backend} graph", "Prediction")
+        names = ("frame check", "noise and masks", f"{backend} graph", "Prediction")
         steps, whole = steps_table(lambda marks: after_steps(mb, image, marks), names, args.frames)
         print(f"  after, backend {backend!r}: whole {whole:.3f}")
         for k, v in steps.items():

@@ -183,10 +183,15 @@ class _TorchRunner:
         self.keep_at = keep_threshold(cmvae.encoder.config.dropout_rate)
         self.n = cfg.members
 
-    def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
+    def prepare(self, noise: list[np.ndarray]) -> list:
+        """The noise as run() takes it: each dropout site's bits as a boolean keep mask, then eps."""
+        n = len(self.sites)
+        return [torch.from_numpy(bits >= self.keep_at) for bits in noise[:n]] + noise[n:]
+
+    def run(self, batch: np.ndarray, noise: list) -> tuple[list[np.ndarray], float]:
         cfg, m, lat, cmd = self.cfg, self.cfg.latent_samples, nw.LATENT_DIM, nw.COMMAND_DIM
         b = batch.shape[0]
-        masks = {s: torch.from_numpy(a) >= self.keep_at for s, a in zip(self.sites, noise)}
+        masks = dict(zip(self.sites, noise))
         with torch.inference_mode():
             h = self.trunk(images_to_tensor(batch).contiguous(memory_format=torch.channels_last)).relu_()
             if "trunk" in masks:
@@ -382,23 +387,22 @@ def onnx_encoder(cmvae: nw.CMVAE) -> bytes:
 
 
 def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> bytes:
-    """The model as one ONNX graph: inputs image [B, 64, 64, 3] uint8 and the noise as drawn (bits_trunk
-    [B, M, 512], bits_head [B, M, 32] int32, eps [B, M, 10]); outputs FIELDS, then "finite" [B] (finite iff every
-    field is). Node names start with their stage: input, trunk, heads, sampling, policy, mixture, gate, outputs.
+    """The model as one ONNX graph: inputs image [B, 64, 64, 3] uint8 and the noise as _OnnxRunner.prepare
+    gives it (keep_trunk [B, M, 512], keep_head [B, M, 32] float32 0 / 1 dropout masks, eps [B, M, 10]); outputs
+    FIELDS, then "finite" [B] (finite iff every field is). Node names start with their stage: input, trunk, heads, sampling, policy, mixture, gate, outputs.
 
     The layers after the trunk are _fold's; besides, the ensemble runs as 1x1 convolutions (grouped by member)
     and softplus as relu(x) + log(1 + exp(-|x|)) for many components (ONNX Runtime's Softplus is slow)."""
     g = _Graph()
     layers, enc, m = _Layers(g), cmvae.encoder, cfg.latent_samples
-    size, rate, lat, cmd = nw.IMAGE_SIZE, enc.config.dropout_rate, nw.LATENT_DIM, nw.COMMAND_DIM
+    size, lat, cmd = nw.IMAGE_SIZE, nw.LATENT_DIM, nw.COMMAND_DIM
 
     def dense(x, w, b, relu):                        # x @ w + b, w [in, out]
         return g.op("Gemm", x, g.const(w), g.const(b)) if not relu else g.op("Relu", dense(x, w, b, False))
 
-    def dropout(x, width, u):            # nw.dropout without its 1 / (1 - rate), folded into the next layer
+    def dropout(x, width, keep):         # nw.dropout without its 1 / (1 - rate), folded into the next layer
         x = g.op("Reshape", x, g.ints([-1, 1 if x_rows[0] == "B" else m, width]))       # [B, 1 or M, width]
-        keep = g.op("GreaterOrEqual", u, g.const(keep_threshold(rate), np.int32))
-        x = g.op("Mul", x, g.op("Cast", keep, to=_FLOAT))                                # [B, M, width]
+        x = g.op("Mul", x, keep)                                                          # [B, M, width]
         x_rows[0] = "BM"
         return g.op("Reshape", x, g.ints([-1, width]))                                    # [B*M, width]
 
@@ -406,7 +410,7 @@ def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites
 
     g.stage = "input"
     image = g.input("image", _UINT8, ("B", size, size, 3))
-    noise = {s: g.input(f"bits_{s}", _INT32, ("B", m, _SITE_WIDTH[s])) for s in sites}
+    noise = {s: g.input(f"keep_{s}", _FLOAT, ("B", m, _SITE_WIDTH[s])) for s in sites}
     x = g.op("Sub", g.op("Div", g.op("Cast", g.op("Transpose", image, perm=[0, 3, 1, 2]), to=_FLOAT),
                          g.const(127.5)), g.const(1.0))
     g.stage = "trunk"
@@ -522,7 +526,8 @@ class _OnnxRunner:
     def __init__(self, cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]):
         with torch.no_grad():
             self.graph = onnx_graph(cfg, cmvae, policy, sites)
-        self.feeds = ["image", *(f"bits_{s}" for s in sites)] + (["eps"] if cfg.sample_latent else [])
+        self.feeds = ["image", *(f"keep_{s}" for s in sites)] + (["eps"] if cfg.sample_latent else [])
+        self.keep_at, self.n_sites = keep_threshold(cmvae.encoder.config.dropout_rate), len(sites)
         self.outputs = [*FIELDS, "finite"]
         self.sessions: dict[int, Callable] = {}      # threads -> the session's run
         self.run_for(1)
@@ -539,6 +544,13 @@ class _OnnxRunner:
             session = ort_session(self.graph, threads)
             self.sessions[threads] = getattr(session, "_sess", session).run
         return self.sessions[threads]
+
+    def prepare(self, noise: list[np.ndarray]) -> list[np.ndarray]:
+        """The noise as the graph takes it: each dropout site's bits as a float32 keep mask (0 or 1), then eps.
+        The test is done here rather than in the graph so that noise drawn ahead of a frame carries it (two
+        nodes over 17 k elements, about 4 % of M0's graph)."""
+        n = self.n_sites
+        return [(bits >= self.keep_at).astype(np.float32) for bits in noise[:n]] + noise[n:]
 
     def run(self, batch: np.ndarray, noise: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
         feeds = dict(zip(self.feeds, (np.ascontiguousarray(batch), *noise)))

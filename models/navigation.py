@@ -19,7 +19,7 @@ Randomness (models.catalog.SAMPLER_VERSION 2, in campaign fingerprints): one num
 B*M*width random int32 per active dropout site (trunk, then head; an element is kept iff its int32 >= `keep_threshold(rate)`, probability 1 - rate to 2**-32), then eps
 [B, M, 10] standard normal float32 for z = mu + sigma * eps. `draw_noise` draws them; every backend uses them.
 `draw_ahead()` draws the next single frame's ahead of time (the daemon: once its setpoint is out), from the same
-stream.
+stream, and turns the bits into the backend's keep masks then too.
 
 Backends (`load_model(..., backend=)`, `build_model(..., backend=)`), chosen once when the model is built:
 
@@ -156,23 +156,26 @@ class NavigationModel:
         """Restart the random stream: the next predictions repeat those made after the same seed."""
         self._rng = np.random.Generator(np.random.PCG64(int(seed) % 2 ** 64))
         self._raw = self._rng.bit_generator.random_raw
-        self._ahead: tuple[dict, list[np.ndarray]] | None = None
+        self._ahead: tuple[dict, list] | None = None       # (the stream's state before, the runner's noise)
 
     def draw_ahead(self) -> None:
-        """Draw the next single frame's noise now, so that the next predict() of one frame does not wait for it
-        (M0: 64 KiB of random bits, about a tenth of its predict()); the daemon calls this once its setpoint is
-        out. The stream stays the same: a batch or a reseed next puts the generator back first."""
+        """Draw the next single frame's noise now, as the backend takes it, so that the next predict() of one
+        frame does not wait for it (M0: 64 KiB of random bits and their keep masks, about a fifth of its
+        predict()); the daemon calls this once its setpoint is out. The stream stays the same: a batch, the
+        reference or a reseed next puts the generator back first."""
         if self._ahead is None:
-            self._ahead = (self._rng.bit_generator.state, self.draw_noise(1))
+            self._ahead = (self._rng.bit_generator.state, self._runner.prepare(self.draw_noise(1)))
 
-    def _noise(self, batch: int) -> list[np.ndarray]:
-        """The noise of the next `batch` frames: the one drawn ahead when it fits, else drawn now."""
+    def _noise(self, batch: int, for_runner: bool = False) -> list:
+        """The noise of the next `batch` frames, drawn now (the runner's form when for_runner), or for the
+        runner's single frame the one drawn ahead."""
         ahead, self._ahead = self._ahead, None
         if ahead is not None:
-            if batch == 1:
+            if batch == 1 and for_runner:
                 return ahead[1]
             self._rng.bit_generator.state = ahead[0]          # as if it had not been drawn
-        return self.draw_noise(batch)
+        noise = self.draw_noise(batch)
+        return self._runner.prepare(noise) if for_runner else noise
 
     def draw_noise(self, batch: int) -> list[np.ndarray]:
         """The next frame's random numbers (see the module's docstring): int32 [B, M, width] per active dropout
@@ -197,7 +200,7 @@ class NavigationModel:
     def predict(self, image: np.ndarray) -> Prediction:
         """One HxWx3 uint8 RGB frame (64x64; other sizes resized) -> Prediction; BxHxWx3 -> batched Prediction."""
         batch = check_images(image)
-        arrays, finite = self._runner.run(batch, self._noise(batch.shape[0]))
+        arrays, finite = self._runner.run(batch, self._noise(batch.shape[0], for_runner=True))
         if not math.isfinite(finite):
             for k, a in zip(FIELDS, arrays):
                 if not np.isfinite(a).all():

@@ -143,6 +143,9 @@ def test_noise_drawn_ahead_is_the_stream_without_it(nets, frames):
         want = plain.predict(x)
         for k in nav.FIELDS:
             np.testing.assert_array_equal(getattr(got, k), getattr(want, k), err_msg=k)
+    ahead.draw_ahead()                  # the reference takes the bits themselves: the stream goes back for it
+    x = nav.images_to_tensor(frames[:1])
+    np.testing.assert_array_equal(ahead.predict_tensors(x)["latent"].numpy(), plain.predict_tensors(x)["latent"].numpy())
     ahead.draw_ahead()
     ahead.reseed(3)
     plain.reseed(3)
