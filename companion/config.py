@@ -49,7 +49,8 @@ class CameraFeedConfig:
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class PilotModelConfig:
+    """The [model] table: the network the pilot flies on (models.catalog.ModelConfig is its architecture)."""
     name: str = "M0"
     weights: Path = DEFAULT_WEIGHTS
     seed: int = 0
@@ -95,7 +96,7 @@ class CompanionConfig:
     vehicle: str = "f450"
     link: LinkConfig = field(default_factory=LinkConfig)
     camera_feed: CameraFeedConfig = field(default_factory=CameraFeedConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
+    model: PilotModelConfig = field(default_factory=PilotModelConfig)
     gating: Thresholds = field(default_factory=Thresholds)
     limits: MissionLimits = field(default_factory=MissionLimits)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
@@ -291,8 +292,8 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     if weights and not wpath.is_dir():
         raise s.error("weights", f"directory {str(wpath)!r} does not exist; give a directory of weights "
                                  "or leave it out for the shipped ones")
-    d = ModelConfig
-    model = ModelConfig(name=s.choice("name", d.name, MODEL_NAMES), weights=wpath,
+    d = PilotModelConfig
+    model = PilotModelConfig(name=s.choice("name", d.name, MODEL_NAMES), weights=wpath,
                         seed=s.integer("seed", seed, 0, MAX_SEED),
                         setpoint=s.choice("setpoint", d.setpoint, SETPOINTS),
                         threads=s.integer("threads", d.threads, 1, 64))

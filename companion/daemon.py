@@ -254,17 +254,26 @@ class Daemon:
             self.out("stopped before the flight")
             return 0
         except DaemonError as e:
-            self.out(f"error: {e}")
+            self._error(f"error: {e}")
             self._safe_end("land")
             return 1
         except Exception as e:                      # a bug must not leave the vehicle in offboard: hold, report
-            self.out(f"error: unexpected {type(e).__name__}: {e}\n{traceback.format_exc()}")
+            self._error(f"error: unexpected {type(e).__name__}: {e}")
+            self.out(traceback.format_exc())
             self._safe_end("hold")
             return 1
         finally:
             self._close()
             for s, h in old.items():
                 signal.signal(s, h)
+
+    def _error(self, text: str) -> None:
+        """Why the flight stops: on the console, in the flight log (when there is one) and on the status topic;
+        never raises, so that the safe end follows."""
+        try:
+            self.event(text, "ERROR")
+        except Exception:                            # noqa: BLE001 - printed first; the topic is best effort
+            pass
 
     def _log_failed(self, text: str) -> None:
         """The flight log gave up (a sink failed, its disk is filling): said at once, to the console and systemd."""
@@ -285,9 +294,6 @@ class Daemon:
             raise DaemonError(str(e)) from None
         self.out(f"mission {cfg.mission}: model {cfg.model.name} ({cfg.model.setpoint} setpoint), "
                  f"{'lockstep' if cfg.lockstep.enabled else 'real time'}")
-        path = cfg.rrd_path()
-        self.flog = FlightLog(path, cfg.logging.app_id, cfg.logging.live_url or None, cfg.logging.jpeg_quality,
-                              on_error=self._log_failed, dependability=cfg.dependability.enabled)
         self.bus = Bus(cfg)
         rules = cfg.pilot_rules()               # before the vehicle is touched: a bad rule must not wait until airborne
         factory = self._link_factory or VehicleLink
@@ -297,6 +303,11 @@ class Daemon:
             self.link.wait_healthy(cfg.link.health_timeout_s)
             notify.ready(f"connected to {cfg.link.url}, healthy")
             self.out("vehicle healthy")
+            # the flight log from here on, as PX4's logger starts at arming: a daemon that systemd restarts while
+            # the vehicle is not up leaves no log per attempt (what came before is in it, from the pending events)
+            self.flog = FlightLog(cfg.rrd_path(), cfg.logging.app_id, cfg.logging.live_url or None,
+                                  cfg.logging.jpeg_quality, on_error=self._log_failed,
+                                  dependability=cfg.dependability.enabled)
             in_air = self.link.vehicle_in_air()
             self._pet_watchdog()
             self._commanded = True

@@ -136,3 +136,42 @@ def test_restart_in_the_air_with_the_flight_mode_unknown_leaves_the_vehicle_be(c
     assert d.run() == 1
     assert link.calls == ["connect", "wait_healthy", "close"], link.calls
     assert "flight mode unknown" in "\n".join(out)
+
+
+def _logged(tmp_path):
+    p = tmp_path / "m.toml"
+    p.write_text(f"[camera_feed]\nconnect = []\nlisten = ['tcp/127.0.0.1:{free_port()}']\n"
+                 f"[logging]\nrrd = '{tmp_path.as_posix()}/logs/{{mission}}.rrd'\n")
+    return load_config(p)
+
+
+def test_a_start_that_fails_before_the_vehicle_is_up_leaves_no_flight_log(tmp_path):
+    """systemd restarts a daemon whose vehicle is not up yet every RestartSec: each attempt left a small .rrd
+    with nothing of a flight in it (hundreds a day). The log starts once the vehicle is healthy."""
+    from companion.vehicle_link import LinkError
+
+    link, out = FakeLink("HOLD"), []
+
+    def connect(timeout_s):
+        raise LinkError("no heartbeat from udpin://127.0.0.1:14540 within 1 s")
+    link.connect = connect
+    d = daemon.Daemon(_logged(tmp_path), model=object(), out=out.append, link_factory=link)
+    assert d.run() == 1
+    assert "error: no heartbeat" in "\n".join(out)
+    assert not (tmp_path / "logs").exists()
+
+
+def test_a_flight_that_fails_says_why_in_its_flight_log(tmp_path):
+    from rrd_read import read_rrd
+
+    link, out = FakeLink("HOLD"), []
+    d = daemon.Daemon(_logged(tmp_path), model=object(), out=out.append, link_factory=link)
+
+    def fly():
+        raise RuntimeError("a bug mid-flight")
+    d._fly = fly
+    assert d.run() == 1
+    _, rows = read_rrd(tmp_path / "logs" / "m.rrd")
+    texts = [t for r in sum(rows.values(), []) for t in (r.get("TextLog:text") or [])]
+    assert "error: unexpected RuntimeError: a bug mid-flight" in texts, texts
+    assert "Traceback" in "\n".join(out)
