@@ -149,8 +149,10 @@ def test_a_restarted_bridge_is_followed(feed):
 
 
 def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
-    """A frame with a huge seq, or a first frame of another size, would have every real frame after it refused
-    for the rest of the flight; once nothing was accepted for RESTART_AFTER_S, the real frames are a new stream."""
+    """A frame with a huge seq or stamp is refused, and the stream goes on (it was taken, and every real frame
+    after it refused, its stamp expiring the pilot's timers). A first frame of another size, or a stream that
+    starts far ahead, would have every real frame after it refused for the rest of the flight; once nothing was
+    accepted for RESTART_AFTER_S, the frames are a new stream."""
     monkeypatch.setattr(CameraFeed, "RESTART_AFTER_S", 0.3)
     pub, sub = sessions
     f = CameraFeed(sub, KEY, lock_size=True)
@@ -160,14 +162,19 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
         while f.latest(0.05) is None:                       # the subscription reached the publisher
             send(publisher, seq, image(seq))
             seq += 1
-        send(publisher, 2**63 - 1, image(0), stamp_ns=10**17)  # stray: the newest seq there can be
-        assert f.latest(2.0)[0].seq == 2**63 - 1
+        for far in ("seq", "stamp"):                # the newest seq there can be, a stamp 3 years ahead
+            send(publisher, 2**63 - 1 if far == "seq" else seq, image(0),
+                 stamp_ns=10**17 if far == "stamp" else seq * 50_000_000)
+            send(publisher, seq, image(seq))
+            assert f.latest(2.0)[0].seq == seq
+            seq += 1
+        assert f.rejects["jump"] == 2
         t0 = time.monotonic()
         while f.latest(0.0) is None and time.monotonic() - t0 < 3.0:
             seq += 1
             send(publisher, seq, image(seq), stamp_ns=10**18 + seq)
             time.sleep(0.05)
-        assert f.rejects["seq"] >= 3 and 0.3 <= time.monotonic() - t0 < 1.5     # refused, then taken up
+        assert f.rejects["jump"] >= 2 + 3 and 0.3 <= time.monotonic() - t0 < 1.5   # refused, then taken up
         f.reset()
         send(publisher, seq + 1, image(1, w=2, h=2), stamp_ns=10**17)   # stray first frame of another size
         assert f.latest(2.0)[0].width == 2
