@@ -35,6 +35,7 @@ def _check(args: argparse.Namespace) -> int:
         raise MissionError(config.path, "model.weights", str(e)) from None
     print(config.describe())
     print(f"# model {model.describe()}: weights in {config.model.weights} loaded and verified against their cards")
+    print(f"# the bridge's tables are not read here: sim-bridge check --mission {config.path}")
     if problem := config.log_problem():
         print(f"companion: warning: {problem}; run would fly without a log", file=sys.stderr)
     return 0

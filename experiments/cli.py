@@ -1,14 +1,47 @@
-"""`sim-bridge`: run the SITL vehicle, fly a mission end to end, or run a campaign."""
+"""`sim-bridge`: run the SITL vehicle, check or fly a mission end to end, or run a campaign."""
 from __future__ import annotations
 
 import argparse
 import sys
 
+from companion import wire
+from companion.config import load_config
 from companion.missionfile import MissionError
 from experiments import campaign
 from experiments.fly import fly
 from models.catalog import MODEL_NAMES
 from sim_bridge import cli as bridge_cli
+from sim_bridge.mission import load_bridge_mission
+
+
+def check(mission_path: str | None) -> list[str]:
+    """What `sim-bridge fly` reads of a mission file, both processes' tables (the bridge's, then each vehicle's
+    companion's), as lines; a MissionError names the first field that is wrong. A companion listening on other
+    keys than the bridge publishes on (a changed [camera_feed] key or [lockstep] ack_key) gets a warning line."""
+    mission = load_bridge_mission(mission_path)
+    m = mission
+    lines = [f"# bridge: {m.path}: {m.clock.mode} clock, track {m.track.name!r} ({len(m.track.gates)} gates), camera "
+             f"{m.camera.width}x{m.camera.height} at {m.camera.rate_hz:g} Hz, {len(m.vehicles)} vehicle(s), "
+             f"faults: {'yes' if m.faults else 'none'}, zenoh {'on' if m.zenoh.enabled else 'off'}"]
+    several = len(m.vehicles) > 1
+    for v in m.vehicles:
+        c = load_config(m.path, vehicle=v.name if several else None)
+        lines.append(f"# companion {v.name}: model {c.model.name} from {c.model.weights}, "
+                     f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}")
+        for what, theirs, ours in (("camera_feed.key", wire.camera_key(v.name), c.camera_feed.key),
+                                   ("lockstep.ack_key", wire.ack_key(v.name), c.lockstep.ack_key)):
+            if ours != theirs and (what != "lockstep.ack_key" or c.lockstep.enabled):
+                lines.append(f"warning: {v.name}'s [{what}] is {ours!r}, the bridge uses {theirs!r}")
+    lines.append("# each companion's resolved values and weights: companion check --mission " + str(m.path)
+                 + (" --vehicle NAME" if several else ""))
+    return lines
+
+
+def _check(args: argparse.Namespace) -> int:
+    lines = check(args.mission)
+    for line in lines:
+        print(line, file=sys.stderr if line.startswith("warning") else sys.stdout)
+    return 0
 
 
 def _fly(args: argparse.Namespace) -> int:
@@ -24,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("router", help="a Zenoh router for a bridge and companions on several hosts")
     bridge_cli.add_router_arguments(p)
     p.set_defaults(func=bridge_cli.router)
+    p = sub.add_parser("check", help="validate a mission file as fly reads it (the bridge's and the companions' "
+                                     "tables)")
+    p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
+    p.set_defaults(func=_check)
     p = sub.add_parser("fly", help="start the bridge and the companion and fly the mission")
     p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
     p.add_argument("--model", default=None, choices=MODEL_NAMES, help="navigation model (default from the mission)")

@@ -1,0 +1,36 @@
+"""`sim-bridge check`: a mission file as `sim-bridge fly` reads it, both processes' tables, before anything runs."""
+from __future__ import annotations
+
+from experiments import cli
+
+
+def test_check_reads_the_bridge_and_every_companion(tmp_path, capsys):
+    p = tmp_path / "two.toml"
+    p.write_text("[[vehicles]]\nname = 'a'\n[[vehicles]]\nname = 'b'\nfirst_gate = 4\n[model]\nname = 'M4'\n"
+                 "[link]\nurl = 'udpin://127.0.0.1:14540'\n[logging]\nrrd = 'runs/{vehicle}.rrd'\n")
+    assert cli.main(["check", "--mission", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "2 vehicle(s)" in out and "companion a: model M4" in out and "companion b: model M4" in out, out
+    assert "udpin://127.0.0.1:14541" in out                  # b's own port: as its companion would read it
+
+
+def test_check_refuses_a_bridge_table_companion_check_passes(tmp_path, capsys):
+    """A fault kind misspelt: `companion check` cannot see it (the bridge's tables are not the companion's to
+    read); the bridge refused it only when it started."""
+    from companion import cli as companion_cli
+
+    p = tmp_path / "m.toml"
+    p.write_text("[[faults.camera]]\nkind = 'blurr'\nstart_s = 1.0\nduration_s = 1.0\n")
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    assert "[faults.camera[0].kind]" in capsys.readouterr().err
+    assert companion_cli.main(["check", "--mission", str(p)]) == 0
+    assert "sim-bridge check" in capsys.readouterr().out
+
+
+def test_check_warns_of_a_companion_on_other_keys_than_the_bridge(tmp_path, capsys):
+    p = tmp_path / "m.toml"
+    p.write_text("[camera_feed]\nkey = 'sim/other/camera/front'\n[lockstep]\nenabled = true\nack_key = 'x/ack'\n")
+    assert cli.main(["check", "--mission", str(p)]) == 0
+    err = capsys.readouterr().err
+    assert "[camera_feed.key] is 'sim/other/camera/front', the bridge uses 'sim/f450/camera/front'" in err, err
+    assert "[lockstep.ack_key] is 'x/ack'" in err
