@@ -25,9 +25,10 @@ class CameraFeed:
 
     Rejected reasons: "wire" (bad header, size or encoding: ``wire_rejects`` counts them by the WireError's
     reason), "size" (not the expected width x height), "seq" (sequence not going forward: duplicate or old
-    frame), "stamp" (sim time not going forward), "jump" (more than ``MAX_JUMP_S`` of sim time, or more frames
-    than the fastest camera takes in it, after the last frame: a stray message, whose stamp would also have the
-    pilot's timers expire at once). Each reason is logged at most once per ``log_period_s``.
+    frame), "stamp" (sim time not going forward), "jump" (seq and sim time not going forward together: since the
+    last frame, more sim time a frame than the slowest camera takes or less than the fastest, ``FRAME_GAP_S``: a
+    stray message, whose stamp would also have had the pilot's timers expire at once; a long gap in a real
+    stream, frames dropped or lost, keeps both together). Each reason is logged at most once per ``log_period_s``.
 
     ``expect_size`` (width, height) fixes the frame size; with ``lock_size`` and no expect_size the first
     accepted frame's size becomes the expected one (until ``reset()``), so a stream never changes size mid-flight.
@@ -41,8 +42,8 @@ class CameraFeed:
     """
 
     RESTART_AFTER_S = 1.0       # wall s: under the camera-loss failsafe's default 2 s, over its 0.5 s hover
-    MAX_JUMP_S = 60.0           # sim s: longer gaps in a flight end it by the camera-loss failsafe anyway
-    MAX_SEQ_JUMP = int(MAX_JUMP_S * wire.CAMERA_RATE_RANGE_HZ[1])
+    # sim s a frame between two accepted frames: the camera rates a mission may give, a factor 2 either way
+    FRAME_GAP_S = (0.5 / wire.CAMERA_RATE_RANGE_HZ[1], 2.0 / wire.CAMERA_RATE_RANGE_HZ[0])
 
     def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None,
                  lock_size: bool = False, log_period_s: float = 5.0):
@@ -131,10 +132,10 @@ class CameraFeed:
                 return "seq", f"seq {header.seq} after {last.seq}"
             if last is not None and header.stamp_ns <= last.stamp_ns:
                 return "stamp", f"stamp_ns {header.stamp_ns} not after {last.stamp_ns}"
-            if last is not None and (header.seq - last.seq > self.MAX_SEQ_JUMP
-                                     or header.stamp_ns - last.stamp_ns > self.MAX_JUMP_S * 1e9):
-                return "jump", (f"seq {header.seq} and sim time +{(header.stamp_ns - last.stamp_ns) / 1e9:.1f} s "
-                                f"after seq {last.seq}")
+            if last is not None:
+                gap_s = (header.stamp_ns - last.stamp_ns) / 1e9
+                if not self.FRAME_GAP_S[0] <= gap_s / (header.seq - last.seq) <= self.FRAME_GAP_S[1]:
+                    return "jump", f"seq {last.seq} -> {header.seq} in {gap_s:.6g} s of sim time"
             if last is not None:
                 self.frames_dropped += header.seq - last.seq - 1
             if self._frame is not None:

@@ -294,9 +294,9 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                                  "or leave it out for the shipped ones")
     d = PilotModelConfig
     model = PilotModelConfig(name=s.choice("name", d.name, MODEL_NAMES), weights=wpath,
-                        seed=s.integer("seed", seed, 0, MAX_SEED),
-                        setpoint=s.choice("setpoint", d.setpoint, SETPOINTS),
-                        threads=s.integer("threads", d.threads, 1, 64))
+                             seed=s.integer("seed", seed, 0, MAX_SEED),
+                             setpoint=s.choice("setpoint", d.setpoint, SETPOINTS),
+                             threads=s.integer("threads", d.threads, 1, 64))
 
     s = root.sub("gating", ["std", "latent_dispersion", "action", "slow_factor", "hold_factor", "source"])
     std = s.numbers("std", list(Thresholds.std), length=4)

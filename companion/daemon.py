@@ -216,14 +216,14 @@ class Daemon:
         return self.pilot.gates_passed if self.pilot is not None else 0
 
     # -- reporting ---------------------------------------------------------------------------------------
-    def event(self, text: str, level: str = "INFO") -> None:
+    def event(self, text: str, level: str = "INFO", kind: str = "event") -> None:
         """Print now; into the flight log from the loop's thread (Rerun's frame time is per thread); a WARN or
-        ERROR also on the status topic (kind "event"), where a campaign sees what noticed a fault."""
+        ERROR also on the status topic (as `kind`), where a campaign sees what noticed a fault."""
         self.out(text)
         with self._plock:
             self._pending.append((text, level))
         if level in ("WARN", "ERROR") and self.bus is not None:
-            self.bus.status(self._stamp_ns, "event", text, level=level)
+            self.bus.status(self._stamp_ns, kind, text, level=level)
 
     def _flush_events(self) -> None:
         """Log what happened since the last frame, on that frame's time (call after set_time)."""
@@ -268,10 +268,10 @@ class Daemon:
                 signal.signal(s, h)
 
     def _error(self, text: str) -> None:
-        """Why the flight stops: on the console, in the flight log (when there is one) and on the status topic;
-        never raises, so that the safe end follows."""
+        """Why the flight stops: on the console, in the flight log (when there is one) and on the status topic
+        (kind "error"); never raises, so that the safe end follows."""
         try:
-            self.event(text, "ERROR")
+            self.event(text, "ERROR", kind="error")
         except Exception:                            # noqa: BLE001 - printed first; the topic is best effort
             pass
 

@@ -10,6 +10,7 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
   open (stamp 0), ``"vehicle"`` for the autopilot's events (text e.g. ``"armed"``, ``"mode OFFBOARD"``).
 - ``companion/<vehicle>/status``: JSON daemon status ``{"stamp_ns", "kind", "text", ...}``: kind ``"phase"`` with
   ``"phase"`` (the mission pilot's phase), ``"event"`` with ``"level"`` (each WARN or ERROR the daemon prints),
+  ``"error"`` (the error a run stops on: not a reaction to the flight, which a campaign counts events as),
   ``"mission_end"`` with ``"reason"`` and ``"action"``, ``"flight_log"`` with ``"path"`` and ``"complete"`` once
   the .rrd is closed.
   Processes report to each other on these topics, never through parsed console output.

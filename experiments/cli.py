@@ -8,7 +8,7 @@ from companion import wire
 from companion.config import load_config
 from companion.missionfile import MissionError
 from experiments import campaign
-from experiments.fly import fly
+from experiments.fly import companion_command, fly
 from models.catalog import MODEL_NAMES
 from sim_bridge import cli as bridge_cli
 from sim_bridge.mission import load_bridge_mission
@@ -16,22 +16,28 @@ from sim_bridge.mission import load_bridge_mission
 
 def check(mission_path: str | None) -> list[str]:
     """What `sim-bridge fly` reads of a mission file, both processes' tables (the bridge's, then each vehicle's
-    companion's), as lines; a MissionError names the first field that is wrong. A companion listening on other
-    keys than the bridge publishes on (a changed [camera_feed] key or [lockstep] ack_key) gets a warning line."""
-    mission = load_bridge_mission(mission_path)
-    m = mission
+    companion's), as lines; a MissionError names the first field that is wrong. Lines starting "warning:" say
+    what would fly otherwise than the file seems to say."""
+    m = load_bridge_mission(mission_path)
     lines = [f"# bridge: {m.path}: {m.clock.mode} clock, track {m.track.name!r} ({len(m.track.gates)} gates), camera "
              f"{m.camera.width}x{m.camera.height} at {m.camera.rate_hz:g} Hz, {len(m.vehicles)} vehicle(s), "
              f"faults: {'yes' if m.faults else 'none'}, zenoh {'on' if m.zenoh.enabled else 'off'}"]
+    if not m.zenoh.enabled:
+        lines.append("warning: [zenoh] enabled = false: no camera frames for a companion (fly refuses it)")
     several = len(m.vehicles) > 1
     for v in m.vehicles:
-        c = load_config(m.path, vehicle=v.name if several else None)
-        lines.append(f"# companion {v.name}: model {c.model.name} from {c.model.weights}, "
-                     f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}")
-        for what, theirs, ours in (("camera_feed.key", wire.camera_key(v.name), c.camera_feed.key),
-                                   ("lockstep.ack_key", wire.ack_key(v.name), c.lockstep.ack_key)):
-            if ours != theirs and (what != "lockstep.ack_key" or c.lockstep.enabled):
-                lines.append(f"warning: {v.name}'s [{what}] is {ours!r}, the bridge uses {theirs!r}")
+        pick = v.name if several else None
+        c = load_config(m.path, vehicle=pick)
+        note = companion_command(m.path, vehicle=pick)[1].removeprefix("fly: ").removeprefix(f"{v.name}: ")
+        lines.append(f"# {v.name}: {note}; {'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}")
+        lines += [f"warning: {w}" for w in c.exposure_warnings()]
+        for key, theirs, ours in (("camera_feed.key", wire.camera_key(v.name), c.camera_feed.key),
+                                  ("lockstep.ack_key", wire.ack_key(v.name), c.lockstep.ack_key)):
+            if ours != theirs and (key != "lockstep.ack_key" or c.lockstep.enabled):
+                lines.append(f"warning: {v.name}'s [{key}] is {ours!r}, the bridge uses {theirs!r}")
+        if c.lockstep.enabled and m.clock.mode == "realtime":
+            lines.append(f"warning: {v.name}'s [lockstep] enabled = true on a real-time bridge: its acks are "
+                         "ignored and it flies without the pipeline deadline (hover, then Hold, on a hung pipeline)")
     lines.append("# each companion's resolved values and weights: companion check --mission " + str(m.path)
                  + (" --vehicle NAME" if several else ""))
     return lines

@@ -239,7 +239,7 @@ class _TorchRunner:
 # ---------------------------------------------------------------- the ONNX Runtime backend
 # A minimal ONNX (protobuf) writer, so the backend needs only the onnxruntime package: field numbers from onnx.proto.
 
-_FLOAT, _UINT8, _INT32, _INT64 = 1, 2, 6, 7
+_FLOAT, _UINT8, _INT64 = 1, 2, 7
 
 
 def _varint(n: int) -> bytes:
@@ -262,7 +262,7 @@ def _pb_bytes(field: int, payload: bytes | str) -> bytes:
 
 
 def _pb_tensor(name: str, a: np.ndarray) -> bytes:
-    dtype = {np.dtype(np.float32): _FLOAT, np.dtype(np.int32): _INT32, np.dtype(np.int64): _INT64}[a.dtype]
+    dtype = {np.dtype(np.float32): _FLOAT, np.dtype(np.int64): _INT64}[a.dtype]
     dims = b"".join(_pb_int(1, d) for d in a.shape)
     return dims + _pb_int(2, dtype) + _pb_bytes(8, name) + _pb_bytes(9, np.ascontiguousarray(a).tobytes())
 

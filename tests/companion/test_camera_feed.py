@@ -166,13 +166,17 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
             send(publisher, 2**63 - 1 if far == "seq" else seq, image(0),
                  stamp_ns=10**17 if far == "stamp" else seq * 50_000_000)
             send(publisher, seq, image(seq))
-            assert f.latest(2.0)[0].seq == seq
+            header = f.latest(2.0)[0]
+            assert (header.seq, header.stamp_ns) == (seq, seq * 50_000_000), far
             seq += 1
         assert f.rejects["jump"] == 2
+        seq += 10**6                                # frames lost for 14 h: seq and sim time still go together
+        send(publisher, seq, image(seq))
+        assert f.latest(2.0)[0].seq == seq and f.rejects["jump"] == 2
         t0 = time.monotonic()
         while f.latest(0.0) is None and time.monotonic() - t0 < 3.0:
             seq += 1
-            send(publisher, seq, image(seq), stamp_ns=10**18 + seq)
+            send(publisher, seq, image(seq), stamp_ns=10**18 + seq * 50_000_000)
             time.sleep(0.05)
         assert f.rejects["jump"] >= 2 + 3 and 0.3 <= time.monotonic() - t0 < 1.5   # refused, then taken up
         f.reset()
@@ -181,7 +185,7 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
         t0 = time.monotonic()
         while f.latest(0.0) is None and time.monotonic() - t0 < 3.0:
             seq += 2
-            send(publisher, seq, image(seq), stamp_ns=10**18 + seq)
+            send(publisher, seq, image(seq), stamp_ns=10**18 + seq * 50_000_000)
             time.sleep(0.05)
         assert f.rejects["size"] >= 3 and f.expect_size == (8, 6)
     finally:

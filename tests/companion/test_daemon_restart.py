@@ -161,9 +161,18 @@ def test_a_start_that_fails_before_the_vehicle_is_up_leaves_no_flight_log(tmp_pa
     assert not (tmp_path / "logs").exists()
 
 
-def test_a_flight_that_fails_says_why_in_its_flight_log(tmp_path):
+def test_a_flight_that_fails_says_why_in_its_flight_log(tmp_path, monkeypatch):
+    """... and on the status topic as kind "error", not as an "event" (which a SITL campaign counts as noticing a
+    fault, in-process trials having no such error)."""
     from rrd_read import read_rrd
 
+    statuses = []
+
+    class Bus(daemon.Bus):
+        def status(self, stamp_ns, kind, text="", **fields):
+            statuses.append((kind, text))
+            super().status(stamp_ns, kind, text, **fields)
+    monkeypatch.setattr(daemon, "Bus", Bus)
     link, out = FakeLink("HOLD"), []
     d = daemon.Daemon(_logged(tmp_path), model=object(), out=out.append, link_factory=link)
 
@@ -175,3 +184,4 @@ def test_a_flight_that_fails_says_why_in_its_flight_log(tmp_path):
     texts = [t for r in sum(rows.values(), []) for t in (r.get("TextLog:text") or [])]
     assert "error: unexpected RuntimeError: a bug mid-flight" in texts, texts
     assert "Traceback" in "\n".join(out)
+    assert [k for k, text in statuses if "a bug mid-flight" in text] == ["error"], statuses

@@ -10,7 +10,7 @@ def test_check_reads_the_bridge_and_every_companion(tmp_path, capsys):
                  "[link]\nurl = 'udpin://127.0.0.1:14540'\n[logging]\nrrd = 'runs/{vehicle}.rrd'\n")
     assert cli.main(["check", "--mission", str(p)]) == 0
     out = capsys.readouterr().out
-    assert "2 vehicle(s)" in out and "companion a: model M4" in out and "companion b: model M4" in out, out
+    assert "2 vehicle(s)" in out and "# a: companion flies M4" in out and "# b: companion flies M4" in out, out
     assert "udpin://127.0.0.1:14541" in out                  # b's own port: as its companion would read it
 
 
@@ -34,3 +34,15 @@ def test_check_warns_of_a_companion_on_other_keys_than_the_bridge(tmp_path, caps
     err = capsys.readouterr().err
     assert "[camera_feed.key] is 'sim/other/camera/front', the bridge uses 'sim/f450/camera/front'" in err, err
     assert "[lockstep.ack_key] is 'x/ack'" in err
+
+
+def test_check_says_what_fly_would_do_otherwise_than_the_file_seems_to_say(tmp_path, capsys):
+    """No weights: fly flies the demo square; no Zenoh: fly refuses; a lockstep companion on a real-time bridge
+    flies without its pipeline deadline."""
+    p = tmp_path / "m.toml"
+    p.write_text(f"[zenoh]\nenabled = false\n[clock]\nmode = 'realtime'\n[lockstep]\nenabled = true\n"
+                 f"[model]\nweights = {str(tmp_path)!r}\n")
+    assert cli.main(["check", "--mission", str(p)]) == 0
+    out, err = capsys.readouterr()
+    assert "scripted demo square" in out, out
+    assert "[zenoh] enabled = false" in err and "without the pipeline deadline" in err, err
