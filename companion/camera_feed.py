@@ -25,10 +25,11 @@ class CameraFeed:
 
     Rejected reasons: "wire" (bad header, size or encoding: ``wire_rejects`` counts them by the WireError's
     reason), "size" (not the expected width x height), "seq" (sequence not going forward: duplicate or old
-    frame), "stamp" (sim time not going forward), "jump" (seq and sim time not going forward together: since the
-    last frame, more sim time a frame than the slowest camera takes or less than the fastest, ``FRAME_GAP_S``: a
-    stray message, whose stamp would also have had the pilot's timers expire at once; a long gap in a real
-    stream, frames dropped or lost, keeps both together). Each reason is logged at most once per ``log_period_s``.
+    frame), "stamp" (sim time not going forward), "jump" (a stray message: seq more than ``MAX_SEQ_GAP`` ahead,
+    or sim time ``MAX_LEAD_S`` further ahead than the slowest camera takes for the frames between; its stamp
+    would have had the pilot's timers expire at once. Frames dropped or lost, however long, move seq and sim time
+    together; a delayed-frames fault moves seq ahead of sim time). Each reason is logged at most once per
+    ``log_period_s``.
 
     ``expect_size`` (width, height) fixes the frame size; with ``lock_size`` and no expect_size the first
     accepted frame's size becomes the expected one (until ``reset()``), so a stream never changes size mid-flight.
@@ -42,8 +43,8 @@ class CameraFeed:
     """
 
     RESTART_AFTER_S = 1.0       # wall s: under the camera-loss failsafe's default 2 s, over its 0.5 s hover
-    # sim s a frame between two accepted frames: the camera rates a mission may give, a factor 2 either way
-    FRAME_GAP_S = (0.5 / wire.CAMERA_RATE_RANGE_HZ[1], 2.0 / wire.CAMERA_RATE_RANGE_HZ[0])
+    MAX_SEQ_GAP = 2 ** 32       # frames: the fastest camera's in 200 days, more than a flight may last
+    MAX_LEAD_S = 30.0           # sim s: over a delayed-frames fault's longest delay (10 s), at its end
 
     def __init__(self, session: zenoh.Session, key: str, expect_size: tuple[int, int] | None = None,
                  lock_size: bool = False, log_period_s: float = 5.0):
@@ -133,8 +134,8 @@ class CameraFeed:
             if last is not None and header.stamp_ns <= last.stamp_ns:
                 return "stamp", f"stamp_ns {header.stamp_ns} not after {last.stamp_ns}"
             if last is not None:
-                gap_s = (header.stamp_ns - last.stamp_ns) / 1e9
-                if not self.FRAME_GAP_S[0] <= gap_s / (header.seq - last.seq) <= self.FRAME_GAP_S[1]:
+                frames, gap_s = header.seq - last.seq, (header.stamp_ns - last.stamp_ns) / 1e9
+                if frames > self.MAX_SEQ_GAP or gap_s > frames / wire.CAMERA_RATE_RANGE_HZ[0] + self.MAX_LEAD_S:
                     return "jump", f"seq {last.seq} -> {header.seq} in {gap_s:.6g} s of sim time"
             if last is not None:
                 self.frames_dropped += header.seq - last.seq - 1

@@ -172,6 +172,9 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
         assert f.rejects["jump"] == 2
         seq += 10**6                                # frames lost for 14 h: seq and sim time still go together
         send(publisher, seq, image(seq))
+        assert f.latest(2.0)[0].seq == seq
+        seq += 1000                                 # a delayed-frames fault begins: seq runs ahead of sim time
+        send(publisher, seq, image(seq), stamp_ns=(seq - 999) * 50_000_000)
         assert f.latest(2.0)[0].seq == seq and f.rejects["jump"] == 2
         t0 = time.monotonic()
         while f.latest(0.0) is None and time.monotonic() - t0 < 3.0:
