@@ -59,9 +59,11 @@ class CameraFeed:
         self.frames_received = 0              # accepted frames
         self.frames_dropped = 0               # sequence gaps: frames the bridge sent that never arrived
         self.frames_skipped = 0               # accepted frames overwritten before latest() took them
+        self.frames_resent = 0                # copies of the last accepted frame (seq, stamp, image): not rejects
         self._cond = threading.Condition()
         self._frame: tuple[wire.FrameHeader, np.ndarray] | None = None
         self._last: wire.FrameHeader | None = None
+        self._last_image: np.ndarray | None = None
         self._last_arrival = 0.0
         self._refused_since: float | None = None   # the first refusal since the last accepted frame
         self.on_frame: Callable[[], None] | None = None
@@ -102,9 +104,12 @@ class CameraFeed:
         if refused is None:
             return True
         last = self._last
-        resent = last is not None and (header.seq, header.stamp_ns) == (last.seq, last.stamp_ns)
+        if (last is not None and (header.seq, header.stamp_ns) == (last.seq, last.stamp_ns)
+                and np.array_equal(image, self._last_image)):
+            self.frames_resent += 1         # a lockstep bridge re-sends its first frame until it is acked: no fault
+            return False
         curable = refused[0] != "size" or self._locked_size        # a size fixed by expect_size stays
-        if curable and not resent:          # a lockstep bridge re-sends its first frame until it is acked
+        if curable:
             now = time.monotonic()
             self._refused_since = self._refused_since or now
             if now - self._refused_since >= self.RESTART_AFTER_S:
@@ -141,7 +146,7 @@ class CameraFeed:
                 self.frames_dropped += header.seq - last.seq - 1
             if self._frame is not None:
                 self.frames_skipped += 1
-            self._last = header
+            self._last, self._last_image = header, image
             self._frame = (header, image)
             self._last_arrival = time.monotonic()
             self._refused_since = None

@@ -666,7 +666,7 @@ class Daemon:
             feed = self.bus.feed
             self.out(f"frames: processed {self.stats.processed}, dropped {self.stats.dropped}, "
                      f"skipped {feed.frames_skipped}, lost on the wire {feed.frames_dropped}, "
-                     f"rejected {dict(feed.rejects)}")
+                     f"re-sent {feed.frames_resent}, rejected {dict(feed.rejects)}")
             self.bus.close()
         if self.link is not None:
             self.link.close()

@@ -166,9 +166,10 @@ class Bridge:
                     v.republish_frame()
             if self._acked_once and now > deadline:
                 self.lockstep_timeouts += 1
-                what = "; ".join(v.ack_missing() for v in pending)
-                self.log(f"lockstep: timeout on frame {seq} after {timeout:.2f} s: {what} "
-                         f"({self.lockstep_timeouts} timeouts)")
+                if len(self._left) < len(self.vehicles):     # all gone: expected, said once when the last left
+                    what = "; ".join(v.ack_missing() for v in pending)
+                    self.log(f"lockstep: timeout on frame {seq} after {timeout:.2f} s: {what} "
+                             f"({self.lockstep_timeouts} timeouts)")
                 return
             left = deadline - now if self._acked_once else WAIT_SLICE_S
             self._serve_mavlink(min(WAIT_SLICE_S, left), *(v.acks.fileno() for v in pending))
@@ -181,6 +182,9 @@ class Bridge:
         left = {v.name for v in self.vehicles if v.companion_left}
         for name in sorted(left - self._left):
             self.log(f"lockstep: {name}'s companion left (its token is gone)")
+        if len(left) == len(self.vehicles) > len(self._left):
+            self.log(f"lockstep: no companion left: each frame waits {self.mission.clock.lockstep_timeout_s:g} s "
+                     "for one ([clock] lockstep_timeout_s)")
         for name in sorted(self._left - left):
             self.log(f"lockstep: {name}'s companion is back")
         self._left = left

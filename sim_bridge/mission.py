@@ -126,7 +126,7 @@ def params_from_mission(sec: Section) -> dict[str, float]:
     try:
         p = Params(params)
     except (KeyError, ValueError) as e:
-        raise MissionError(sec.path, sec.name, str(e).strip("'\"")) from None
+        raise MissionError(sec.path, sec.name, e.args[0]) from None
     thrust = [p.get(k) for k in ("MPC_THR_MIN", "MPC_THR_HOVER", "MPC_THR_MAX")]
     if not thrust[0] < thrust[1] < thrust[2]:
         raise sec.error("MPC_THR_HOVER", f"collectives must rise: MPC_THR_MIN < MPC_THR_HOVER < MPC_THR_MAX, got "

@@ -6,6 +6,7 @@ why not. Rate limits stop at 42 deg/s because the F450's own rate loop saturates
 """
 from __future__ import annotations
 
+import difflib
 import math
 import numbers
 from dataclasses import dataclass
@@ -72,6 +73,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 _BY_NAME = {s.name: s for s in PARAM_SPECS}
 
 
+def unknown_parameter(name: str) -> str:
+    """The error for a name not in PARAM_SPECS, with the nearest names."""
+    near = difflib.get_close_matches(name, list(_BY_NAME), n=3)
+    hint = f"; did you mean {' or '.join(near)}?" if near else "; sim_bridge/params.py lists them"
+    return f"unknown parameter {name!r}{hint}"
+
+
 class Params:
     """Parameter store: every write is checked against PARAM_SPECS; reads are plain dict lookups."""
 
@@ -79,7 +87,7 @@ class Params:
         self._values = {s.name: float(s.default) for s in PARAM_SPECS}
         for name, value in (overrides or {}).items():
             if name not in _BY_NAME:
-                raise ValueError(f"unknown parameter {name!r}")
+                raise ValueError(unknown_parameter(name))
             self.set(name, value)
 
     def spec(self, name: str) -> ParamSpec:
@@ -106,7 +114,8 @@ class Params:
                 raise ValueError(f"parameter {name} must be an integer, got {value!r}")
             v = float(round(v))
         if not spec.lo <= v <= spec.hi:
-            raise ValueError(f"parameter {name} must be in [{spec.lo:g}, {spec.hi:g}] {spec.unit}, got {value!r}")
+            unit = f" {spec.unit}" if spec.unit else ""
+            raise ValueError(f"parameter {name} must be in [{spec.lo:g}, {spec.hi:g}]{unit}, got {v:g}")
         self._values[name] = v
         return v
 

@@ -198,7 +198,7 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
 
 def test_re_sent_frames_and_a_fixed_size_never_start_a_new_stream(feed, monkeypatch):
     """A lockstep bridge re-sends its first frame until it is acked: however long, it is the same frame, never
-    taken again. Frames of another size than a fixed expect_size stay refused and leave the staleness clock as is."""
+    taken again, and no reject (every lockstep flight warned of one). Frames of another size than a fixed expect_size stay refused and leave the staleness clock as is."""
     monkeypatch.setattr(CameraFeed, "RESTART_AFTER_S", 0.2)
     f, pub = feed
     send(pub, 5, image(5))
@@ -207,7 +207,8 @@ def test_re_sent_frames_and_a_fixed_size_never_start_a_new_stream(feed, monkeypa
     while time.monotonic() - t0 < 0.6:
         send(pub, 5, image(5))
         time.sleep(0.05)
-    assert wait_for(lambda: f.rejects["seq"] >= 8) and f.frames_received == 1 and f.latest(0.1) is None
+    assert wait_for(lambda: f.frames_resent >= 8) and f.frames_received == 1 and f.latest(0.1) is None
+    assert not f.rejects
     for k in range(12):
         send(pub, 6 + k, image(k, w=4, h=4))
         time.sleep(0.05)

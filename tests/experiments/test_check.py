@@ -37,12 +37,27 @@ def test_check_warns_of_a_companion_on_other_keys_than_the_bridge(tmp_path, caps
 
 
 def test_check_says_what_fly_would_do_otherwise_than_the_file_seems_to_say(tmp_path, capsys):
-    """No weights: fly flies the demo square; no Zenoh: fly refuses; a lockstep companion on a real-time bridge
-    flies without its pipeline deadline."""
+    """No weights: fly flies the demo square; a lockstep companion on a real-time bridge flies without its
+    pipeline deadline; no sensor noise: frames the policies never saw. No Zenoh: fly refuses it, and so does
+    check (exit 1)."""
     p = tmp_path / "m.toml"
-    p.write_text(f"[zenoh]\nenabled = false\n[clock]\nmode = 'realtime'\n[lockstep]\nenabled = true\n"
-                 f"[model]\nweights = {str(tmp_path)!r}\n")
+    p.write_text(f"[clock]\nmode = 'realtime'\n[lockstep]\nenabled = true\n[model]\nweights = {str(tmp_path)!r}\n")
     assert cli.main(["check", "--mission", str(p)]) == 0
-    out, err = capsys.readouterr()
-    assert "scripted demo square" in out, out
-    assert "[zenoh] enabled = false" in err and "without the pipeline deadline" in err, err
+    err = capsys.readouterr().err
+    for said in ("scripted demo square", "without the pipeline deadline", "noise-free frames"):
+        assert said in err, err
+    p.write_text("[zenoh]\nenabled = false\n")
+    assert cli.main(["check", "--mission", str(p)]) == 1
+    assert "error: [zenoh] enabled = false" in capsys.readouterr().err
+
+
+def test_check_reads_a_campaign_file_as_the_campaign_does(tmp_path, capsys):
+    """A campaign file was refused as a mission ("[campaign] unknown table"): nothing checked it short of flying."""
+    from experiments.campaign.config import DEFAULT_CONFIG
+
+    assert cli.main(["check", "--mission", str(DEFAULT_CONFIG)]) == 0
+    assert "180 trials" in capsys.readouterr().out
+    p = tmp_path / "c.toml"
+    p.write_text("[campaign]\nmodels = ['M9']\n")
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    assert "[campaign.models]" in capsys.readouterr().err

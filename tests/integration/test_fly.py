@@ -79,6 +79,9 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     assert "fly: companion flies M4" in out
     assert summary(out)["kind"] == "summary"
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
+    gone = "lockstep: no companion left"
+    if gone in out:               # the bridge saw the token go before fly stopped it: its waits are said once
+        assert "lockstep: timeout" not in out.split(gone)[1], out[-3000:]
     assert stayed_in_lockstep(out), out[-3000:]
     m = re.search(r"^fly: companion: flight log: (\S+\.rrd)$", out, re.M)
     assert m and Path(m.group(1)).name == "default-M4.rrd", out[-3000:]
