@@ -181,7 +181,7 @@ class Daemon:
     def __init__(self, config: CompanionConfig, model=None, out: Out | None = None, link_factory=None):
         self.config = config
         self.model = model
-        self.out = _console(out or (lambda s: print(f"companion: {s}", flush=True)))
+        self.out = _console(out or notify.console("companion"))
         self._link_factory = link_factory
         self.stop_requested = False
         self._commanded = False             # once the vehicle got a command, a signal must not abort mid-way

@@ -11,6 +11,7 @@ import sys
 import time
 from typing import Callable
 
+from companion import notify
 from companion.config import CompanionConfig
 from companion.pilot import OFFBOARD_AFTER_S as SETTLE_S
 from companion.pilot import quantise
@@ -64,7 +65,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     for name, v, lo, hi in (("--speed", speed, 0.0, 10.0), ("--side-s", side_s, 0.1, 60.0), ("--sides", sides, 1, 16)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
-    say = out or (lambda s: print(f"companion demo: {s}", flush=True))
+    say = out or notify.console("companion demo")
     bus = Bus(config)
     clock = FrameClock(bus, config.lockstep.enabled)
     try:

@@ -1,4 +1,5 @@
-"""sd_notify without libsystemd: READY, WATCHDOG, STOPPING and STATUS over $NOTIFY_SOCKET.
+"""What the daemon tells systemd and the console: sd_notify without libsystemd (READY, WATCHDOG, STOPPING and
+STATUS over $NOTIFY_SOCKET) and its console lines.
 
 Under systemd (Type=notify, WatchdogSec=) the daemon says when it is ready and pets the watchdog from its
 control loop, so a hung pipeline gets the service restarted. Outside systemd every call is a no-op.
@@ -8,8 +9,16 @@ from __future__ import annotations
 import logging
 import os
 import socket
+from typing import Callable
 
 log = logging.getLogger(__name__)
+
+
+def console(prefix: str) -> Callable[[str], None]:
+    """Print "prefix: text" lines, each in one write: print()'s separate newline let two threads' lines merge."""
+    def say(text: str) -> None:
+        print(f"{prefix}: {text}\n", end="", flush=True)
+    return say
 
 
 def _address() -> str | bytes | None:

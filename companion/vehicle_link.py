@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
+from mavsdk.logging import LogLevel, log_subscribe, log_unsubscribe
 from mavsdk.plugins.action import Action, ActionError
 from mavsdk.plugins.offboard import Offboard, OffboardError, OffboardResult, VelocityBodyYawspeed
 from mavsdk.plugins.telemetry import Telemetry, TelemetryError
@@ -28,10 +29,23 @@ NAN3 = (math.nan, math.nan, math.nan)
 _live_links: "weakref.WeakSet[VehicleLink]" = weakref.WeakSet()
 
 
+_LOG_LEVELS = {LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
+
+
+def _mavsdk_log(level: LogLevel, message: str, file: str | None, line: int) -> bool:
+    """MAVSDK's log lines through ours: its debug lines (among them the autopilot's status texts, which the
+    daemon reports itself) dropped, the rest as our log records: no colour codes, and whole lines (its own writes
+    interleaved with ours mid-line on a shared console)."""
+    if level in _LOG_LEVELS:
+        log.log(_LOG_LEVELS[level], "MAVSDK: %s", message)
+    return True                       # handled: MAVSDK prints nothing itself
+
+
 @atexit.register                      # registered after mavsdk's own, so it runs before it
 def _close_live_links() -> None:
     for link in list(_live_links):
         link.close()
+    log_unsubscribe()                 # no call into Python while the interpreter finalises
 
 
 # MAVSDK posts every message to its I/O thread, which the kernel wakes on this CPU: yielding it once lets that
@@ -85,6 +99,7 @@ class VehicleLink:
         """Listen on the URL and wait for an autopilot, retrying until timeout_s; LinkError after that."""
         if self._system is not None:
             return
+        log_subscribe(_mavsdk_log)
         self._config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(self._config)
         _live_links.add(self)

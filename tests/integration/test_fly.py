@@ -79,6 +79,9 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     assert "fly: companion flies M4" in out
     assert summary(out)["kind"] == "summary"
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
+    # MAVSDK's own lines come through the companion's log (no colour codes, no debug lines), each line whole
+    assert "\x1b[" not in out and "|Debug]" not in out, out[-3000:]
+    assert not re.search(r"\S(companion|sim-bridge): ", out), "two lines printed into one"
     gone = "lockstep: no companion left"
     if gone in out:               # the bridge saw the token go before fly stopped it: its waits are said once
         assert "lockstep: timeout" not in out.split(gone)[1], out[-3000:]
