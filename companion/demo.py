@@ -89,19 +89,19 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
 
             def fly_square(t: float) -> list[float] | None:
                 nxt = square_setpoint(t - t_start, speed, side_s, sides)
-                if nxt is None:
+                if nxt is None:               # the square is flown: this frame's decision is a hover
                     state["done"] = True
-                    return None
+                    nxt = [0.0, 0.0, 0.0, 0.0]
                 sp = quantise(nxt)
                 if sp != state["last"]:
-                    say(f"t={t - t_start:5.2f} s: {'forward' if sp[0] else 'turn'} {sp}")
+                    what = "forward" if sp[0] else "turn" if sp[3] else "hover"
+                    say(f"t={t - t_start:5.2f} s: {what} {sp}")
                     state["last"] = sp
                 link.send_setpoint(sp)
                 return sp
 
             while not state["done"]:
                 clock.step(fly_square)
-            link.send_setpoint([0.0, 0.0, 0.0, 0.0])
             link.stop_offboard()
             link.land()
             say("landing")

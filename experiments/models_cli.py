@@ -1,4 +1,5 @@
-"""`python -m models generate|train|evaluate` (models/__main__.py runs this): data sets, training and evaluation of M0-M4.
+"""`python -m models generate|train|calibrate|evaluate|dependability` (models/__main__.py runs this): data sets,
+training, calibration and evaluation of M0-M4, and the dependability framework's fit.
 
   python -m models generate perception|control|subsets [--data-dir data] [--count N] [--seed 0] [--workers N]
                             [--engine local|ray] [--address HOST:PORT]   # ray: Ray here, or a cluster's
@@ -311,9 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     g = sub.add_parser("generate", help="render a data set (resumable)")
     g.add_argument("what", choices=("perception", "control", "dagger", "subsets"),
                    help="dagger: D_c flights partly flown by --driver (shipped weights), labelled by the expert")
-    g.add_argument("--driver", default="M4", help="dagger: the model that flies")
-    g.add_argument("--driver-p", type=_fraction, default=0.5, help="dagger: fraction of segments it flies")
-    g.add_argument("--round", type=_positive, default=1, help="dagger: the round (each adds data_dir/control_dagger<N>)")
+    g.add_argument("--driver", default="M4", help="dagger: the model that flies (default M4)")
+    g.add_argument("--driver-p", type=_fraction, default=0.5, help="dagger: fraction of segments it flies (default 0.5)")
+    g.add_argument("--round", type=_positive, default=1, help="dagger: the round, each adding data_dir/control_dagger<N> (default 1)")
     add_engine_arguments(g, note="; subsets are made in this process")
     t = sub.add_parser("train", help="train the CMVAE or the policies (resumable)")
     t.add_argument("what", choices=("perception", "control"))
@@ -322,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--weights-dir", default=None,
                    help="control: where cmvae.pt is read (default --out); the refitted one goes to --out")
     t.add_argument("--ckpt-dir", default=None, help="default DATA_DIR/checkpoints")
-    t.add_argument("--threads", type=_positive, default=2, help="torch threads (1 on a busy machine)")
+    t.add_argument("--threads", type=_positive, default=2, help="torch threads (default 2; 1 on a busy machine)")
     for p in (g, t):
         p.add_argument("--count", type=_positive, default=None, help="images to generate")
         p.add_argument("--flight-count", type=_count, default=0,

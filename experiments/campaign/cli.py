@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("sim-bridge campaign: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
-    where = f"{res['workers']} workers"
+    where = f"{res['workers']} worker{'s' if res['workers'] != 1 else ''}"
     if cfg.engine == "ray":
         where = f"Ray at {cfg.address}" if cfg.address else f"{where} on Ray"
     print(f"sim-bridge campaign: {res['flown']} trials flown, {res['skipped']} already done, "

@@ -64,6 +64,7 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     assert "[bridge] [" in out and "mode OFFBOARD" in out and "mode AUTO_LAND" in out, out[-4000:]
     assert "fly: companion exit 0, sim-bridge exit 0" in out
     assert not lockstep_timed_out(out), "the demo acks every frame after its setpoint went out"
+    assert "its ack does not name" not in out, "the last hover is a frame's decision, acked as such"
 
 
 @pytest.mark.timeout(300)
