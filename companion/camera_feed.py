@@ -180,7 +180,7 @@ class CameraFeed:
     def reset(self) -> None:
         """Forget the sequence history, e.g. after the bridge restarted and counts from 0 again."""
         with self._cond:
-            self._last, self._frame, self._refused_since = None, None, None
+            self._last, self._last_image, self._frame, self._refused_since = None, None, None, None
             if self._locked_size:
                 self.expect_size = None
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import logging
 import math
 import signal
-import sys
 import threading
 import time
 import traceback
@@ -677,5 +676,4 @@ class Daemon:
 
 def run(config: CompanionConfig, model=None) -> int:
     """`companion run`: fly the mission; the exit code."""
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="companion: %(name)s: %(message)s")
     return Daemon(config, model=model).run()

@@ -2,22 +2,30 @@
 STATUS over $NOTIFY_SOCKET) and its console lines.
 
 Under systemd (Type=notify, WatchdogSec=) the daemon says when it is ready and pets the watchdog from its
-control loop, so a hung pipeline gets the service restarted. Outside systemd every call is a no-op.
+control loop, so a hung pipeline gets the service restarted. Outside systemd every sd_notify call is a no-op.
 """
 from __future__ import annotations
 
 import logging
 import os
 import socket
+import sys
 from typing import Callable
 
 log = logging.getLogger(__name__)
 
 
 def console(prefix: str) -> Callable[[str], None]:
-    """Print "prefix: text" lines, each in one write: print()'s separate newline let two threads' lines merge."""
+    """Print "prefix: text" lines, each in one write (print()'s separate newline let two threads' lines merge),
+    and log records the same way. The console is a passenger: one that fails (a journal gone, a closed pipe)
+    must not skip the safe end of a flight or the close of its links."""
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format=f"{prefix}: %(name)s: %(message)s")
+
     def say(text: str) -> None:
-        print(f"{prefix}: {text}\n", end="", flush=True)
+        try:
+            print(f"{prefix}: {text}\n", end="", flush=True)
+        except (OSError, ValueError):       # ValueError: a closed file
+            pass
     return say
 
 

@@ -34,18 +34,33 @@ _LOG_LEVELS = {LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING, LogL
 
 def _mavsdk_log(level: LogLevel, message: str, file: str | None, line: int) -> bool:
     """MAVSDK's log lines through ours: its debug lines (among them the autopilot's status texts, which the
-    daemon reports itself) dropped, the rest as our log records: no colour codes, and whole lines (its own writes
-    interleaved with ours mid-line on a shared console)."""
+    daemon reports itself) dropped, the rest as this module's log records, shown at the process's logging level
+    (the daemon's: warnings and errors): no colour codes, and whole lines (its own writes interleaved with ours
+    mid-line on a shared console)."""
     if level in _LOG_LEVELS:
         log.log(_LOG_LEVELS[level], "MAVSDK: %s", message)
     return True                       # handled: MAVSDK prints nothing itself
 
 
+_log_routed = False
+
+
+def _route_mavsdk_log() -> None:
+    """Once a process: subscribing again frees the callback another thread of MAVSDK may be running."""
+    global _log_routed
+    if not _log_routed:
+        log_subscribe(_mavsdk_log)
+        _log_routed = True
+
+
 @atexit.register                      # registered after mavsdk's own, so it runs before it
 def _close_live_links() -> None:
-    for link in list(_live_links):
-        link.close()
-    log_unsubscribe()                 # no call into Python while the interpreter finalises
+    try:
+        for link in list(_live_links):
+            link.close()
+    finally:
+        if _log_routed:
+            log_unsubscribe()         # no call into Python while the interpreter finalises
 
 
 # MAVSDK posts every message to its I/O thread, which the kernel wakes on this CPU: yielding it once lets that
@@ -99,7 +114,7 @@ class VehicleLink:
         """Listen on the URL and wait for an autopilot, retrying until timeout_s; LinkError after that."""
         if self._system is not None:
             return
-        log_subscribe(_mavsdk_log)
+        _route_mavsdk_log()
         self._config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(self._config)
         _live_links.add(self)

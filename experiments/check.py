@@ -12,8 +12,8 @@ from sim_bridge.mission import DEFAULT_MISSION, load_bridge_mission
 
 def check(path: str | None = None, model: str | None = None) -> list[str]:
     path = str(DEFAULT_MISSION if path is None else path)
-    if "campaign" in load_toml(path):
-        return _check_campaign(path)
+    if isinstance(load_toml(path).get("campaign"), dict):
+        return _check_campaign(path, model)
     m = load_bridge_mission(path)
     cam = m.camera
     lines = [f"# bridge: {m.path}: {m.clock.mode} clock, track {m.track.name!r} ({len(m.track.gates)} gates), camera "
@@ -27,7 +27,10 @@ def check(path: str | None = None, model: str | None = None) -> list[str]:
     several = len(m.vehicles) > 1
     for v in m.vehicles:
         pick = v.name if several else None
-        c = with_model(load_config(m.path, vehicle=pick), model)
+        try:
+            c = with_model(load_config(m.path, vehicle=pick), model)
+        except ValueError as e:                    # --model without its fitted dependability files
+            return lines + [f"error: {v.name}: {e}"]
         args, note = companion_command(m.path, model, pick)
         note = note.removeprefix("fly: ").removeprefix(f"{v.name}: ")
         how = f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}"
@@ -45,13 +48,21 @@ def check(path: str | None = None, model: str | None = None) -> list[str]:
     return lines
 
 
-def _check_campaign(path: str) -> list[str]:
+def _check_campaign(path: str, model: str | None) -> list[str]:
     from experiments.campaign.config import load_campaign
+    from experiments.campaign.runner import preflight
 
     c = load_campaign(path)
     cases = len(c.faults) or 1
     n = len(c.models) * len(c.levels) * len(c.seeds) * c.trials * cases
     faults = f", {cases} fault cases ({', '.join(name for name, _ in c.faults)})" if c.faults else ""
-    return [f"# campaign: {path}: models {' '.join(c.models)}, levels {list(c.levels)}, seeds {list(c.seeds)}, "
-            f"{c.trials} trial(s) each{faults}: {n} trials, {c.mode}, results in {c.out}",
-            f"# a campaign file: fly it with sim-bridge campaign --config {path}"]
+    lines = [f"# campaign: {path}: models {' '.join(c.models)}, levels {list(c.levels)}, seeds {list(c.seeds)}, "
+             f"{c.trials} trial(s) each{faults}: {n} trials, {c.mode}, results in {c.out}"]
+    if model is not None:
+        lines.append("error: --model: a campaign file names its pilots ([campaign] models; sim-bridge campaign "
+                     "--models picks among them)")
+    try:
+        preflight(c)                               # as the campaign refuses before flying
+    except (ValueError, RuntimeError, OSError) as e:
+        lines.append(f"error: {e}")
+    return lines + [f"# a campaign file: fly it with sim-bridge campaign --config {path}"]

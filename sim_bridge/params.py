@@ -94,13 +94,13 @@ class Params:
         try:
             return _BY_NAME[name]
         except KeyError:
-            raise KeyError(f"unknown parameter {name!r}") from None
+            raise KeyError(unknown_parameter(name)) from None
 
     def get(self, name: str) -> float:
         try:
             return self._values[name]
         except KeyError:
-            raise KeyError(f"unknown parameter {name!r}") from None
+            raise KeyError(unknown_parameter(name)) from None
 
     def set(self, name: str, value: float) -> float:
         spec = self.spec(name)
@@ -115,7 +115,8 @@ class Params:
             v = float(round(v))
         if not spec.lo <= v <= spec.hi:
             unit = f" {spec.unit}" if spec.unit else ""
-            raise ValueError(f"parameter {name} must be in [{spec.lo:g}, {spec.hi:g}]{unit}, got {v:g}")
+            raise ValueError(f"parameter {name} must be in [{spec.lo:g}, {spec.hi:g}]{unit}, got "
+                             f"{f'{v:g}' if spec.is_int else repr(v)}")
         self._values[name] = v
         return v
 

@@ -113,6 +113,17 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def preflight(cfg: CampaignConfig) -> None:
+    """What is refused before any trial flies or any folder is made: what SITL cannot fly as the in-process loop
+    does, and missing weights (one clear line)."""
+    if cfg.mode == "sitl":
+        from experiments.campaign.sitl import check_sitl
+
+        check_sitl(cfg)
+    for m in sorted(set(cfg.models) - {"expert"}):
+        navigation_model(m, cfg.weights)
+
+
 def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) -> dict:
     """Fly the trials not yet in out/trials.csv, then write results.md and the figures. Returns counts and paths.
 
@@ -120,12 +131,7 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
     import signal
     import threading
 
-    if cfg.mode == "sitl":
-        from experiments.campaign.sitl import check_sitl
-
-        check_sitl(cfg)                             # what SITL cannot fly is refused before flying
-    for m in sorted(set(cfg.models) - {"expert"}):
-        navigation_model(m, cfg.weights)            # missing weights: one clear line, before any folder is made
+    preflight(cfg)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -243,3 +243,14 @@ def test_on_frame_runs_on_delivery_and_a_frame_it_leaves_wakes_the_waiter(feed):
         assert len(threads) == 2 and f.rejects["seq"] == 1
     finally:
         f.on_frame = None
+
+
+def test_a_frame_further_ahead_than_the_slowest_camera_takes_is_a_jump(feed):
+    """The bound: MAX_LEAD_S past what a 0.1 Hz camera takes for the frames between (40 s for the next frame)."""
+    f, pub = feed
+    slowest = 1 / wire.CAMERA_RATE_RANGE_HZ[0]
+    send(pub, 100, image(1), stamp_ns=10**12)
+    assert f.latest(2.0)[0].seq == 100
+    send(pub, 101, image(2), stamp_ns=10**12 + int((slowest + CameraFeed.MAX_LEAD_S + 1) * 1e9))
+    send(pub, 102, image(3), stamp_ns=10**12 + int((2 * slowest + CameraFeed.MAX_LEAD_S - 1) * 1e9))
+    assert f.latest(2.0)[0].seq == 102 and f.rejects == {"jump": 1}

@@ -137,3 +137,40 @@ def test_the_link_asks_the_autopilot_for_its_telemetry_rate(bridge):
     slow = _updates_per_s(bridge.mavsdk_url, 5.0)
     assert default["position"] >= 40 and default["attitude"] >= 40, default
     assert 2 <= slow["position"] <= 15 and 2 <= slow["attitude"] <= 15, slow
+
+
+def test_mavsdk_log_lines_become_our_log_records(caplog):
+    """MAVSDK's own printing (colour codes, debug lines, writes that split our lines) is replaced by records."""
+    import logging
+
+    from mavsdk.logging import LogLevel
+
+    from companion import vehicle_link
+
+    with caplog.at_level(logging.DEBUG, logger=vehicle_link.__name__):
+        for level in (LogLevel.DEBUG, LogLevel.INFO, LogLevel.WARN, LogLevel.ERROR):
+            assert vehicle_link._mavsdk_log(level, f"{level.name} text", "x.cpp", 1) is True   # MAVSDK prints nothing
+    assert [(r.levelno, r.getMessage()) for r in caplog.records] == [
+        (logging.INFO, "MAVSDK: INFO text"), (logging.WARNING, "MAVSDK: WARN text"),
+        (logging.ERROR, "MAVSDK: ERROR text")]
+
+
+def test_console_lines_are_single_writes_and_a_closed_console_is_no_error(monkeypatch):
+    import io
+    import sys
+
+    from companion import notify
+
+    writes = []
+
+    class Out(io.StringIO):
+        def write(self, s):
+            writes.append(s)
+            return len(s)
+    monkeypatch.setattr(sys, "stdout", Out())
+    notify.console("companion")("flight mode HOLD")
+    assert [w for w in writes if w] == ["companion: flight mode HOLD\n"]   # print()'s newline was a write of its own
+    closed = io.StringIO()
+    closed.close()
+    monkeypatch.setattr(sys, "stdout", closed)
+    notify.console("companion")("nobody reads this")               # ValueError on a closed file: swallowed

@@ -318,3 +318,18 @@ def test_ack_inbox_is_bounded_and_wakes_select():
         assert wire.decode_ack(inbox.take())[0] == 10
     finally:
         inbox.close()
+
+
+def test_with_every_companion_gone_the_bridge_says_so_once_not_a_timeout_a_frame():
+    """Once the last companion has left, each frame waits lockstep_timeout_s (PX4's failsafes run on): said once,
+    where every normal flight used to end with a 'timeout on frame' line."""
+    b = fake_bridge([])
+    b.mission.clock.lockstep_timeout_s = 0.02
+    b._wait_for_acks(1, lambda: False)                       # the companion is there: its missing ack is news
+    v = b.vehicles[0]
+    v.companions = 0                                         # its token is gone
+    for seq in (2, 3, 4):
+        b._wait_for_acks(seq, lambda: False)
+    timeouts = [line for line in b.lines if "lockstep: timeout on frame" in line]
+    assert len(timeouts) == 1 and "frame 1 " in timeouts[0], b.lines
+    assert sum("no companion left" in line for line in b.lines) == 1 and b.lockstep_timeouts == 4, b.lines
