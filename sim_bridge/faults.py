@@ -292,6 +292,14 @@ def _fault_name(group: str, f) -> tuple[str, str]:
     return f"link_{f.kind}", f"MAVLink {f.kind}{extra} ({f.direction})"
 
 
+class GateMoveError(ValueError):
+    """A gate move that cannot be made on the track; ``index`` is its place in the plan's (the file's) list."""
+
+    def __init__(self, index: int, message: str):
+        super().__init__(message)
+        self.index = index
+
+
 class FlightFaults:
     """One flight's faults: ``image`` filters frames; ``tick(t)`` (t: sim s from arming, every physics step)
     says which faults started or ended, the wind now and the track after a gate moved. The bridge and the
@@ -305,9 +313,13 @@ class FlightFaults:
         self._recent: collections.deque = collections.deque()        # (t, stamp, image) of the last _keep_s
         self._last_stamp = -math.inf
         self._on: set[tuple[str, int]] = set()
-        self._moves = sorted(plan.gates, key=lambda m: m.start_s)
-        for m in self._moves:                    # a bad move fails at start, not mid-flight
-            track = m.moved(track)
+        order = sorted(range(len(plan.gates)), key=lambda i: plan.gates[i].start_s)
+        self._moves = [plan.gates[i] for i in order]
+        for i in order:                          # a bad move fails at start, not mid-flight
+            try:
+                track = plan.gates[i].moved(track)
+            except ValueError as e:
+                raise GateMoveError(i, str(e)) from None
 
     def camera_frame(self, t: float, stamp, image: np.ndarray):
         """The frame rendered at t (sim s from arming; ``stamp`` its sim time) as the companion gets it:

@@ -136,7 +136,7 @@ def params_from_mission(sec: Section) -> dict[str, float]:
 
 def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission:
     from sim_bridge.camera import camera_from_mission
-    from sim_bridge.faults import FlightFaults, faults_from_mission
+    from sim_bridge.faults import FlightFaults, GateMoveError, faults_from_mission
     from sim_bridge.world import track_from_mission
 
     top = Section(path, "", doc)
@@ -189,8 +189,8 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     faults = faults_from_mission(top.sub("faults"), seed)
     try:
         FlightFaults(faults, tables["track"])
-    except ValueError as e:
-        raise MissionError(path, "faults.gate", str(e)) from None
+    except GateMoveError as e:
+        raise MissionError(path, f"faults.gate[{e.index}]", str(e)) from None
     return BridgeMission(
         path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicles[0].name, vehicles=vehicles,
         seed=seed, home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,

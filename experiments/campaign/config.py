@@ -24,7 +24,7 @@ from experiments.inprocess import FlightConfig, takeoff_altitude
 from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
 from sim_bridge.camera import camera_from_mission
-from sim_bridge.faults import FaultPlan, FlightFaults, faults_from_mission, faults_table
+from sim_bridge.faults import FaultPlan, FlightFaults, GateMoveError, faults_from_mission, faults_table
 from sim_bridge.mission import home_from_mission, params_from_mission
 from sim_bridge.world import make_track
 
@@ -282,8 +282,8 @@ def _fault_cases(sec: Section, time_limit_s: float) -> tuple[tuple[str, FaultPla
         plan = faults_from_mission(sec.sub(name), 0)
         try:
             FlightFaults(plan, track)                # the bridge's own check of its moves
-        except ValueError as e:
-            raise sec.error(f"{name}.gate", str(e)) from None
+        except GateMoveError as e:
+            raise sec.error(f"{name}.gate[{e.index}]", str(e)) from None
         if name == NO_FAULT and plan:
             raise sec.error(name, f"[faults.{NO_FAULT}] is the baseline: it must be empty")
         groups = {"camera": plan.camera, "wind": plan.wind, "gate": plan.gates, "link": plan.link}

@@ -235,8 +235,9 @@ def test_a_bad_fault_table_is_refused_with_its_field(tmp_path):
         parse_bridge_mission(tmp_path / "m.toml", {"faults": {"wind": [{"north_mps": 99}]}})
     with pytest.raises(MissionError, match=r"faults.gate\[0\].gate.*required"):
         parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"start_s": 3.0}]}})
-    with pytest.raises(MissionError, match=r"faults.gate.*gate 8 is not a gate of this 8-gate track"):
-        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"gate": 8, "start_s": 3.0}]}})
+    with pytest.raises(MissionError, match=r"faults.gate\[1\]\] gate move: gate 8 is not a gate of this 8-gate"):
+        parse_bridge_mission(tmp_path / "m.toml", {"faults": {"gate": [{"gate": 1, "start_s": 5.0},   # the second
+                                                                      {"gate": 8, "start_s": 3.0}]}})  # moved first
 
 
 @pytest.mark.timeout(60)
