@@ -451,6 +451,6 @@ def with_model(config: CompanionConfig, name: str | None) -> CompanionConfig:
     if name not in MODEL_NAMES:
         raise ValueError(f"--model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
     missing = missing_files(config.dependability, name) if config.dependability.enabled else ""
-    if missing:
-        raise ValueError(f"--model {name} with [dependability] enabled: {missing}")
+    if missing:       # the file's table and the argument together: a MissionError, which every command reports
+        raise MissionError(config.path, "dependability", f"enabled, and --model {name} has {missing}")
     return replace(config, model=replace(config.model, name=name))

@@ -27,10 +27,7 @@ def check(path: str | None = None, model: str | None = None) -> list[str]:
     several = len(m.vehicles) > 1
     for v in m.vehicles:
         pick = v.name if several else None
-        try:
-            c = with_model(load_config(m.path, vehicle=pick), model)
-        except ValueError as e:                    # --model without its fitted dependability files
-            return lines + [f"error: {v.name}: {e}"]
+        c = with_model(load_config(m.path, vehicle=pick), model)
         args, note = companion_command(m.path, model, pick)
         note = note.removeprefix("fly: ").removeprefix(f"{v.name}: ")
         how = f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}"

@@ -51,9 +51,6 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as e:
         print(f"sim-bridge: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:                   # a bad argument value (e.g. --model without its fitted files)
-        print(f"sim-bridge {args.command}: {e}", file=sys.stderr)
-        return 2
 
 
 if __name__ == "__main__":

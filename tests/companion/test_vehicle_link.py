@@ -174,3 +174,26 @@ def test_console_lines_are_single_writes_and_a_closed_console_is_no_error(monkey
     closed.close()
     monkeypatch.setattr(sys, "stdout", closed)
     notify.console("companion")("nobody reads this")               # ValueError on a closed file: swallowed
+
+
+def test_mavsdk_log_is_routed_once_a_process_and_let_go_at_exit_whatever_happens(monkeypatch):
+    """Subscribing again freed the callback a MAVSDK thread may be in; a link whose close raises at exit must not
+    leave the callback subscribed while the interpreter finalises."""
+    from companion import vehicle_link
+
+    calls = []
+    monkeypatch.setattr(vehicle_link, "log_subscribe", lambda cb: calls.append("subscribe"))
+    monkeypatch.setattr(vehicle_link, "log_unsubscribe", lambda: calls.append("unsubscribe"))
+    monkeypatch.setattr(vehicle_link, "_log_routed", False)
+    vehicle_link._route_mavsdk_log()
+    vehicle_link._route_mavsdk_log()
+    assert calls == ["subscribe"]
+
+    class Broken:
+        def close(self):
+            raise RuntimeError("close failed")
+    broken = Broken()
+    monkeypatch.setattr(vehicle_link, "_live_links", [broken])
+    with pytest.raises(RuntimeError):
+        vehicle_link._close_live_links()
+    assert calls == ["subscribe", "unsubscribe"]

@@ -214,6 +214,8 @@ def test_config_errors_name_the_field(tmp_path):
             cp.load_campaign(bad({"campaign": {"threads": threads}}))
     with pytest.raises(MissionError, match=r"\[gating.action\]"):
         cp.load_campaign(bad({"gating": {"action": "panic"}}))
+    with pytest.raises(MissionError, match=r"\[faults.moved.gate\[1\]\] gate move: gate 40"):   # its entry named
+        cp.load_campaign(bad({"faults": {"moved": {"gate": [{"gate": 1, "start_s": 2.0}, {"gate": 40, "start_s": 2.0}]}}}))
     with pytest.raises(MissionError, match="file not found"):
         cp.load_campaign(tmp_path / "none.toml")
     parser = argparse.ArgumentParser()

@@ -61,3 +61,17 @@ def test_check_reads_a_campaign_file_as_the_campaign_does(tmp_path, capsys):
     p.write_text("[campaign]\nmodels = ['M9']\n")
     assert cli.main(["check", "--mission", str(p)]) == 2
     assert "[campaign.models]" in capsys.readouterr().err
+
+
+def test_check_refuses_what_the_command_would_refuse(tmp_path, capsys):
+    """--model without its fitted dependability files (a traceback before); a campaign whose weights are missing,
+    or given --model (a campaign names its pilots)."""
+    p = tmp_path / "m.toml"
+    p.write_text("[dependability]\nenabled = true\n")
+    assert cli.main(["check", "--mission", str(p), "--model", "M1"]) == 2
+    assert "[dependability] enabled, and --model M1 has no fitted monitors_M1.json" in capsys.readouterr().err
+    c = tmp_path / "c.toml"
+    c.write_text(f"[campaign]\nmodels = ['M4']\nweights = {str(tmp_path)!r}\n")
+    assert cli.main(["check", "--mission", str(c), "--model", "M4"]) == 1
+    err = capsys.readouterr().err
+    assert "error: --model: a campaign file names its pilots" in err and "cmvae.pt: weights file missing" in err, err

@@ -30,6 +30,7 @@ def run_bridge(mission) -> subprocess.CompletedProcess:
     ({"params": {"NO_SUCH_PARAM": 1.0}}, "params", "'NO_SUCH_PARAM'; sim_bridge/params.py lists them"),
     ({"params": {"COM_OF_LOS_T": 1.0}}, "params", "'COM_OF_LOS_T'; did you mean COM_OF_LOSS_T"),
     ({"params": {"COM_OBL_RC_ACT": 7}}, "params", "must be in [0, 5], got 7"),
+    ({"params": {"MIS_TAKEOFF_ALT": 100.0000001}}, "params", "must be in [0.5, 100] m, got 100.0000001"),
     ({"params": {"MPC_THR_MIN": 0.5, "MPC_THR_HOVER": 0.3}}, "params.MPC_THR_HOVER", "MPC_THR_MIN < MPC_THR_HOVER"),
     ({"seed": 2**40}, "seed", "[0, 4294967295]"),
     ({"mavlink": {"target": "localhost"}}, "mavlink.target", "host:port"),
