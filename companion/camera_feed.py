@@ -142,8 +142,7 @@ class CameraFeed:
                 frames, gap_s = header.seq - last.seq, (header.stamp_ns - last.stamp_ns) / 1e9
                 if frames > self.MAX_SEQ_GAP or gap_s > frames / wire.CAMERA_RATE_RANGE_HZ[0] + self.MAX_LEAD_S:
                     return "jump", f"seq {last.seq} -> {header.seq} in {gap_s:.6g} s of sim time"
-            if last is not None:
-                self.frames_dropped += header.seq - last.seq - 1
+                self.frames_dropped += frames - 1
             if self._frame is not None:
                 self.frames_skipped += 1
             self._last, self._last_image = header, image

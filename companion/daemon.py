@@ -45,17 +45,6 @@ Out = Callable[[str], None]
 MODE_WAIT_S = 3.0          # a restarted daemon waits this long for the flight mode of a vehicle in the air
 
 
-def _console(out: Out) -> Out:
-    """The console is a passenger too: a stdout that fails (a journal gone, a closed pipe) must not skip the safe
-    end of a flight or the close of its links."""
-    def write(text: str) -> None:
-        try:
-            out(text)
-        except (OSError, ValueError):       # ValueError: a closed file
-            pass
-    return write
-
-
 class DaemonError(RuntimeError):
     """The flight cannot start or go on (no vehicle, no model, take-off failed); exit 1 with this message."""
 
@@ -180,7 +169,7 @@ class Daemon:
     def __init__(self, config: CompanionConfig, model=None, out: Out | None = None, link_factory=None):
         self.config = config
         self.model = model
-        self.out = _console(out or notify.console("companion"))
+        self.out = notify.passenger(out or notify.console("companion"))
         self._link_factory = link_factory
         self.stop_requested = False
         self._commanded = False             # once the vehicle got a command, a signal must not abort mid-way

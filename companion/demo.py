@@ -65,7 +65,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     for name, v, lo, hi in (("--speed", speed, 0.0, 10.0), ("--side-s", side_s, 0.1, 60.0), ("--sides", sides, 1, 16)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
-    say = out or notify.console("companion demo")
+    say = notify.passenger(out or notify.console("companion demo"))
     bus = Bus(config)
     clock = FrameClock(bus, config.lockstep.enabled)
     try:

@@ -17,16 +17,20 @@ log = logging.getLogger(__name__)
 
 def console(prefix: str) -> Callable[[str], None]:
     """Print "prefix: text" lines, each in one write (print()'s separate newline let two threads' lines merge),
-    and log records the same way. The console is a passenger: one that fails (a journal gone, a closed pipe)
-    must not skip the safe end of a flight or the close of its links."""
+    and log records the same way."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format=f"{prefix}: %(name)s: %(message)s")
+    return lambda text: print(f"{prefix}: {text}\n", end="", flush=True)
 
-    def say(text: str) -> None:
+
+def passenger(out: Callable[[str], None]) -> Callable[[str], None]:
+    """The console is a passenger: one that fails (a journal gone, a closed pipe) must not skip the safe end of
+    a flight or the close of its links."""
+    def write(text: str) -> None:
         try:
-            print(f"{prefix}: {text}\n", end="", flush=True)
+            out(text)
         except (OSError, ValueError):       # ValueError: a closed file
             pass
-    return say
+    return write
 
 
 def _address() -> str | bytes | None:

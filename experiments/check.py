@@ -28,8 +28,7 @@ def check(path: str | None = None, model: str | None = None) -> list[str]:
     for v in m.vehicles:
         pick = v.name if several else None
         c = with_model(load_config(m.path, vehicle=pick), model)
-        args, note = companion_command(m.path, model, pick)
-        note = note.removeprefix("fly: ").removeprefix(f"{v.name}: ")
+        args, note = companion_command(c, model, pick)
         how = f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}"
         lines.append(f"warning: {v.name}: {note}; {how}" if args[1] == "demo" else f"# {v.name}: {note}; {how}")
         lines += [f"warning: {w}" for w in c.exposure_warnings()]

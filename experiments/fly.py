@@ -14,7 +14,7 @@ import socket
 import sys
 import time
 
-from companion.config import load_config, with_model
+from companion.config import CompanionConfig, load_config, with_model
 from experiments.processes import Process, free_port
 from experiments.recorder import FlightRecorder
 from models.catalog import missing_weights
@@ -24,24 +24,21 @@ BRIDGE_START_TIMEOUT_S = 30.0
 COMPANION_POLL_S = 0.2           # how often fly looks whether a companion has exited
 
 
-def companion_command(mission_path: str, model: str | None = None, vehicle: str | None = None
+def companion_command(config: CompanionConfig, model: str | None = None, vehicle: str | None = None
                       ) -> tuple[list[str], str]:
-    """(the companion's `python -m` arguments, a line saying what it will fly and why); ``vehicle`` picks one
-    of a [[vehicles]] mission's vehicles."""
-
-    config = with_model(load_config(mission_path, vehicle=vehicle), model)
-    name, weights = config.model.name, config.model.weights
+    """(the companion's `python -m` arguments, what it will fly and why) for a companion config read with
+    ``vehicle`` (one of a [[vehicles]] mission's) and ``--model`` applied."""
+    name, weights, mission_path = config.model.name, config.model.weights, str(config.path)
     picked = ["--vehicle", vehicle] if vehicle else []
-    who = f"fly: {vehicle}: " if vehicle else "fly: "
     missing = missing_weights(name, weights)
     if missing:
         return (["companion", "demo", "--mission", mission_path, *picked],
-                f"{who}no weights for {name} in {weights} (missing {', '.join(p.name for p in missing)}): "
+                f"no weights for {name} in {weights} (missing {', '.join(p.name for p in missing)}): "
                 "flying the scripted demo square instead (train the models to fly the gates)")
     args = ["companion", "run", "--mission", mission_path, *picked]
     if model:
         args += ["--model", model]
-    return args, f"{who}companion flies {name} from {weights}"
+    return args, f"companion flies {name} from {weights}"
 
 
 def _wait_for_companions(names: list[str], companions: list[Process], timeout_s: float) -> None:
@@ -77,8 +74,8 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
         if companion_args:
             commands.append(companion_args + (["--vehicle", pick] if pick else []))
         else:
-            args, note = companion_command(mission_path, model, pick)
-            print(note, flush=True)
+            args, note = companion_command(with_model(load_config(mission_path, vehicle=pick), model), model, pick)
+            print(f"fly: {pick}: {note}" if pick else f"fly: {note}", flush=True)
             commands.append(args)
     recorders: list[FlightRecorder] = []
     bridge = None

@@ -173,7 +173,7 @@ def test_console_lines_are_single_writes_and_a_closed_console_is_no_error(monkey
     closed = io.StringIO()
     closed.close()
     monkeypatch.setattr(sys, "stdout", closed)
-    notify.console("companion")("nobody reads this")               # ValueError on a closed file: swallowed
+    notify.passenger(notify.console("companion"))("nobody reads this")   # ValueError on a closed file: swallowed
 
 
 def test_mavsdk_log_is_routed_once_a_process_and_let_go_at_exit_whatever_happens(monkeypatch):
