@@ -318,21 +318,26 @@ def main(argv: list[str] | None = None) -> int:
     add_engine_arguments(g, note="; subsets are made in this process")
     t = sub.add_parser("train", help="train the CMVAE or the policies (resumable)")
     t.add_argument("what", choices=("perception", "control"))
-    t.add_argument("--epochs", type=_positive, default=None)
-    t.add_argument("--out", default=str(wt.DEFAULT_DIR), help="where weights and cards go")
+    t.add_argument("--epochs", type=_positive, default=None,
+                   help=f"default: perception {train.PerceptionConfig().epochs}, control {train.ControlConfig().epochs}")
+    t.add_argument("--out", default=str(wt.DEFAULT_DIR), help=f"where weights and cards go (default {wt.DEFAULT_DIR})")
     t.add_argument("--weights-dir", default=None,
                    help="control: where cmvae.pt is read (default --out); the refitted one goes to --out")
     t.add_argument("--ckpt-dir", default=None, help="default DATA_DIR/checkpoints")
     t.add_argument("--threads", type=_positive, default=2, help="torch threads (default 2; 1 on a busy machine)")
+    pd, cd = datagen.PerceptionData(), datagen.ControlData()
     for p in (g, t):
-        p.add_argument("--count", type=_positive, default=None, help="images to generate")
+        p.add_argument("--count", type=_positive, default=None,
+                       help=f"images to generate (default: perception {pd.count}, control and dagger {cd.count})")
         p.add_argument("--flight-count", type=_count, default=0,
-                       help="perception: also this many D_p frames from the expert's flights (next gate's pose)")
-        p.add_argument("--vehicle", choices=("jsbsim", "kinematic"), default=None, help="D_c flights")
+                       help="perception: also this many D_p frames from the expert's flights (next gate's pose; "
+                            "default 0)")
+        p.add_argument("--vehicle", choices=("jsbsim", "kinematic"), default=None,
+                       help=f"D_c flights (default {cd.vehicle})")
         p.add_argument("--workers", type=_positive, default=None, help="generation processes (default: one per core)")
     e = sub.add_parser("evaluate", help="ECE table of M0-M4 and figures")
-    e.add_argument("--weights-dir", default=None)
-    e.add_argument("--out", default="data/eval")
+    e.add_argument("--weights-dir", default=None, help=f"the weights evaluated (default {wt.DEFAULT_DIR})")
+    e.add_argument("--out", default="data/eval", help="the table and figures (default data/eval)")
     e.add_argument("--dump-predictions", default=None, metavar="FILE.npz")
     e.add_argument("--workers", type=_positive, default=None, help="generation processes when data is missing")
     e.add_argument("--count", type=_positive, default=None, help="D_c frames to generate when it is missing")
@@ -354,9 +359,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--threshold", type=float, default=None,
                    help="evaluate: the alarm threshold on the total risk (default: [dependability] hover_risk)")
     for p in (g, t, e, c, d):
-        p.add_argument("--data-dir", default="data")
+        p.add_argument("--data-dir", default="data", help="data sets and checkpoints (default data)")
     for p in (g, t, e, d):
-        p.add_argument("--seed", type=_count, default=0)
+        p.add_argument("--seed", type=_count, default=0, help="the seed of every random draw (default 0)")
     args = ap.parse_args(argv)
     try:
         return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate,

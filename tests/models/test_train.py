@@ -313,3 +313,22 @@ def test_a_data_folder_that_is_a_file_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "data").write_text("")
     assert main(["generate", "perception", "--count", "4", "--data-dir", str(tmp_path / "data")]) == 2
     assert "Not a directory" in capsys.readouterr().err
+
+
+def test_generate_and_train_help_name_the_defaults_they_use(capsys):
+    """Without options, `generate dagger` renders 15000 frames and `train` runs its recipe's epochs: the help
+    says so (it named none of them)."""
+    from experiments import datagen
+    from models import train as recipe
+
+    help_of = {}
+    for cmd in ("generate", "train"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        help_of[cmd] = " ".join(capsys.readouterr().out.split())
+    for text in help_of.values():
+        assert (f"default: perception {datagen.PerceptionData().count}, control and dagger "
+                f"{datagen.ControlData().count}") in text
+        assert "(default data)" in text and "(default 0)" in text
+    assert (f"default: perception {recipe.PerceptionConfig().epochs}, control "
+            f"{recipe.ControlConfig().epochs}") in help_of["train"]
