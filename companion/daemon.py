@@ -643,10 +643,7 @@ class Daemon:
             self.flog.set_time(*self._time)
             self._flush_events()
             self.flog.close()
-        log_line = ""
-        if self.flog is not None and self.flog.path is not None:
-            state = f" (incomplete: {self.flog.failed})" if self.flog.failed else ""
-            log_line = f"flight log: {self.flog.path}{state}"
+        log_line = self.flog.report() if self.flog is not None else ""
         if self.bus is not None:
             if log_line:
                 self.bus.status(self._stamp_ns, "flight_log", log_line, path=str(self.flog.path),

@@ -2,17 +2,23 @@
 
 Take off, fly an offboard square in body velocities (forward for side_s, then a 90 degree yaw, `sides` times),
 land. The script runs on camera-frame stamps (sim time) and acks every frame in lockstep, like the daemon, so
-a lockstep bridge steps with it; without frames in real time it falls back to wall time.
+a lockstep bridge steps with it; without frames in real time it falls back to wall time. Its flight log (the
+mission's [logging] rrd, opened once the vehicle is healthy, as the daemon's) has the camera, the setpoints,
+the telemetry, the track, the referee's events and what the console said, on the frames' time.
 """
 from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from typing import Callable
 
+import numpy as np
+
 from companion import notify
 from companion.config import CompanionConfig
+from companion.gating import HOVER, Decision
 from companion.pilot import OFFBOARD_AFTER_S as SETTLE_S
 from companion.pilot import quantise
 
@@ -21,10 +27,12 @@ LAND_TIMEOUT_S = 30.0
 
 
 class FrameClock:
-    """Sim time from camera frames, acking each with the setpoint of that frame; wall time without frames."""
+    """Sim time from camera frames, acking each with the setpoint of that frame; wall time without frames.
+    ``on_frame(header, image, setpoint)``, when set, is called after each ack (the flight log)."""
 
     def __init__(self, bus, lockstep: bool):
         self.bus, self.lockstep = bus, lockstep
+        self.on_frame: Callable | None = None
         self.t: float | None = None
         self._wall0 = time.monotonic()
         self._last_frame = time.monotonic()
@@ -37,7 +45,10 @@ class FrameClock:
             header, _ = frame
             self.t = header.stamp_ns / 1e9
             self._last_frame = time.monotonic()
-            self.bus.ack(header, decide(self.t))
+            setpoint = decide(self.t)
+            self.bus.ack(header, setpoint)
+            if self.on_frame is not None:
+                self.on_frame(header, frame[1], setpoint)
             return self.t
         if not self.lockstep and time.monotonic() - self._last_frame > 1.0:
             self.t = (self.t or 0.0) + 0.1                  # no camera: wall time
@@ -57,6 +68,53 @@ def square_setpoint(t: float, speed: float, side_s: float, sides: int) -> list[f
     return [speed, 0.0, 0.0, 0.0] if within < side_s else [0.0, 0.0, 0.0, TURN_RATE]
 
 
+class DemoLog:
+    """The square's flight log. Console lines come from any thread (MAVSDK's events): they are kept and logged on
+    the next frame's time, from the frame loop's thread (Rerun's frame time is per thread)."""
+
+    def __init__(self, config: CompanionConfig, link, bus, say: Callable[[str], None]):
+        from companion.flight_log import FlightLog
+
+        self.link, self.bus = link, bus
+        self.flog = FlightLog(config.rrd_path(), config.logging.app_id, config.logging.live_url or None,
+                              config.logging.jpeg_quality, on_error=say, dependability=False)
+        self._lock = threading.Lock()
+        self._texts: list[str] = []
+        self._time = (0, 0.0)
+        self.phase = "takeoff"          # the phase lane: takeoff, offboard, ended (the landing)
+
+    def text(self, line: str) -> None:
+        with self._lock:
+            self._texts.append(line)
+
+    def _set_time(self, seq: int, t: float) -> None:
+        fl, self._time = self.flog, (seq, t)
+        fl.set_time(seq, t)
+        if self.bus.track is not None:
+            fl.log_track(self.bus.track)                # once
+        with self._lock:
+            texts, self._texts = self._texts, []
+        for line in texts:
+            fl.log_text(line)
+        pose = self.bus.pose
+        for ev in self.bus.events():
+            fl.log_event(ev, pose.get("pos_ned") if isinstance(pose, dict) else None)
+
+    def frame(self, header, image: np.ndarray, setpoint: list[float] | None) -> None:
+        t = header.stamp_ns / 1e9
+        self._set_time(header.seq, t)
+        fl, tel = self.flog, self.link.telemetry()
+        fl.log_image(image)
+        fl.log_decision(Decision(np.asarray(HOVER if setpoint is None else setpoint, dtype=float), "pass"), self.phase)
+        fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
+
+    def close(self) -> str:
+        """Finish the file; the console line that names it ('' without a file)."""
+        self._set_time(*self._time)             # what came after the last frame, on its time
+        self.flog.close()
+        return self.flog.report()
+
+
 def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides: int = 4, out=None) -> int:
     """Fly the square; 0 when it landed, 1 when the vehicle could not be flown."""
     from companion.daemon import Bus
@@ -65,13 +123,22 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     for name, v, lo, hi in (("--speed", speed, 0.0, 10.0), ("--side-s", side_s, 0.1, 60.0), ("--sides", sides, 1, 16)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
-    say = notify.passenger(out or notify.console("companion demo"))
+    console = notify.passenger(out or notify.console("companion demo"))
+    flight_log: DemoLog | None = None
+
+    def say(line: str) -> None:
+        console(line)
+        if flight_log is not None:
+            flight_log.text(line)
+
     bus = Bus(config)
     clock = FrameClock(bus, config.lockstep.enabled)
     try:
         with VehicleLink(config.link.url, on_event=say, telemetry_hz=config.link.telemetry_hz) as link:
             link.connect(config.link.connect_timeout_s)
             link.wait_healthy(config.link.health_timeout_s)
+            flight_log = DemoLog(config, link, bus, console)
+            clock.on_frame = flight_log.frame
             if link.vehicle_in_air():
                 say("vehicle already in the air: not arming, not taking off")
             else:
@@ -83,6 +150,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
                 pass
             sp = quantise(square_setpoint(0.0, speed, side_s, sides))
             link.start_offboard(sp)
+            flight_log.phase = "offboard"
             t_start = clock.t or 0.0
             say(f"offboard square: {sides} x ({speed:g} m/s for {side_s:g} s, then yaw 90 deg)")
             state = {"last": None, "done": False}
@@ -103,6 +171,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
             while not state["done"]:
                 clock.step(fly_square)
             link.stop_offboard()
+            flight_log.phase = "ended"
             link.land()
             say("landing")
             t_land = clock.step()
@@ -114,6 +183,10 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
         say(f"error: {e}")
         return 1
     finally:
+        if flight_log is not None:
+            line = flight_log.close()
+            if line:
+                console(line)
         bus.close()
 
 

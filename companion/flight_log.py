@@ -491,6 +491,12 @@ class FlightLog:
         if live is not None:
             threading.Thread(target=_let_go, args=(live,), name="flight-log-live-close", daemon=True).start()
 
+    def report(self) -> str:
+        """The console's line naming the file and whether it is whole ('' without a file)."""
+        if self.path is None:
+            return ""
+        return f"flight log: {self.path}" + (f" (incomplete: {self.failed})" if self.failed else "")
+
     def __enter__(self) -> "FlightLog":
         return self
 

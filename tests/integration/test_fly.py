@@ -65,6 +65,17 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     assert "fly: companion exit 0, sim-bridge exit 0" in out
     assert not lockstep_timed_out(out), "the demo acks every frame after its setpoint went out"
     assert "its ack does not name" not in out, "the last hover is a frame's decision, acked as such"
+    # its flight log, as the daemon's: camera, setpoints, telemetry, phases, track, referee and console lines
+    static, rows = read_rrd(rrd_path(out))
+    seen = frames_by_entity(rrd_path(out))
+    for key in ("image", "cmd_vx", "cmd_yaw_rate", "position", "vehicle"):
+        assert len(seen[ENTITIES[key]]) > 200, (key, len(seen[ENTITIES[key]]))
+    assert [r["StateChange:state"][0] for r in rows[ENTITIES["phase"]]] == ["takeoff", "offboard", "ended"]
+    forward = [r["Scalars:scalars"][0] for r in rows[ENTITIES["cmd_vx"]] if r["Scalars:scalars"][0] == 2.0]
+    assert len(forward) > 100, "the square's 2 m/s sides"
+    said = " ".join(r["TextLog:text"][0] for r in rows[ENTITIES["companion"]])
+    assert "offboard square: 4 x" in said and "landing" in said and "landed" in said, said
+    assert ENTITIES["gates"] in static and rows[ENTITIES["events"]], "the track and the referee's events"
 
 
 @pytest.mark.timeout(300)
