@@ -27,7 +27,7 @@ from companion.dependability.risk import CRITICAL, HAZARDS, LEARNED, RiskModel, 
 from companion.pilot import Command
 from experiments.pool import map_unordered
 from sim_bridge.camera import Renderer
-from sim_bridge.faults import IMAGE_FAULTS, ImageFault, ImageFaults
+from sim_bridge.faults import ImageFault, ImageFaults
 
 HORIZON_S = 1.0
 FAILED = ("crash", "miss")        # the trial ends that make its last HORIZON_S of frames critical
@@ -36,8 +36,14 @@ FAILED = ("crash", "miss")        # the trial ends that make its last HORIZON_S 
 def within_horizon(t: np.ndarray, end_s: float, reason: str) -> np.ndarray:
     """Per frame at sim time ``t``: its trial ended in ``reason`` (a crash or a miss) within HORIZON_S."""
     return (reason in FAILED) & (end_s - np.asarray(t, dtype=float) <= HORIZON_S)
+
+
 CENTRE_QUANTILE = 0.9      # monitors read p = 0.5 at this quantile of nominal frames (chosen on seeds 200-205)
-COLLECT_FAULTS = tuple(k for k in IMAGE_FAULTS if k != "freeze")   # a frozen frame is in distribution per frame
+# The camera faults of the fitting flights, drawn by index: a kind added here changes every seeded trial's draw,
+# so the shipped fitted files' flights, until they are fitted again. A new kind of sim_bridge.faults.IMAGE_FAULTS
+# goes here (with a refit) or into NOT_COLLECTED, with the reason (tests/experiments/test_campaign_dependability.py).
+COLLECT_FAULTS = ("blackout", "noise_burst", "brightness", "contrast", "occlusion")
+NOT_COLLECTED = {"freeze": "a frozen frame is in distribution frame by frame: nothing for a per-frame monitor"}
 
 
 @dataclass(frozen=True)

@@ -83,10 +83,12 @@ class ImageFault:
         return self.start_s <= t < self.start_s + self.duration_s
 
 
-def apply_image_fault(image: np.ndarray, kind: str, rng: np.random.Generator,
-                      frozen: np.ndarray | None = None) -> np.ndarray:
-    """The faulty version of one uint8 HxWx3 frame (a new array)."""
+def apply_image_fault(image: np.ndarray, kind: str, rng: np.random.Generator, held: dict | None = None
+                      ) -> np.ndarray:
+    """The faulty version of one uint8 HxWx3 frame (a new array). ``held``: one fault's state over its window,
+    kept by the caller (the frame a freeze repeats, the block an occlusion keeps); None for a single frame."""
     img = np.asarray(image)
+    held = {} if held is None else held
     if kind == "blackout":
         return np.zeros_like(img)
     if kind == "noise_burst":
@@ -96,14 +98,16 @@ def apply_image_fault(image: np.ndarray, kind: str, rng: np.random.Generator,
     if kind == "contrast":
         return np.clip(128.0 + (img.astype(np.float32) - 128.0) * 0.3, 0, 255).astype(np.uint8)
     if kind == "occlusion":
+        if "block" not in held:                 # drawn at the fault's first frame
+            h, w = img.shape[:2]
+            bh, bw = int(round(h * 0.63)), int(round(w * 0.63))         # 0.63^2 = 40 % of the frame
+            y, x = int(rng.integers(0, h - bh + 1)), int(rng.integers(0, w - bw + 1))
+            held["block"] = (slice(y, y + bh), slice(x, x + bw))
         out = img.copy()
-        h, w = img.shape[:2]
-        bh, bw = int(round(h * 0.63)), int(round(w * 0.63))         # 0.63^2 = 40 % of the frame
-        y, x = int(rng.integers(0, h - bh + 1)), int(rng.integers(0, w - bw + 1))
-        out[y:y + bh, x:x + bw] = 110
+        out[held["block"]] = 110
         return out
     if kind == "freeze":
-        return (frozen if frozen is not None else img).copy()
+        return held.setdefault("frame", img.copy()).copy()
     raise ValueError(f"image fault kind must be one of {IMAGE_FAULTS}, got {kind!r}")
 
 
@@ -114,8 +118,7 @@ class ImageFaults:
     def __init__(self, faults: tuple[ImageFault, ...] | list[ImageFault]):
         self.faults = tuple(faults)
         self._rngs = [np.random.default_rng([f.seed, 11]) for f in self.faults]
-        self._frozen: dict[int, np.ndarray] = {}
-        self._occlusion: dict[int, np.ndarray] = {}
+        self._held: list[dict] = [{} for _ in self.faults]
 
     def active(self, t: float) -> ImageFault | None:
         for f in self.faults:
@@ -124,19 +127,9 @@ class ImageFaults:
         return None
 
     def __call__(self, image: np.ndarray, t: float) -> np.ndarray:
-        for i, f in enumerate(self.faults):
-            if not f.active(t) or f.kind in FRAME_FAULTS:
-                continue
-            if f.kind == "freeze":
-                frozen = self._frozen.setdefault(i, np.array(image, copy=True))
-                return apply_image_fault(image, "freeze", self._rngs[i], frozen)
-            if f.kind == "occlusion":                # the same block for the whole fault
-                if i not in self._occlusion:
-                    self._occlusion[i] = apply_image_fault(np.zeros_like(image), "occlusion", self._rngs[i]) == 110
-                out = np.array(image, copy=True)
-                out[self._occlusion[i]] = 110
-                return out
-            return apply_image_fault(image, f.kind, self._rngs[i])
+        for f, rng, held in zip(self.faults, self._rngs, self._held):
+            if f.active(t) and f.kind not in FRAME_FAULTS:
+                return apply_image_fault(image, f.kind, rng, held)
         return image
 
 

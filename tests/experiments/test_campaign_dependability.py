@@ -120,3 +120,15 @@ def test_inprocess_trial_with_the_framework_keeps_one_risk_row_per_commanded_fra
 
     e = cp.run_trial(cfg, "expert", 1, 0, 0)                        # no framework for the expert: no file
     assert e["interventions"] == "" and not risk_path(cfg.out, "expert", 1, 0, 0).exists()
+
+
+def test_every_image_fault_kind_is_in_the_fitting_flights_or_said_why_not():
+    """The fitting flights draw their fault by index into COLLECT_FAULTS, so a kind added to the camera faults
+    must not join them by itself (every seeded trial's draw would change under the shipped fitted files)."""
+    from experiments.dependability import COLLECT_FAULTS, NOT_COLLECTED, CollectConfig, trial_faults
+    from sim_bridge.faults import IMAGE_FAULTS
+
+    assert set(COLLECT_FAULTS) | set(NOT_COLLECTED) == set(IMAGE_FAULTS)
+    assert not set(COLLECT_FAULTS) & set(NOT_COLLECTED)
+    drawn = [f.kind for s in range(100, 140) for f in trial_faults(s, 1, 0, CollectConfig())]
+    assert set(drawn) == set(COLLECT_FAULTS)

@@ -1,4 +1,5 @@
-"""World faults as both loops run them: the gust's profile, a moved gate, and the events in time order."""
+"""Faults as both loops run them: what each camera fault does to a frame, the gust's profile, a moved gate, the
+events in time order, and the [faults] table read back."""
 from __future__ import annotations
 
 import math
@@ -6,8 +7,53 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.faults import FaultPlan, FlightFaults, GateMove, ImageFault, WindGust
+from sim_bridge.faults import IMAGE_FAULTS, FaultPlan, FlightFaults, GateMove, ImageFault, ImageFaults, WindGust
 from sim_bridge.world import make_track
+
+
+def _textured(k: int) -> np.ndarray:
+    return np.random.default_rng(k).integers(20, 236, (64, 64, 3), dtype=np.uint8)
+
+
+def _occluded(out: np.ndarray, image: np.ndarray) -> np.ndarray:
+    grey = np.all(out == 110, axis=2) & np.any(image != 110, axis=2)
+    assert abs(grey.mean() - 0.40) < 0.01 and np.array_equal(out[~grey], image[~grey])     # 40 %, the rest kept
+    return grey
+
+
+# What each image fault makes of a frame (the table of sim_bridge/faults.py); frames (faulty, clean, first faulty
+# clean one) of the window. A new kind needs its line here.
+FAULTY = {
+    "blackout": lambda out, image, first: np.all(out == 0),
+    "noise_burst": lambda out, image, first: 30 < np.std(out.astype(float) - image) < 45,
+    "brightness": lambda out, image, first: np.array_equal(out, np.clip(image * 1.8, 0, 255).astype(np.uint8)),
+    "contrast": lambda out, image, first: np.abs(out.astype(float) - 128 - (image - 128.0) * 0.3).max() <= 1,
+    "occlusion": lambda out, image, first: _occluded(out, image) is not None,
+    "freeze": lambda out, image, first: np.array_equal(out, first),
+}
+
+
+@pytest.mark.parametrize("kind", IMAGE_FAULTS)
+def test_each_image_fault_changes_the_frames_of_its_window_only_and_the_same_on_every_run(kind):
+    assert set(FAULTY) == set(IMAGE_FAULTS), "a camera fault kind without its test line"
+    faults = (ImageFault(kind, 1.0, 0.5, seed=3),)
+    runs = []
+    for _ in range(2):
+        f, outs = ImageFaults(faults), []
+        for k in range(40):
+            image, t = _textured(k), k / 15
+            out = f(image, t)
+            outs.append(out)
+            assert out.dtype == np.uint8 and out.shape == image.shape
+            if not faults[0].active(t):
+                assert np.array_equal(out, image), t
+            else:
+                assert FAULTY[kind](out, image, _textured(15)), (kind, t)
+        runs.append(outs)
+    assert all(np.array_equal(a, b) for a, b in zip(*runs)), "seeded: the same faulty frames on every run"
+    if kind == "occlusion":         # one block for the whole fault, not one per frame
+        blocks = {np.all(o == 110, axis=2).tobytes() for o, k in zip(runs[0], range(40)) if faults[0].active(k / 15)}
+        assert len(blocks) == 1
 
 
 def test_a_gust_rises_to_its_peak_and_back():
