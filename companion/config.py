@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from companion import wire
 from companion.dependability import DependabilityConfig, DependabilityError, missing_files
-from companion.gating import ACTIONS, SETPOINTS, SOURCES, Limits, Thresholds
+from companion.gating import SETPOINTS, GatingError, Limits, Thresholds
 from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
                                    exposure_warning, load_toml, vehicles_from_mission, with_port)
 from companion.pilot import END_ACTIONS, PilotRules
@@ -43,8 +43,8 @@ class CameraFeedConfig:
     key: str = wire.camera_key("f450")
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     listen: tuple[str, ...] = ()
-    stale_after_s: float = 0.5      # no new frame for this long: the frame is stale, commands hover
-    hold_after_s: float = 2.0       # stale for this long: the camera-loss failsafe fires
+    stale_after_s: float = PilotRules.camera_stale_s    # no new frame for this long: stale, commands hover
+    hold_after_s: float = PilotRules.camera_lost_s      # stale for this long: the camera-loss failsafe fires
     mode: str = "peer"              # "client": through a Zenoh router (connect = [ROUTER], listen = [])
 
 
@@ -60,17 +60,17 @@ class PilotModelConfig:
 
 @dataclass(frozen=True)
 class MissionLimits:
-    max_gates: int = 32
-    max_duration_s: float = 120.0
+    max_gates: int = PilotRules.max_gates
+    max_duration_s: float = PilotRules.max_duration_s
     command: Limits = field(default_factory=Limits)
 
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    camera_lost: str = "hold"       # camera stale for camera_feed.hold_after_s
-    uncertain: str = "land"         # gating says hold for uncertain_for_s in a row
-    uncertain_for_s: float = 3.0
-    mission_end: str = "land"       # max gates or max duration reached
+    camera_lost: str = PilotRules.camera_lost_action    # camera stale for camera_feed.hold_after_s
+    uncertain: str = PilotRules.uncertain_action        # gating says hold for uncertain_for_s in a row
+    uncertain_for_s: float = PilotRules.uncertain_for_s
+    mission_end: str = PilotRules.mission_end_action    # max gates or max duration reached
     pipeline_hover_s: float = 0.3   # offboard and no decision for this long (a hung pipeline): hover
     pipeline_hold_s: float = 0.8    # ... for this long: stop offboard (Hold), before PX4's COM_OF_LOSS_T (1 s)
 
@@ -298,16 +298,14 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                              setpoint=s.choice("setpoint", d.setpoint, SETPOINTS),
                              threads=s.integer("threads", d.threads, 1, 64))
 
-    s = root.sub("gating", ["std", "latent_dispersion", "action", "slow_factor", "hold_factor", "source"])
-    std = s.numbers("std", list(Thresholds.std), length=4)
-    if any(x <= 0 for x in std):
-        raise s.error("std", f"must be 4 numbers > 0 (vx, vy, vz, yaw_rate), got {std!r}")
-    d = Thresholds
-    gating = Thresholds(std=tuple(std), latent_dispersion=s.number("latent_dispersion", d.latent_dispersion, 1e-6, 1e6),
-                        action=s.choice("action", d.action, ACTIONS),
-                        slow_factor=s.number("slow_factor", d.slow_factor, 0.01, 1.0),
-                        hold_factor=s.number("hold_factor", d.hold_factor, 1.0, 100.0),
-                        source=s.choice("source", d.source, SOURCES))
+    s = root.sub("gating", GATING_FIELDS)
+    d = Thresholds()
+    kw = {k: s.choice(k, getattr(d, k), allowed) for k, allowed in Thresholds.CHOICES.items()}
+    kw |= {k: s.number(k, getattr(d, k)) for k in Thresholds.RANGES}
+    try:
+        gating = Thresholds(std=tuple(s.numbers("std", list(d.std), length=4)), **kw)
+    except GatingError as e:
+        raise s.error(e.field, str(e)) from None
 
     s = root.sub("limits", ["max_gates", "max_duration_s", "vx", "vy", "vz", "yaw_rate", "altitude_m"])
     d = Limits()
@@ -386,6 +384,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
 
 
 DEPENDABILITY_FIELDS = tuple(f.name for f in fields(DependabilityConfig))     # the table's keys: read and written
+GATING_FIELDS = tuple(f.name for f in fields(Thresholds))
 
 
 def dependability_from(s: Section, path: Path, model: str) -> DependabilityConfig:
@@ -421,8 +420,7 @@ def failsafe_rules(f: FailsafeConfig, feed: CameraFeedConfig) -> dict:
 
 def gating_table(t: Thresholds) -> dict:
     """The [gating] table of ``t``."""
-    return {"std": list(t.std), "latent_dispersion": t.latent_dispersion, "action": t.action,
-            "slow_factor": t.slow_factor, "hold_factor": t.hold_factor, "source": t.source}
+    return {k: list(getattr(t, k)) if k == "std" else getattr(t, k) for k in GATING_FIELDS}
 
 
 def limits_table(lim: MissionLimits) -> dict:

@@ -47,6 +47,8 @@ MIN_FREE_BYTES = 32 * 2**20                    # the file log stops, complete, b
 
 def disk_free_bytes(folder: Path) -> int:
     return shutil.disk_usage(folder).free
+
+
 _LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN}
 
 

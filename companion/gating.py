@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -23,9 +23,18 @@ SOURCES = ("total", "epistemic")
 SETPOINTS = ("mean", "mode")
 
 
+class GatingError(ValueError):
+    """Thresholds that cannot gate; ``field`` names the one at fault (a mission's [gating] key)."""
+
+    def __init__(self, message: str, field: str):
+        super().__init__(message)
+        self.field = field
+
+
 @dataclass(frozen=True)
 class Thresholds:
-    """Where the gate closes. std is per command in command units (m/s, rad/s)."""
+    """Where the gate closes. std is per command in command units (m/s, rad/s). Each rule on the values is here
+    once: the mission's [gating] table is read into these fields and checked by them."""
     std: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 0.5)
     latent_dispersion: float = 1.0
     action: str = "slow"            # what exceeding a threshold does: "slow" | "hold" | "log" (nothing)
@@ -33,19 +42,24 @@ class Thresholds:
     hold_factor: float = 2.0        # exceeding a threshold by this factor holds even under "slow"
     source: str = "total"           # which std is compared: "total" | "epistemic"
 
+    RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "latent_dispersion": (1e-6, 1e6), "slow_factor": (0.01, 1.0), "hold_factor": (1.0, 100.0)}
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"action": ACTIONS, "source": SOURCES}
+
     def __post_init__(self) -> None:
-        if len(self.std) != 4 or not all(math.isfinite(s) and s > 0 for s in self.std):
-            raise ValueError(f"std thresholds must be 4 finite positive numbers, got {self.std!r}")
-        if not (math.isfinite(self.latent_dispersion) and self.latent_dispersion > 0):
-            raise ValueError(f"latent_dispersion must be finite and > 0, got {self.latent_dispersion!r}")
-        if self.action not in ACTIONS:
-            raise ValueError(f"action must be one of {ACTIONS}, got {self.action!r}")
-        if not 0.0 < self.slow_factor <= 1.0:
-            raise ValueError(f"slow_factor must be in (0, 1], got {self.slow_factor!r}")
-        if not self.hold_factor >= 1.0:
-            raise ValueError(f"hold_factor must be >= 1, got {self.hold_factor!r}")
-        if self.source not in SOURCES:
-            raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
+        if len(self.std) != 4 or not all(_number(s) and s > 0 for s in self.std):
+            raise GatingError(f"std must be 4 finite numbers > 0 (vx, vy, vz, yaw_rate), got {self.std!r}", "std")
+        for k, (lo, hi) in self.RANGES.items():
+            v = getattr(self, k)
+            if not (_number(v) and lo <= v <= hi):
+                raise GatingError(f"{k} must be a finite number in [{lo:g}, {hi:g}], got {v!r}", k)
+        for k, allowed in self.CHOICES.items():
+            if getattr(self, k) not in allowed:
+                raise GatingError(f"{k} must be one of {', '.join(allowed)}; got {getattr(self, k)!r}", k)
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass(frozen=True)
@@ -69,7 +83,8 @@ class Limits:
 @dataclass(frozen=True)
 class Decision:
     setpoint: np.ndarray                  # [vx, vy, vz, yaw_rate], finite, inside limits
-    verdict: str                          # "pass" | "slow" | "hold"
+    verdict: str                          # one of VERDICTS; "hold": no flight along the track (a hover, or the
+                                          # framework's search turn in place): the mission pilot's UNCERTAIN
     reasons: tuple[str, ...] = field(default=())
 
     @property

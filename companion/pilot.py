@@ -11,7 +11,8 @@ Phases:
   flight that sends), nothing is sent, until ``offboard_after_s`` after the first frame and the take-off
   altitude is reached (within ``ALTITUDE_TOLERANCE_M``); then the first setpoint goes out and offboard starts.
 - OFFBOARD: every frame's gated setpoint is sent.
-- UNCERTAIN: offboard while the gating holds (a hover is sent); lasting ``uncertain_for_s`` ends the mission
+- UNCERTAIN: offboard while the decision's verdict is "hold" (the gating's hover; with the framework also its
+  hover or search turn in place); lasting ``uncertain_for_s`` ends the mission
   with ``uncertain_action`` (never when that is "hold"). With the dependability framework
   (companion/dependability/) the behaviour tree may replace the decision: UNCERTAIN while it hovers or searches,
   and its failsafe ends the mission (reason "safe_stop"); the gating's uncertain rule still applies.
@@ -31,7 +32,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from companion.gating import HOVER, Decision, Limits, Thresholds, gate_prediction
+from companion.gating import HOVER, VERDICTS, Decision, Limits, Thresholds, gate_prediction
 
 if TYPE_CHECKING:
     from models.navigation import NavigationModel
@@ -165,7 +166,7 @@ class MissionPilot:
         self._link_was_up = True
         self._seen_offboard = False                # telemetry has shown OFFBOARD since we last started it
         self.gates_passed = 0
-        self.verdicts = {"pass": 0, "slow": 0, "hold": 0}
+        self.verdicts = dict.fromkeys(VERDICTS, 0)
 
     @property
     def offboard(self) -> bool:

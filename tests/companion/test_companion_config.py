@@ -6,6 +6,7 @@ import pytest
 
 from companion import wire
 from companion.config import DEFAULT_WEIGHTS, load_config
+from companion.gating import ACTIONS, SOURCES
 from companion.missionfile import COMPANION_TABLES
 from companion.missionfile import MissionError
 
@@ -108,10 +109,12 @@ enabled = true
     ("[model]\nsetpoint = 'median'", "model.setpoint", "mean, mode"),
     ("[model]\nweights = 'nowhere'", "model.weights", "does not exist"),
     ("[model]\nnmae = 'M1'", "model.nmae", "allowed: name, seed, setpoint, threads, weights"),
-    ("[gating]\naction = 'panic'", "gating.action", "slow, hold, log"),
+    ("[gating]\naction = 'panic'", "gating.action", ", ".join(ACTIONS)),
     ("[gating]\nstd = [1, 1, 1]", "gating.std", "4 finite numbers"),
     ("[gating]\nstd = [1, 1, 0, 1]", "gating.std", "> 0"),
-    ("[gating]\nslow_factor = 0", "gating.slow_factor", "[0.01, 1.0]"),
+    ("[gating]\nslow_factor = 0", "gating.slow_factor", "[0.01, 1]"),
+    ("[gating]\nhold_factor = 0.5", "gating.hold_factor", "[1, 100]"),
+    ("[gating]\nsource = 'aleatoric'", "gating.source", ", ".join(SOURCES)),
     ("[gating]\nlatent_dispersion = nan", "gating.latent_dispersion", "finite"),
     ("[limits]\nvx = [1.0, 7.0]", "limits.vx", "contain 0"),
     ("[limits]\nvy = [3.0, -3.0]", "limits.vy", "low < high"),

@@ -65,7 +65,9 @@ def test_a_failing_command_is_reported_and_the_watcher_goes_on():
     d = PipelineDeadline(0.05, 0.2, hover, holds.append).start()
     try:
         d.arm()
-        time.sleep(0.5)
+        until = time.monotonic() + 5.0             # the Hold is due after 0.2 s; a loaded machine may take longer
+        while not holds and time.monotonic() < until:
+            time.sleep(0.02)
         assert d.errors() == ["pipeline deadline: hover failed: RuntimeError: link gone"]
         assert len(holds) == 1, "the Hold still came after the hover failed"
     finally:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from companion.gating import (
+    GatingError,
     Limits,
     Thresholds,
     calibrate_thresholds,
@@ -153,10 +154,16 @@ def test_calibrate_thresholds():
             calibrate_thresholds(bad, 0.9 if msg != "quantile" else 1.5)
 
 
-def test_bad_thresholds_and_limits_are_refused():
-    with pytest.raises(ValueError, match="std thresholds"):
-        Thresholds(std=(1.0, 0.0, 1.0, 1.0))
-    with pytest.raises(ValueError, match="action"):
-        Thresholds(action="panic")
+@pytest.mark.parametrize("field, bad", [("std", (1.0, 1.0, 0.0, 1.0)), ("slow_factor", 0.0), ("hold_factor", 0.5),
+                                        ("latent_dispersion", float("nan")), ("action", "panic"), ("source", "x")])
+def test_thresholds_made_in_code_keep_the_rules_a_mission_file_is_read_by(field, bad):
+    """One rule per [gating] field, in gating.Thresholds: a campaign's or a test's own thresholds are refused as
+    the same value in a file is (tests/companion/test_companion_config.py; the reader had its own ranges)."""
+    with pytest.raises(GatingError) as e:
+        Thresholds(**{field: bad})
+    assert e.value.field == field
+
+
+def test_bad_limits_are_refused():
     with pytest.raises(ValueError, match="contain zero"):
         Limits(low=(1.0, -1, -1, -1), high=(2.0, 1, 1, 1))
