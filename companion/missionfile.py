@@ -98,14 +98,15 @@ class Section:
             if extra:
                 raise MissionError(path, f"{name}.{extra[0]}", f"unknown field; allowed: {', '.join(sorted(known))}")
 
-    def _field(self, key: str) -> str:
+    def field_name(self, key: str) -> str:
+        """The dotted name errors give (``faults.camera[1]``), for a section of a table's entries."""
         return f"{self.name}.{key}" if self.name else key
 
     def error(self, key: str, problem: str) -> MissionError:
-        return MissionError(self.path, self._field(key), problem)
+        return MissionError(self.path, self.field_name(key), problem)
 
     def sub(self, key: str, known: Iterable[str] | None = None) -> "Section":
-        return Section(self.path, self._field(key), self.table.get(key, {}), known)
+        return Section(self.path, self.field_name(key), self.table.get(key, {}), known)
 
     def number(self, key: str, default: float, lo: float = -math.inf, hi: float = math.inf) -> float:
         v = self.table.get(key, default)

@@ -45,6 +45,7 @@ from sim_bridge.world import Track, validate_track
 MAVSDK_MODES = {Mode.AUTO_LOITER: "HOLD", Mode.AUTO_TAKEOFF: "TAKEOFF", Mode.AUTO_LAND: "LAND",   # the names
                 Mode.AUTO_RTL: "RETURN_TO_LAUNCH", Mode.AUTO_READY: "READY", Mode.AUTO_MISSION: "MISSION"}  # it shows
 TRAJECTORY_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "yaw_rad", "vx_sp", "vy_sp", "vz_sp", "yaw_rate_sp")
+GATING_HOLD = "gating hold"     # the reaction of an uncertain phase, in process and in SITL alike
 
 
 @dataclass(frozen=True)
@@ -207,7 +208,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
         the SITL companion reports it on its status topic."""
         text = next((text for text, level in step.events if level in ("WARN", "ERROR")), None)
         if text is None and step.phase is Phase.UNCERTAIN:
-            text = "gating hold"
+            text = GATING_HOLD
         if text is not None:
             reactions.append((t, text))
 

@@ -371,7 +371,7 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
 
     camera = []
     for i, t in tables("camera"):
-        f = Section(sec.path, sec._field(f"camera[{i}]"), t, ("kind", "start_s", "duration_s", "delay_s"))
+        f = Section(sec.path, sec.field_name(f"camera[{i}]"), t, ("kind", "start_s", "duration_s", "delay_s"))
         kind = f.choice("kind", "", CAMERA_FAULTS)
         if (kind == "delayed") != ("delay_s" in t):
             raise f.error("delay_s", "is required for kind = \"delayed\" (sim seconds each frame comes late)"
@@ -385,13 +385,13 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
         camera.append(fault)
     wind = []
     for i, t in tables("wind"):
-        f = Section(sec.path, sec._field(f"wind[{i}]"), t, ("start_s", "duration_s", "north_mps", "east_mps",
+        f = Section(sec.path, sec.field_name(f"wind[{i}]"), t, ("start_s", "duration_s", "north_mps", "east_mps",
                                                              "down_mps"))
         wind.append(WindGust(f.number("start_s", 0.0, 0.0, 1e6), f.number("duration_s", 2.0, 1e-3, 1e6),
                              tuple(f.number(k, 0.0, -30.0, 30.0) for k in ("north_mps", "east_mps", "down_mps"))))
     gates = []
     for i, t in tables("gate"):
-        f = Section(sec.path, sec._field(f"gate[{i}]"), t, ("gate", "start_s", "north_m", "east_m", "down_m",
+        f = Section(sec.path, sec.field_name(f"gate[{i}]"), t, ("gate", "start_s", "north_m", "east_m", "down_m",
                                                              "yaw_deg"))
         if "gate" not in t:
             raise f.error("gate", "is required (the index of the gate that moves)")
@@ -400,7 +400,7 @@ def faults_from_mission(sec: Section, seed: int) -> FaultPlan:
                               f.number("yaw_deg", 0.0, -360.0, 360.0)))
     link = []
     for i, t in tables("link"):
-        f = Section(sec.path, sec._field(f"link[{i}]"), t, ("kind", "direction", "start_s", "duration_s",
+        f = Section(sec.path, sec.field_name(f"link[{i}]"), t, ("kind", "direction", "start_s", "duration_s",
                                                              "latency_s"))
         kind = f.choice("kind", "", LINK_FAULTS)
         if kind == "latency" and "latency_s" not in t:

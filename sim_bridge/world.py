@@ -260,7 +260,7 @@ def track_from_mission(section) -> Track:
                 raise sec.error("gates", "must be a non-empty list of tables [[track.gates]]")
             gates = []
             for i, t in enumerate(gates_raw):
-                gs = Section(sec.path, sec._field(f"gates[{i}]"), t, ("north", "east", "height", "down", "yaw_deg"))
+                gs = Section(sec.path, sec.field_name(f"gates[{i}]"), t, ("north", "east", "height", "down", "yaw_deg"))
                 n, e, d = _pose(gs, required=True)
                 gates.append(Gate((n, e, d), math.radians(gs.number("yaw_deg", 0.0, -360.0, 360.0))))
             name = sec.string("name", "custom")
@@ -309,7 +309,7 @@ def _pose(s, required: bool) -> tuple[float, float, float]:
 def _start(sec) -> tuple[tuple[float, float, float] | None, float | None]:
     if "start" not in sec.table:
         return None, None
-    ss = Section(sec.path, sec._field("start"), sec.table["start"], ("north", "east", "height", "down", "yaw_deg"))
+    ss = Section(sec.path, sec.field_name("start"), sec.table["start"], ("north", "east", "height", "down", "yaw_deg"))
     pos = _pose(ss, required=False) if any(k in ss.table for k in ("north", "east", "height", "down")) else None
     yaw = math.radians(ss.number("yaw_deg", 0.0, -360.0, 360.0)) if "yaw_deg" in ss.table else None
     if pos is not None and not {"north", "east"} <= set(ss.table):

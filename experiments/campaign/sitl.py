@@ -22,7 +22,8 @@ from companion.missionfile import write_toml
 from companion.pilot import OFFBOARD_AFTER_S
 from experiments.campaign.config import LEVELS, UNTRAINED, CampaignConfig
 from experiments.campaign.trial import networks, trial_track
-from experiments.inprocess import TrialResult, _lap_time, noise_camera, perturbation, start_pose, takeoff_altitude
+from experiments.inprocess import (GATING_HOLD, TrialResult, _lap_time, noise_camera, perturbation, start_pose,
+                                  takeoff_altitude)
 from experiments.processes import ROOT, Process, free_port
 from experiments.recorder import FlightRecorder
 from sim_bridge.camera import camera_table
@@ -199,7 +200,7 @@ def fly_trial_sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial
         recorder.close()
     reactions = [(d["stamp_ns"] / 1e9, str(d.get("text", ""))) for d in status
                  if d.get("kind") == "event" and not str(d.get("text", "")).startswith("referee:")]   # not its echo
-    reactions += [(d["stamp_ns"] / 1e9, "gating hold") for d in status
+    reactions += [(d["stamp_ns"] / 1e9, GATING_HOLD) for d in status
                   if d.get("kind") == "phase" and d.get("phase") == "uncertain"]
     logs = [d.get("path", "") for d in status if d.get("kind") == "flight_log"]
 
