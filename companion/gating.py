@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from companion.missionfile import finite_number
 from models.catalog import COMMANDS
 
 if TYPE_CHECKING:
@@ -47,19 +48,15 @@ class Thresholds:
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"action": ACTIONS, "source": SOURCES}
 
     def __post_init__(self) -> None:
-        if len(self.std) != 4 or not all(_number(s) and s > 0 for s in self.std):
+        if len(self.std) != 4 or not all(finite_number(s) and s > 0 for s in self.std):
             raise GatingError(f"std must be 4 finite numbers > 0 (vx, vy, vz, yaw_rate), got {self.std!r}", "std")
         for k, (lo, hi) in self.RANGES.items():
             v = getattr(self, k)
-            if not (_number(v) and lo <= v <= hi):
+            if not (finite_number(v) and lo <= v <= hi):
                 raise GatingError(f"{k} must be a finite number in [{lo:g}, {hi:g}], got {v!r}", k)
         for k, allowed in self.CHOICES.items():
             if getattr(self, k) not in allowed:
                 raise GatingError(f"{k} must be one of {', '.join(allowed)}; got {getattr(self, k)!r}", k)
-
-
-def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,16 @@ def exposure_warning(path: str | Path, field: str, address: str, host: str) -> s
             f"(use 127.0.0.1 unless that is intended)")
 
 
+def finite_number(v: Any) -> bool:
+    """A number (not a bool) that a float holds finitely: TOML integers are unbounded (1 and 400 zeros)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 class Section:
     """Typed access to one table of a mission file; unknown keys are errors (typos must not pass silently)."""
 
@@ -110,7 +120,7 @@ class Section:
 
     def number(self, key: str, default: float, lo: float = -math.inf, hi: float = math.inf) -> float:
         v = self.table.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not finite_number(v):
             bounds = f" in [{lo}, {hi}]" if (lo, hi) != (-math.inf, math.inf) else ""
             raise self.error(key, f"must be a finite number{bounds}, got {v!r}")
         if not lo <= v <= hi:
@@ -154,8 +164,7 @@ class Section:
 
     def numbers(self, key: str, default: list[float], length: int | None = None) -> list[float]:
         v = self.table.get(key, default)
-        ok = isinstance(v, list) and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        ok = isinstance(v, list) and all(map(finite_number, v))
         if not ok or (length is not None and len(v) != length):
             n = f"{length} " if length is not None else ""
             raise self.error(key, f"must be a list of {n}finite numbers, got {v!r}")

@@ -13,7 +13,7 @@ from typing import Any
 
 from companion import wire
 from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
-                                   exposure_warning, load_toml, vehicles_from_mission)
+                                   exposure_warning, finite_number, load_toml, vehicles_from_mission)
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
@@ -120,8 +120,8 @@ def params_from_mission(sec: Section) -> dict[str, float]:
 
     params = {}
     for k, v in sec.table.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise sec.error(k, f"must be a number, got {v!r}")
+        if not finite_number(v):
+            raise sec.error(k, f"must be a finite number, got {v!r}")
         params[k] = float(v)
     try:
         p = Params(params)

@@ -1,6 +1,8 @@
 """`sim-bridge check`: a mission file as `sim-bridge fly` reads it, both processes' tables, before anything runs."""
 from __future__ import annotations
 
+import pytest
+
 from experiments import cli
 
 
@@ -75,3 +77,26 @@ def test_check_refuses_what_the_command_would_refuse(tmp_path, capsys):
     assert cli.main(["check", "--mission", str(c), "--model", "M4"]) == 1
     err = capsys.readouterr().err
     assert "error: --model: a campaign file names its pilots" in err and "cmvae.pt: weights file missing" in err, err
+
+
+HUGE = "1" + "0" * 400              # a TOML integer no float holds
+
+
+@pytest.mark.parametrize("text, field", [
+    (f"[params]\nCOM_OF_LOSS_T = {HUGE}\n", "[params"),
+    (f"[clock]\nphysics_hz = {HUGE}\n", "[clock.physics_hz]"),
+    (f"[gating]\nstd = [1, 1, {HUGE}, 1]\n", "[gating.std]"),
+    (f"[gating]\nslow_factor = {HUGE}\n", "[gating.slow_factor]"),
+    (f"[limits]\nvx = [-1, {HUGE}]\n", "[limits.vx]"),
+    (f"[camera]\nnoise_std = {HUGE}\n", "[camera.noise_std]"),
+    (f"[[faults.camera]]\nkind = 'blackout'\nstart_s = {HUGE}\nduration_s = 1\n", "[faults.camera[0].start_s]"),
+    (f"[track]\ngates = [{{ north = {HUGE}, east = 0.0, height = 2.0, yaw_deg = 0.0 }}, "
+     "{ north = 10.0, east = 0.0, height = 2.0, yaw_deg = 0.0 }]\n", "[track.gates[0]"),
+])
+def test_a_number_no_float_holds_is_refused_by_name(tmp_path, capsys, text, field):
+    """TOML integers have no bound: 1e400 written out crashed every reader (OverflowError) instead of naming
+    the field."""
+    p = tmp_path / "m.toml"
+    p.write_text(text)
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    assert field in capsys.readouterr().err
