@@ -7,6 +7,7 @@ the shared top-level fields `name`, `vehicle` and `seed` (the bridge validates t
 """
 from __future__ import annotations
 
+import ipaddress
 import os
 import string
 import time
@@ -251,13 +252,12 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
 
     s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m", "telemetry_hz"])
     url = s.string("url", LinkConfig.url)
-    scheme, sep, rest = url.partition("://")
-    if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial") or not rest:
-        raise s.error("url", f"must be a MAVSDK connection URL like 'udpin://127.0.0.1:14540', got {url!r}")
     if "vehicles" in doc:
-        if scheme == "serial":
+        if url.startswith("serial:"):
             raise s.error("url", "a [[vehicles]] mission gives each vehicle a MAVLink port: use a udp or tcp URL")
         url = with_port(url, entry.mavlink_port)
+    if problem := mavlink_url_problem(url):
+        raise s.error("url", problem)
     d = LinkConfig
     link = LinkConfig(url=url, connect_timeout_s=s.number("connect_timeout_s", d.connect_timeout_s, 0.1, 3600.0),
                       health_timeout_s=s.number("health_timeout_s", d.health_timeout_s, 0.1, 3600.0),
@@ -381,6 +381,32 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                                                f"{e} (each of {', '.join('{' + f + '}' for f in PATH_FIELDS)} "
                                                "is a string)") from None
     return config
+
+
+def mavlink_url_problem(url: str) -> str:
+    """'' for a connection URL MAVSDK opens, else what is wrong with it (MAVSDK only says CONNECTION_URL_INVALID,
+    once the daemon has started): udpin / tcpin on a local IP address, udpout / tcpout to a host, each with a
+    port; serial with a device and a baud rate."""
+    example = "like 'udpin://127.0.0.1:14540', 'tcpout://HOST:5760' or 'serial:///dev/ttyACM0:57600'"
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial"):
+        return f"must be a MAVSDK connection URL {example}, got {url!r}"
+    where, colon, port = rest.rpartition(":")
+    if scheme == "serial":
+        if not where.startswith("/") or not port.isdigit() or not 0 < int(port) <= 4_000_000:
+            return f"must be 'serial://DEVICE:BAUD' with the device's path and a baud rate (e.g. 57600), got {url!r}"
+        return ""
+    if not colon or not port.isdigit() or not 0 < int(port) <= 65535:
+        return f"needs a port in [1, 65535] after the host ({scheme}://HOST:PORT), got {url!r}"
+    if not where:
+        return f"needs a host before the port ({scheme}://HOST:PORT; 0.0.0.0 listens on every interface), got {url!r}"
+    if scheme.endswith("in"):
+        try:
+            ipaddress.IPv4Address(where)
+        except ValueError:
+            return (f"{scheme} listens on a local IPv4 address (127.0.0.1, or 0.0.0.0 for every interface), "
+                    f"not {where!r}")
+    return ""
 
 
 DEPENDABILITY_FIELDS = tuple(f.name for f in fields(DependabilityConfig))     # the table's keys: read and written

@@ -237,9 +237,10 @@ def vehicles_from_mission(path: str | Path, doc: dict[str, Any], default_port: i
 
 
 def with_port(address: str, port: int) -> str:
-    """``address`` ('host:port' or 'scheme://host:port') with its port replaced."""
-    head, sep, _ = address.rpartition(":")
-    return f"{head}:{port}" if sep else f"{address}:{port}"
+    """``address`` ('host:port' or 'scheme://host:port') with its port replaced (added, when it has none)."""
+    scheme, sep, rest = address.rpartition("://")
+    host = rest.rpartition(":")[0] if ":" in rest else rest
+    return f"{scheme}{sep}{host}:{port}"
 
 
 def _toml_value(v: Any) -> str:

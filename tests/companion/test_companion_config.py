@@ -120,6 +120,13 @@ enabled = true
     ("[limits]\nvy = [3.0, -3.0]", "limits.vy", "low < high"),
     ("[limits]\nmax_gates = 0", "limits.max_gates", "integer in [1, 10000]"),
     ("[failsafe]\ncamera_lost = 'pray'", "failsafe.camera_lost", "hold, land, return"),
+    # MAVSDK refused these only once the daemon ran (CONNECTION_URL_INVALID, exit 1); check passed them
+    ("[link]\nurl = 'udpin://127.0.0.1:99999'", "link.url", "port in [1, 65535]"),
+    ("[link]\nurl = 'udpin://127.0.0.1'", "link.url", "port in [1, 65535]"),
+    ("[link]\nurl = 'udpin://localhost:14540'", "link.url", "local IPv4 address"),
+    ("[link]\nurl = 'udpin://:14540'", "link.url", "needs a host"),
+    ("[link]\nurl = 'serial:///dev/ttyACM0'", "link.url", "baud rate"),
+    ("[link]\nurl = 'udp://127.0.0.1:14540'", "link.url", "MAVSDK connection URL"),
     ("[camera_feed]\nconnect = ['127.0.0.1:7447']", "camera_feed.connect", "tcp/127.0.0.1:7447"),
     ("[camera_feed]\nconnect = []", "camera_feed.connect", "at least one endpoint"),
     ("[camera_feed]\nkey = 'sim/**'", "camera_feed.key", "without wildcards"),

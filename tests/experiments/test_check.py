@@ -14,6 +14,9 @@ def test_check_reads_the_bridge_and_every_companion(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "2 vehicle(s)" in out and "# a: companion flies M4" in out and "# b: companion flies M4" in out, out
     assert "udpin://127.0.0.1:14541" in out                  # b's own port: as its companion would read it
+    p.write_text(p.read_text().replace("udpin://127.0.0.1:14540", "udpin://127.0.0.1"))    # no port: each its own
+    assert cli.main(["check", "--mission", str(p)]) == 0
+    assert "udpin://127.0.0.1:14541" in capsys.readouterr().out      # was 'udpin:14541' (the port cut 'udpin:')
 
 
 def test_check_refuses_a_bridge_table_companion_check_passes(tmp_path, capsys):
