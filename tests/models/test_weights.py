@@ -71,6 +71,25 @@ def test_shapes_that_do_not_fit_are_refused(tmp_path):
         nav.load_model("M2", tmp_path)
 
 
+@pytest.mark.parametrize("kind, config, message", [
+    ("cmvae", {"dropout_at": 5}, "'dropout_at' must be a list of trunk, head, got 5"),
+    ("cmvae", {"dropout_at": ["neck"]}, "'dropout_at' must be a list of trunk, head"),
+    ("cmvae", {"dropout_rate": "0.2"}, "'dropout_rate' must be a number in [0, 1)"),
+    ("ensemble", {"members": "five"}, "'members' must be an integer in [1, 64], got 'five'"),
+    ("ensemble", {"members": 1000000}, "'members' must be an integer in [1, 64]"),
+])
+def test_a_card_config_that_builds_no_network_is_refused_naming_the_card_and_field(tmp_path, kind, config, message):
+    """Before: a TypeError traceback (every command), a message naming neither file nor field, or minutes of
+    building a million-member ensemble before its shapes failed."""
+    save_all(tmp_path)
+    card = json.loads((tmp_path / f"{kind}.json").read_text())
+    card["config"] = config
+    (tmp_path / f"{kind}.json").write_text(json.dumps(card))
+    with pytest.raises(wt.WeightsError) as e:
+        nav.load_model("M2", tmp_path)
+    assert f"{kind}.json: model card config: {message}" in str(e.value)
+
+
 def test_shipped_weights_load_and_are_small():
     if not (wt.DEFAULT_DIR / "cmvae.pt").is_file():
         pytest.skip("no shipped weights yet (python -m models train perception / control)")
