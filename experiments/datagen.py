@@ -405,10 +405,10 @@ def generate_control(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = Cont
     made on ``engine`` as generate_perception's."""
     if cfg.driver and cfg.round < 1:
         raise ValueError(f"a DAgger round must be >= 1, got {cfg.round}")
+    if cfg.driver:
+        _driver(cfg)        # an unknown, missing or corrupt model fails here, in one line, before the folder's meta
     folder = Path(data_dir) / (f"{DAGGER}{cfg.round}" if cfg.driver else "control")
     _check_meta(folder, {"kind": "control", "seed": seed, "format": FORMAT, **asdict(cfg)})
-    if cfg.driver:
-        _driver(cfg)                       # a missing or corrupt model fails here, in one clear line
     _generate(folder, control_chunk, cfg, seed, "D_c", progress, workers, engine, address)
     return folder
 

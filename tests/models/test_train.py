@@ -309,6 +309,15 @@ def test_bad_options_are_refused_by_name_before_any_work(tmp_path, capsys, argv,
     assert not (tmp_path / "data").exists()
 
 
+def test_an_unknown_dagger_driver_leaves_nothing_that_refuses_the_corrected_command(tmp_path, capsys):
+    """The folder's meta.json (driver M9) was written before the driver was looked up: the corrected command
+    was then refused as 'data made with another config'."""
+    data = tmp_path / "data"
+    assert main(["generate", "dagger", "--driver", "M9", "--data-dir", str(data)]) == 2
+    assert "M9" in capsys.readouterr().err
+    assert not (data / "control_dagger1" / "meta.json").exists()
+
+
 def test_a_data_folder_that_is_a_file_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "data").write_text("")
     assert main(["generate", "perception", "--count", "4", "--data-dir", str(tmp_path / "data")]) == 2
