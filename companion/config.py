@@ -19,7 +19,8 @@ from companion import wire
 from companion.dependability import DependabilityConfig, DependabilityError, missing_files
 from companion.gating import SETPOINTS, GatingError, Limits, Thresholds
 from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
-                                   exposure_warning, load_toml, vehicles_from_mission, with_port)
+                                   exposure_warning, load_toml, mission_name, vehicles_from_mission,
+                                   with_port)
 from companion.pilot import END_ACTIONS, PilotRules
 from models.catalog import MODEL_NAMES
 
@@ -119,11 +120,14 @@ class CompanionConfig:
         path = self.rrd_path(0.0)
         if path is None:
             return ""
-        if path.is_dir():
-            return f"flight log {path}: is a directory"
-        folder = path.parent
-        while not folder.exists() and folder != folder.parent:
-            folder = folder.parent                 # run makes the missing folders
+        try:
+            if path.is_dir():
+                return f"flight log {path}: is a directory"
+            folder = path.parent
+            while not folder.exists() and folder != folder.parent:
+                folder = folder.parent                 # run makes the missing folders
+        except OSError as e:                           # a name too long for the file system, ...
+            return f"flight log {str(path)[:200]}: {e.strerror or e}"
         if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
             return f"flight log {path}: {folder} is not a writable folder"
         return ""
@@ -247,7 +251,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
 
     entry = _pick_vehicle(path, doc, vehicle)       # shared with the bridge: names the Zenoh keys
     vehicle = entry.name
-    mission = root.string("name", path.stem)
+    mission = mission_name(root)
     seed = root.integer("seed", 0, 0, MAX_SEED)
 
     s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m", "telemetry_hz"])

@@ -236,6 +236,16 @@ def vehicles_from_mission(path: str | Path, doc: dict[str, Any], default_port: i
     return tuple(out)
 
 
+def mission_name(root: Section) -> str:
+    """The top-level ``name`` (default: the file's name without .toml). It names files (``{mission}`` in [logging]
+    rrd, a campaign's trial missions), so it is one path component: a name '../x' put the flight log elsewhere."""
+    name = root.string("name", Path(root.path).stem)
+    if not 0 < len(name) <= 100 or name in (".", "..") or "/" in name or "\\" in name or not name.isprintable():
+        raise root.error("name", "must be 1 to 100 printable characters without '/' or '\\' (it names the flight "
+                                 f"log), got {name[:120]!r}")
+    return name
+
+
 def with_port(address: str, port: int) -> str:
     """``address`` ('host:port' or 'scheme://host:port') with its port replaced (added, when it has none)."""
     scheme, sep, rest = address.rpartition("://")

@@ -13,7 +13,8 @@ from typing import Any
 
 from companion import wire
 from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
-                                   exposure_warning, finite_number, load_toml, vehicles_from_mission)
+                                   exposure_warning, finite_number, load_toml, mission_name,
+                                   vehicles_from_mission)
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
@@ -192,7 +193,7 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     except GateMoveError as e:
         raise MissionError(path, f"faults.gate[{e.index}]", str(e)) from None
     return BridgeMission(
-        path=str(path), name=top.string("name", Path(path).stem), vehicle=vehicles[0].name, vehicles=vehicles,
+        path=str(path), name=mission_name(top), vehicle=vehicles[0].name, vehicles=vehicles,
         seed=seed, home=home, clock=clock, mavlink=mav, params=params, zenoh=zen,
         track=tables["track"], camera=tables["camera"], referee=referee,
         faults=faults)

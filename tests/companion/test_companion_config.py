@@ -256,6 +256,8 @@ def test_a_flight_log_path_that_cannot_be_written_is_named_before_the_flight(tmp
     assert "is a directory" in load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/folder.rrd'\n")).log_problem()
     under_a_file = load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/file/x/a.rrd'\n")).log_problem()
     assert f"{tmp_path}/file is not a writable folder" in under_a_file
+    too_long = load_config(mission(tmp_path, f"[logging]\nrrd = '{tmp_path}/{'x' * 300}.rrd'\n")).log_problem()
+    assert "File name too long" in too_long and len(too_long) < 300, "an OSError from is_dir was a traceback"
 
 
 def test_a_mission_saved_with_a_byte_order_mark_reads_as_without(tmp_path):

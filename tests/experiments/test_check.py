@@ -1,6 +1,8 @@
 """`sim-bridge check`: a mission file as `sim-bridge fly` reads it, both processes' tables, before anything runs."""
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from experiments import cli
@@ -103,3 +105,16 @@ def test_a_number_no_float_holds_is_refused_by_name(tmp_path, capsys, text, fiel
     p.write_text(text)
     assert cli.main(["check", "--mission", str(p)]) == 2
     assert field in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["../../elsewhere", "", "x" * 101, "a\x00b", "."])
+def test_a_mission_name_that_is_no_file_name_is_refused_by_both_readers(tmp_path, capsys, name):
+    """The name is the flight log's {mission}: '../../x' put it outside the log folder, 5000 characters made
+    companion check crash on a file name too long."""
+    from companion import cli as companion_cli
+
+    p = tmp_path / "m.toml"
+    p.write_text(f"name = {json.dumps(name)}\n")
+    for main in (cli.main, companion_cli.main):
+        assert main(["check", "--mission", str(p)]) == 2
+        assert "[name] must be 1 to 100 printable characters" in capsys.readouterr().err
