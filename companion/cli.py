@@ -26,13 +26,10 @@ def _config(args: argparse.Namespace):
 
 def _check(args: argparse.Namespace) -> int:
     """Resolve what run resolves (the tables, the log path, the endpoints, the model's weights and their cards)."""
-    from companion.daemon import DaemonError, load_navigation_model
+    from companion.daemon import preflight
 
     config = _config(args)
-    try:
-        model = load_navigation_model(config)   # as run loads it: cards read, sha256 and shapes checked, networks built
-    except DaemonError as e:
-        raise MissionError(config.path, "model.weights", str(e)) from None
+    model = preflight(config)       # as run loads it: cards read, sha256 and shapes checked, networks built
     print(config.describe())
     print(f"# model {model.describe()}: weights in {config.model.weights} loaded and verified against their cards")
     print(f"# the bridge's tables are not read here: sim-bridge check --mission {config.path}")

@@ -32,6 +32,7 @@ from companion import notify, wire
 from companion.config import CompanionConfig
 from companion.deadline import PipelineDeadline
 from companion.dependability import DependabilityError
+from companion.missionfile import MissionError
 from companion.pilot import Command, End, MissionPilot, Phase, PilotError, Step, model_decider
 from models.catalog import missing_weights
 
@@ -66,6 +67,20 @@ def load_navigation_model(config: CompanionConfig):
         return load_model(config.model.name, config.model.weights, seed=config.model.seed)
     except ValueError as e:
         raise DaemonError(f"model {config.model.name}: {e}") from None
+
+
+def preflight(config: CompanionConfig):
+    """What run loads before it touches the vehicle (the model's weights against their cards, the dependability
+    framework's fitted files), for the checks: the model, or MissionError naming the table at fault."""
+    try:
+        model = load_navigation_model(config)
+    except DaemonError as e:
+        raise MissionError(config.path, "model.weights", str(e)) from None
+    try:
+        config.framework()
+    except DependabilityError as e:
+        raise MissionError(config.path, "dependability", str(e)) from None
+    return model
 
 
 @dataclass

@@ -7,7 +7,6 @@ import sys
 
 from companion.missionfile import MissionError
 from experiments.campaign.config import MODES, PILOTS, UNTRAINED, config_from_args
-from experiments.campaign.report import find_ece
 from experiments.campaign.runner import run_campaign
 from experiments.pool import add_engine_arguments
 
@@ -37,7 +36,6 @@ def run(args: argparse.Namespace) -> int:
     """The command; its exit code (2: a bad config or folder, 130: interrupted, resumable)."""
     try:
         cfg = config_from_args(args)
-        find_ece(cfg)                                 # a wrong --ece fails before hours of flying
         res = run_campaign(cfg, cfg.out, progress=not args.no_progress)
     except (MissionError, ValueError, OSError, RuntimeError) as e:
         print(f"sim-bridge campaign: {e}", file=sys.stderr)

@@ -38,6 +38,9 @@ def find_ece(cfg: CampaignConfig, explicit: str = "") -> dict[str, float]:
                     out[row["model"]] = float(row["ece"])
                 except (KeyError, TypeError, ValueError):
                     raise ValueError(f"{p}: row for {row.get('model')} has no numeric 'ece'") from None
+    if not out:
+        raise ValueError(f"ECE file {str(p)!r} has no validation rows (columns set = val, model, ece): write it with "
+                         "`python -m models evaluate`")
     return out
 
 

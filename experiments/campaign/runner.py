@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from experiments.campaign.config import CampaignConfig
-from experiments.campaign.report import fault_markdown, write_results
+from experiments.campaign.report import fault_markdown, find_ece, write_results
 from experiments.campaign.trial import CSV_FIELDS, fly_campaign_trial, keep_files, navigation_model
 from experiments.pool import check_settings, map_unordered
 from models.navigation import set_threads
@@ -114,14 +114,22 @@ def _raise_interrupt(signum, frame):
 
 
 def preflight(cfg: CampaignConfig) -> None:
-    """What is refused before any trial flies or any folder is made: what SITL cannot fly as the in-process loop
-    does, and missing weights (one clear line)."""
+    """What is refused before any trial flies or any folder is made (one clear line each, not after hours of
+    flying): what SITL cannot fly as the in-process loop does, weights that do not load, an ECE file that gives no
+    table, a results folder that cannot be made."""
     if cfg.mode == "sitl":
         from experiments.campaign.sitl import check_sitl
 
         check_sitl(cfg)
     for m in sorted(set(cfg.models) - {"expert"}):
         navigation_model(m, cfg.weights)
+    find_ece(cfg)
+    out = Path(cfg.out)
+    there = out
+    while not there.exists() and there != there.parent:
+        there = there.parent                    # the campaign makes the missing folders
+    if (there == out and not out.is_dir()) or not there.is_dir() or not os.access(there, os.W_OK | os.X_OK):
+        raise OSError(f"results folder {out}: {there} is not a writable folder")
 
 
 def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) -> dict:

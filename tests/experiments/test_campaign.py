@@ -161,6 +161,9 @@ def test_results_table_statistics_and_ece(tmp_path):
     assert md.index("| M0 |") < md.index("| M1 |")
     with pytest.raises(ValueError, match="not found"):
         cp.find_ece(cfg, str(tmp_path / "missing.csv"))
+    (tmp_path / "notes.txt").write_text("not a table\n")
+    with pytest.raises(ValueError, match="has no validation rows"):       # was an empty ECE column, silently
+        cp.find_ece(cfg, str(tmp_path / "notes.txt"))
 
 
 def test_gates_and_top_view_figures_have_their_axes():
@@ -257,7 +260,7 @@ def test_a_results_folder_that_cannot_be_made_fails_before_flying_with_its_name(
     (tmp_path / "file").write_text("")
     out = tmp_path / "file" / "out"
     assert cp.main(["--config", tiny(tmp_path), "--out", str(out), "--no-progress"]) == 2
-    assert f"results folder {out}: cannot create it (Not a directory)" in capsys.readouterr().err
+    assert f"results folder {out}: {tmp_path / 'file'} is not a writable folder" in capsys.readouterr().err
 
 
 def test_sitl_mode_is_refused_and_its_trial_mission_matches_inprocess(tmp_path, capsys):

@@ -84,6 +84,42 @@ def test_check_refuses_what_the_command_would_refuse(tmp_path, capsys):
     assert "error: --model: a campaign file names its pilots" in err and "cmvae.pt: weights file missing" in err, err
 
 
+def test_check_loads_the_weights_and_fitted_files_as_the_companion_does(tmp_path, capsys):
+    """A truncated weights file and a garbage fitted monitor file passed sim-bridge check (and the monitors
+    companion check): fly then stopped on the ground."""
+    import shutil
+
+    from companion import cli as companion_cli
+    from companion.config import DEFAULT_WEIGHTS
+
+    w = tmp_path / "w"
+    shutil.copytree(DEFAULT_WEIGHTS, w)
+    p = tmp_path / "m.toml"
+    p.write_text(f"[model]\nweights = {str(w)!r}\n[dependability]\nenabled = true\nparams_dir = {str(w / 'dependability')!r}\n")
+    assert cli.main(["check", "--mission", str(p)]) == 0
+    capsys.readouterr()
+    (w / "dependability" / "monitors_M0.json").write_text("{not json")
+    for main in (cli.main, companion_cli.main):
+        assert main(["check", "--mission", str(p)]) == 2
+        err = capsys.readouterr().err
+        assert "[dependability]" in err and "monitors_M0.json" in err, err
+    (w / "ensemble.pt").write_bytes((w / "ensemble.pt").read_bytes()[:1000])
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "[model.weights]" in err and "ensemble.pt" in err and "sha256" in err, err
+
+
+def test_check_refuses_a_campaigns_ece_file_and_results_folder_as_the_campaign_does(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    for table, problem in ((f"ece = {str(tmp_path / 'none.csv')!r}", "none.csv' not found"),
+                           (f"ece = {str(tmp_path / 'file')!r}", "has no validation rows"),
+                           (f"out = {str(tmp_path / 'file' / 'results')!r}", "is not a writable folder")):
+        c = tmp_path / "c.toml"
+        c.write_text(f"[campaign]\nmodels = ['expert']\n{table}\n")
+        assert cli.main(["check", "--mission", str(c)]) == 1
+        assert problem in capsys.readouterr().err
+
+
 HUGE = "1" + "0" * 400              # a TOML integer no float holds
 
 
