@@ -34,8 +34,20 @@ def check_tables(path: str | Path, doc: dict[str, Any], other_tables: tuple[str,
     """Refuse a table that neither the bridge nor the companion (nor the caller) reads (e.g. [gatting])."""
     known = BRIDGE_TABLES + COMPANION_TABLES + tuple(other_tables)
     for key, value in doc.items():
+        if isinstance(value, dict) and key == "campaign" and key not in other_tables:
+            raise MissionError(path, key, f"is a campaign file's table: run it with `sim-bridge campaign --config "
+                                          f"{path}` (`sim-bridge check --mission {path}` reads it as a campaign)")
         if isinstance(value, dict) and key not in known:
             raise MissionError(path, key, f"unknown table; allowed: {', '.join(known)}")
+
+
+def top_level_field_error(path: str | Path, key: str, value: Any, top_level: tuple[str, ...],
+                          tables: tuple[str, ...]) -> MissionError:
+    """A top-level ``key`` that is no field of ``top_level``: a table written as an array of tables ([[home]]),
+    or an unknown field."""
+    if key in tables and isinstance(value, list):
+        return MissionError(path, key, f"is one table: write [{key}], not [[{key}]] (an array of tables)")
+    return MissionError(path, key, f"unknown top-level field; allowed: {', '.join(top_level)}")
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -100,6 +112,8 @@ class Section:
     """Typed access to one table of a mission file; unknown keys are errors (typos must not pass silently)."""
 
     def __init__(self, path: str | Path, name: str, table: Any, known: Iterable[str] | None = None):
+        if isinstance(table, list) and table and all(isinstance(t, dict) for t in table):
+            raise MissionError(path, name, f"is one table: write [{name}], not [[{name}]] (an array of tables)")
         if not isinstance(table, dict):
             raise MissionError(path, name, f"must be a table, got {type(table).__name__}")
         self.path, self.name, self.table = str(path), name, table

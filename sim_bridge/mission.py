@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from companion import wire
-from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
-                                   exposure_warning, finite_number, load_toml, mission_name,
-                                   vehicles_from_mission)
+from companion.missionfile import (BRIDGE_TABLES, COMPANION_TABLES, MAX_SEED, MissionError, Section, VehicleEntry,
+                                   check_tables, endpoint_host, exposure_warning, finite_number, load_toml,
+                                   mission_name, top_level_field_error, vehicles_from_mission)
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "missions" / "default.toml"
 
@@ -143,7 +143,7 @@ def parse_bridge_mission(path: str | Path, doc: dict[str, Any]) -> BridgeMission
     top = Section(path, "", doc)
     for key, value in doc.items():
         if not isinstance(value, dict) and key not in TOP_LEVEL:
-            raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
+            raise top_level_field_error(path, key, value, TOP_LEVEL, BRIDGE_TABLES + COMPANION_TABLES)
     home = home_from_mission(top.sub("home"))
     c = top.sub("clock", ["mode", "physics_hz", "lockstep_timeout_s"])
     d = ClockConfig

@@ -19,7 +19,7 @@ from typing import Iterable
 from companion.config import CameraFeedConfig, FailsafeConfig, load_config as load_companion
 from companion.dependability import DependabilityConfig, framework_files, missing_files
 from companion.gating import Limits, Thresholds
-from companion.missionfile import MissionError, Section, load_toml
+from companion.missionfile import MissionError, Section, load_toml, top_level_field_error
 from experiments.inprocess import FlightConfig, takeoff_altitude
 from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
@@ -185,9 +185,11 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
             if name in NOT_READ:
                 raise MissionError(path, name, f"is not read from a campaign file: {NOT_READ[name]}")
         if isinstance(value, dict) and key not in TABLES:
-            raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}")
+            hint = ("" if "campaign" in doc else f"; a mission file (it has no [campaign] table)? fly it with "
+                                                  f"`sim-bridge fly --mission {path}`")
+            raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}{hint}")
         if not isinstance(value, dict) and key not in TOP_LEVEL:
-            raise MissionError(path, key, f"unknown top-level field; allowed: {', '.join(TOP_LEVEL)}")
+            raise top_level_field_error(path, key, value, TOP_LEVEL, TABLES)
     top = Section(path, "", doc)
     c = top.sub("campaign", ("models", "levels", "seeds", "trials", "mode", "workers", "threads", "weights", "ece",
                              "out", "engine", "address"))

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from experiments import cli
+from experiments.processes import ROOT
 
 
 def test_check_reads_the_bridge_and_every_companion(tmp_path, capsys):
@@ -154,3 +155,25 @@ def test_a_mission_name_that_is_no_file_name_is_refused_by_both_readers(tmp_path
     for main in (cli.main, companion_cli.main):
         assert main(["check", "--mission", str(p)]) == 2
         assert "[name] must be 1 to 100 printable characters" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[[home]]\nlat_deg = 1.0\n", "[home] is one table: write [home], not [[home]]"),
+    ("[[gating]]\naction = 'hold'\n", "[gating] is one table: write [gating], not [[gating]]"),
+    ("[campaign]\nmodels = ['M0']\n", "[campaign] is a campaign file's table: run it with `sim-bridge campaign"),
+])
+def test_a_file_of_the_wrong_shape_or_kind_says_what_was_meant(tmp_path, capsys, text, message):
+    """These said 'unknown top-level field' / 'unknown table' before."""
+    from companion import cli as companion_cli
+    from experiments.campaign import cli as campaign_cli
+
+    p = tmp_path / "m.toml"
+    p.write_text(text)
+    if "home" not in text:                            # a bridge table: not the companion's to read
+        assert companion_cli.main(["check", "--mission", str(p)]) == 2
+        assert message in capsys.readouterr().err
+    if "campaign" not in text:                        # sim-bridge check reads a campaign file as a campaign
+        assert cli.main(["fly", "--mission", str(p)]) == 2
+        assert message in capsys.readouterr().err
+    assert campaign_cli.main(["--config", str(ROOT / "missions" / "default.toml")]) == 2
+    assert "a mission file (it has no [campaign] table)? fly it with `sim-bridge fly" in capsys.readouterr().err
