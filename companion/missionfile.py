@@ -52,7 +52,7 @@ def top_level_field_error(path: str | Path, key: str, value: Any, top_level: tup
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     if str(path) in ("", "."):                   # e.g. --mission "$UNSET": never the default in its place
-        raise MissionError(Path(path), "-", "an empty path names no mission file")
+        raise MissionError('""', "-", "an empty path names no mission file")
     path = Path(path)
     try:
         data = path.read_bytes()

@@ -211,11 +211,32 @@ def _dump_path(name: str) -> Path:
     return path
 
 
+def _check_out(option: str, folder: str) -> None:
+    """An output folder that can be made (its nearest existing parent a writable folder), checked before the work."""
+    there = Path(folder)
+    while not there.exists() and there != there.parent:
+        there = there.parent
+    if not there.is_dir() or not os.access(there, os.W_OK | os.X_OK):
+        raise ValueError(f"{option}: {folder} cannot be made or written ({there} is not a writable folder)")
+
+
+def _risk(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a risk (P x severity, as [dependability] hover_risk) in [0, 1], "
+                                         f"got {text!r}")
+    return x
+
+
 def cmd_evaluate(args) -> int:
     import numpy as np
     import torch
 
     dump_path = _dump_path(args.dump_predictions) if args.dump_predictions else None
+    _check_out("--out", args.out)
     torch.set_num_threads(train.THREADS)
     nets = wt.load_networks(args.weights_dir)
     models = evaluate.models_from(nets, args.seed)
@@ -351,12 +372,12 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--model", default="M0")
     d.add_argument("--seeds", nargs="+", type=int, default=None,
                    help="validation track seeds (100-999; default 100-111 to fit, 200-205 to evaluate)")
-    d.add_argument("--levels", nargs="+", type=int, default=[0, 1, 2])
+    d.add_argument("--levels", nargs="+", type=int, choices=(0, 1, 2), default=[0, 1, 2])
     d.add_argument("--trials", type=_positive, default=2)
     d.add_argument("--workers", type=_positive, default=None)
     d.add_argument("--out", default=str(wt.DEFAULT_DIR / "dependability"), help="fitted files")
     d.add_argument("--eval-out", default="data/eval")
-    d.add_argument("--threshold", type=float, default=None,
+    d.add_argument("--threshold", type=_risk, default=None,
                    help="evaluate: the alarm threshold on the total risk (default: [dependability] hover_risk)")
     for p in (g, t, e, c, d):
         p.add_argument("--data-dir", default="data", help="data sets and checkpoints (default data)")

@@ -272,6 +272,8 @@ def test_demo_options_out_of_range_are_named_as_typed(capsys):
 
     assert main(["demo", "--speed", "-1"]) == 2
     assert "companion demo: --speed must be in [0.0, 10.0], got -1.0" in capsys.readouterr().err
+    assert main(["demo", "--speed", "9"]) == 2          # the mission's [limits] vx: up to 7 (it flew 9)
+    assert "the mission's [limits] allow vx up to 7" in capsys.readouterr().err
 
 
 def test_an_empty_mission_path_is_an_error_not_the_default_mission(capsys):
