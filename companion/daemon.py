@@ -234,13 +234,8 @@ class Daemon:
             pending, self._pending = self._pending, []
         referee, self._referee_pending = self._referee_pending, []
         if self.flog is not None:
-            if self.bus is not None and self.bus.track is not None:
-                self.flog.log_track(self.bus.track)            # once; later calls return at once
-            for text, level in pending:
-                self.flog.log_text(text, level)
-            pose = self.bus.pose if self.bus is not None else None
-            for ev in referee:                                  # a marker at the true position of now
-                self.flog.log_event(ev, pose.get("pos_ned") if isinstance(pose, dict) else None)
+            bus = self.bus
+            self.flog.log_news(bus.track if bus else None, pending, referee, bus.pose if bus else None)
 
     def _on_signal(self, signum, _frame) -> None:
         self.stop_requested = True

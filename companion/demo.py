@@ -88,24 +88,18 @@ class DemoLog:
             self._texts.append(line)
 
     def _set_time(self, seq: int, t: float) -> None:
-        fl, self._time = self.flog, (seq, t)
-        fl.set_time(seq, t)
-        if self.bus.track is not None:
-            fl.log_track(self.bus.track)                # once
+        self._time = (seq, t)
+        self.flog.set_time(seq, t)
         with self._lock:
             texts, self._texts = self._texts, []
-        for line in texts:
-            fl.log_text(line)
-        pose = self.bus.pose
-        for ev in self.bus.events():
-            fl.log_event(ev, pose.get("pos_ned") if isinstance(pose, dict) else None)
+        self.flog.log_news(self.bus.track, [(line, "INFO") for line in texts], self.bus.events(), self.bus.pose)
 
     def frame(self, header, image: np.ndarray, setpoint: list[float] | None) -> None:
-        t = header.stamp_ns / 1e9
-        self._set_time(header.seq, t)
+        self._set_time(header.seq, header.stamp_ns / 1e9)
         fl, tel = self.flog, self.link.telemetry()
         fl.log_image(image)
-        fl.log_decision(Decision(np.asarray(HOVER if setpoint is None else setpoint, dtype=float), "pass"), self.phase)
+        sent = np.asarray(HOVER if setpoint is None else setpoint, dtype=float)
+        fl.log_decision(Decision(sent, "pass"), self.phase)
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
 
     def close(self) -> str:

@@ -83,7 +83,7 @@ class FlightLog:
 
     Per frame call set_time(frame, sim_time_s) first, then those that apply in this order: log_image,
     log_prediction, log_decision (its plots use the prediction logged for this frame), log_dependability (when
-    the mission runs the dependability framework), log_telemetry, log_truth. log_track, log_event and log_text whenever they come (after a set_time).
+    the mission runs the dependability framework), log_telemetry, log_truth. log_track, log_event and log_text whenever they come (after a set_time; log_news all three at once).
     """
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,
@@ -468,6 +468,17 @@ class FlightLog:
         labels.append(label)
         self._log(ENTITIES["markers"], rr.Points3D(np.stack(pos), radii=0.25, colors=colors, labels=labels,
                                                    show_labels=False))      # labels on hover: laps overlap
+
+    def log_news(self, track: TrackInfo | None, texts: list[tuple[str, str]], events: list[dict], pose) -> None:
+        """What came since the last frame, on the frame set last: the track (once), console lines (text, level),
+        referee events (a marker at ``pose``'s true position, the bridge's pose message, when there is one)."""
+        if track is not None:
+            self.log_track(track)
+        for text, level in texts:
+            self.log_text(text, level)
+        where = pose.get("pos_ned") if isinstance(pose, dict) else None
+        for ev in events:
+            self.log_event(ev, where)
 
     def log_text(self, text: str, level: str = "INFO") -> None:
         self._log(ENTITIES["companion"], rr.TextLog(text, level=level))
