@@ -19,8 +19,7 @@ from companion import wire
 from companion.dependability import DependabilityConfig, DependabilityError, missing_files
 from companion.gating import SETPOINTS, GatingError, Limits, Thresholds
 from companion.missionfile import (MAX_SEED, MissionError, Section, VehicleEntry, check_tables, endpoint_host,
-                                   exposure_warning, load_toml, mission_name, vehicles_from_mission,
-                                   with_port)
+                                   exposure_warning, load_toml, mission_name, vehicles_from_mission)
 from companion.pilot import END_ACTIONS, PilotRules
 from models.catalog import MODEL_NAMES
 
@@ -135,9 +134,8 @@ class CompanionConfig:
     def exposure_warnings(self) -> list[str]:
         """A warning for each address this mission listens on that is not loopback ([link] url, camera_feed.listen)."""
         out = []
-        scheme, _, rest = self.link.url.partition("://")
+        scheme, host, _ = mavlink_url_parts(self.link.url)
         if scheme in ("udpin", "tcpin"):
-            host = rest.rpartition(":")[0] if ":" in rest else rest
             out.append(exposure_warning(self.path, "link.url", self.link.url, host))
         for e in self.camera_feed.listen:
             host = endpoint_host(e)
@@ -255,12 +253,13 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     seed = root.integer("seed", 0, 0, MAX_SEED)
 
     s = root.sub("link", ["url", "connect_timeout_s", "health_timeout_s", "takeoff_altitude_m", "telemetry_hz"])
-    url = s.string("url", LinkConfig.url)
+    written = url = s.string("url", LinkConfig.url)
     if "vehicles" in doc:
         if url.startswith("serial:"):
             raise s.error("url", "a [[vehicles]] mission gives each vehicle a MAVLink port: use a udp or tcp URL")
-        url = with_port(url, entry.mavlink_port)
-    if problem := mavlink_url_problem(url):
+        scheme, host, _ = mavlink_url_parts(url)
+        url = f"{scheme}://{host}:{entry.mavlink_port}"       # the port replaced, or added (README)
+    if problem := mavlink_url_problem(url, written):
         raise s.error("url", problem)
     d = LinkConfig
     link = LinkConfig(url=url, connect_timeout_s=s.number("connect_timeout_s", d.connect_timeout_s, 0.1, 3600.0),
@@ -387,23 +386,38 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     return config
 
 
-def mavlink_url_problem(url: str) -> str:
+MAVLINK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
+
+
+def mavlink_url_parts(url: str) -> tuple[str, str, str]:
+    """(scheme, host or serial device, port or baud rate) of a MAVSDK connection URL, split as MAVSDK splits it:
+    at '://', then at the first ':'."""
+    scheme, _, rest = url.partition("://")
+    where, _, port = rest.partition(":")
+    return scheme, where, port
+
+
+def mavlink_url_problem(url: str, written: str | None = None) -> str:
     """'' for a connection URL MAVSDK opens, else what is wrong with it (MAVSDK only says CONNECTION_URL_INVALID,
-    once the daemon has started): udpin / tcpin on a local IP address, udpout / tcpout to a host, each with a
-    port; serial with a device and a baud rate."""
+    once the daemon has started): udpin / tcpin on a local IPv4 address, udpout / tcpout to a host, each with a
+    port; serial with a device and a baud rate. ``written``: the URL as the mission file has it, for the message."""
+    shown = written if written is not None else url
     example = "like 'udpin://127.0.0.1:14540', 'tcpout://HOST:5760' or 'serial:///dev/ttyACM0:57600'"
-    scheme, sep, rest = url.partition("://")
-    if not sep or scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial"):
-        return f"must be a MAVSDK connection URL {example}, got {url!r}"
-    where, colon, port = rest.rpartition(":")
+    scheme, where, port = mavlink_url_parts(url)
+    if "://" not in url or scheme not in MAVLINK_SCHEMES:
+        return f"must be a MAVSDK connection URL {example}, got {shown!r}"
+    if where.startswith("["):
+        return f"MAVSDK takes no IPv6 address in a connection URL, got {shown!r}"
+    number = int(port) if port.isascii() and port.isdigit() else 0
     if scheme == "serial":
-        if not where.startswith("/") or not port.isdigit() or not 0 < int(port) <= 4_000_000:
-            return f"must be 'serial://DEVICE:BAUD' with the device's path and a baud rate (e.g. 57600), got {url!r}"
+        if not where.startswith("/") or not 0 < number <= 4_000_000:
+            return (f"must be 'serial://DEVICE:BAUD', the device's path (without ':') and a baud rate (e.g. 57600), "
+                    f"got {shown!r}")
         return ""
-    if not colon or not port.isdigit() or not 0 < int(port) <= 65535:
-        return f"needs a port in [1, 65535] after the host ({scheme}://HOST:PORT), got {url!r}"
+    if not 0 < number <= 65535:
+        return f"needs a port in [1, 65535] after the host ({scheme}://HOST:PORT), got {shown!r}"
     if not where:
-        return f"needs a host before the port ({scheme}://HOST:PORT; 0.0.0.0 listens on every interface), got {url!r}"
+        return f"needs a host before the port ({scheme}://HOST:PORT; 0.0.0.0 listens on every interface), got {shown!r}"
     if scheme.endswith("in"):
         try:
             ipaddress.IPv4Address(where)

@@ -260,13 +260,6 @@ def mission_name(root: Section) -> str:
     return name
 
 
-def with_port(address: str, port: int) -> str:
-    """``address`` ('host:port' or 'scheme://host:port') with its port replaced (added, when it has none)."""
-    scheme, sep, rest = address.rpartition("://")
-    host = rest.rpartition(":")[0] if ":" in rest else rest
-    return f"{scheme}{sep}{host}:{port}"
-
-
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"

@@ -123,6 +123,8 @@ enabled = true
     # MAVSDK refused these only once the daemon ran (CONNECTION_URL_INVALID, exit 1); check passed them
     ("[link]\nurl = 'udpin://127.0.0.1:99999'", "link.url", "port in [1, 65535]"),
     ("[link]\nurl = 'udpin://127.0.0.1'", "link.url", "port in [1, 65535]"),
+    ("[link]\nurl = 'udpin://127.0.0.1:\u00b2'", "link.url", "port in [1, 65535]"),      # isdigit, not int
+    ("[link]\nurl = 'serial:///dev/serial/by-path/pci-0:00:14.0:57600'", "link.url", "without ':'"),
     ("[link]\nurl = 'udpin://localhost:14540'", "link.url", "local IPv4 address"),
     ("[link]\nurl = 'udpin://:14540'", "link.url", "needs a host"),
     ("[link]\nurl = 'serial:///dev/ttyACM0'", "link.url", "baud rate"),

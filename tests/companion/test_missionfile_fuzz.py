@@ -26,8 +26,11 @@ FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCh
 keys = st.text("abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=8)       # bare TOML keys: the file parses
 numbers = st.one_of(st.integers(-10, 10**6), st.integers(min_value=2**63, max_value=10**400), st.just(-(10**400)),
                     st.floats(allow_nan=True, allow_infinity=True), st.just(0), st.just(-1))
+urls = st.builds("{}://{}:{}".format, st.sampled_from(["udpin", "udpout", "tcpin", "tcpout", "serial", "udp", ""]),
+                 st.sampled_from(["127.0.0.1", "0.0.0.0", "", "localhost", "[::1]", "/dev/ttyACM0", "a:b"]),
+                 st.text("0123456789\u00b2:x", max_size=7))              # [link] url, Zenoh endpoints
 scalars = st.one_of(st.booleans(), numbers, st.text(st.characters(blacklist_categories=("Cs",)), max_size=12),
-                    st.just(""), st.just("../x"))
+                    st.just(""), st.just("../x"), urls)
 values = st.one_of(scalars, st.lists(scalars, max_size=5), st.dictionaries(keys, scalars, max_size=3),
                    st.lists(st.dictionaries(st.sampled_from(["north", "east", "kind", "start_s"]), scalars,
                                             max_size=3), min_size=1, max_size=2))
@@ -93,5 +96,29 @@ def test_a_mission_or_campaign_file_with_any_bad_values_is_a_mission_error(tmp_p
         p = tmp_path / name
         p.write_text(dump_toml(doc))
         read_all(p, readers)
+
+    check()
+
+
+ADDRESSES = {("link", "url"): False, ("mavlink", "target"): False, ("zenoh", "listen"): True,
+             ("zenoh", "connect"): True, ("camera_feed", "connect"): True, ("camera_feed", "listen"): True}
+addresses = st.one_of(urls, st.builds("{}/{}:{}".format, st.sampled_from(["tcp", "udp", "x", ""]),
+                                      st.sampled_from(["127.0.0.1", "", "[::1]", "h"]),
+                                      st.text("0123456789\u00b2:x", max_size=7)),
+                      st.text("0123456789\u00b2:./x", max_size=12))
+
+
+@pytest.mark.parametrize("field", ADDRESSES)
+def test_any_address_in_an_address_field_is_read_or_a_mission_error(tmp_path, field):
+    """Where a URL or an endpoint goes (a list of them where the field is a list), which the fuzz above rarely
+    reaches with one."""
+    @FUZZ
+    @given(address=addresses)
+    def check(address):
+        doc = tomllib.loads((ROOT / "missions" / "default.toml").read_text())
+        doc[field[0]][field[1]] = [address] if ADDRESSES[field] else address
+        p = tmp_path / "m.toml"
+        p.write_text(dump_toml(doc))
+        read_all(p, MISSION_READERS)
 
     check()

@@ -20,6 +20,9 @@ def test_check_reads_the_bridge_and_every_companion(tmp_path, capsys):
     p.write_text(p.read_text().replace("udpin://127.0.0.1:14540", "udpin://127.0.0.1"))    # no port: each its own
     assert cli.main(["check", "--mission", str(p)]) == 0
     assert "udpin://127.0.0.1:14541" in capsys.readouterr().out      # was 'udpin:14541' (the port cut 'udpin:')
+    p.write_text(p.read_text().replace("udpin://127.0.0.1", "udp://127.0.0.1:14540"))
+    assert cli.main(["check", "--mission", str(p)]) == 2
+    assert "got 'udp://127.0.0.1:14540'" in capsys.readouterr().err, "the URL as written, not with a's port"
 
 
 def test_check_refuses_a_bridge_table_companion_check_passes(tmp_path, capsys):
