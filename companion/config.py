@@ -122,14 +122,10 @@ class CompanionConfig:
         try:
             if path.is_dir():
                 return f"flight log {path}: is a directory"
-            folder = path.parent
-            while not folder.exists() and folder != folder.parent:
-                folder = folder.parent                 # run makes the missing folders
         except OSError as e:                           # a name too long for the file system, ...
             return f"flight log {str(path)[:200]}: {e.strerror or e}"
-        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
-            return f"flight log {path}: {folder} is not a writable folder"
-        return ""
+        problem = folder_problem(path.parent)          # run makes the missing folders
+        return f"flight log {str(path)[:200]}: {problem}" if problem else ""
 
     def exposure_warnings(self) -> list[str]:
         """A warning for each address this mission listens on that is not loopback ([link] url, camera_feed.listen)."""
@@ -384,6 +380,20 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
                                                f"{e} (each of {', '.join('{' + f + '}' for f in PATH_FIELDS)} "
                                                "is a string)") from None
     return config
+
+
+def folder_problem(folder: str | Path) -> str:
+    """'' when ``folder`` is, or can be made as, a writable folder (its nearest existing parent is one), else why
+    not: the checks of a flight log's and a campaign's or an evaluation's output, before the work."""
+    there = Path(folder)
+    try:
+        while not there.exists() and there != there.parent:
+            there = there.parent
+        if there.is_dir() and os.access(there, os.W_OK | os.X_OK):
+            return ""
+    except OSError as e:                               # a name too long for the file system, ...
+        return f"{e.strerror or e}"
+    return f"{there} is not a writable folder"
 
 
 MAVLINK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")

@@ -109,6 +109,15 @@ class DemoLog:
         return self.flog.report()
 
 
+def square_problem(config: CompanionConfig, speed: float = 2.0) -> str:
+    """'' when the square keeps the mission's [limits] (as the pilot's setpoints do), else why not."""
+    high = config.limits.command.high
+    if speed > high[0] or TURN_RATE > high[3]:
+        return (f"the square flies {speed:g} m/s and turns {TURN_RATE:.3f} rad/s: the mission's [limits] allow vx "
+                f"up to {high[0]:g} and yaw_rate up to {high[3]:g}")
+    return ""
+
+
 def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides: int = 4, out=None) -> int:
     """Fly the square; 0 when it landed, 1 when the vehicle could not be flown."""
     from companion.daemon import Bus
@@ -117,10 +126,8 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     for name, v, lo, hi in (("--speed", speed, 0.0, 10.0), ("--side-s", side_s, 0.1, 60.0), ("--sides", sides, 1, 16)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
-    high = config.limits.command.high
-    if speed > high[0] or TURN_RATE > high[3]:         # the square keeps the mission's limits, as the pilot does
-        raise ValueError(f"the square flies {speed:g} m/s and turns {TURN_RATE:.3f} rad/s: the mission's [limits] "
-                         f"allow vx up to {high[0]:g} and yaw_rate up to {high[3]:g}")
+    if problem := square_problem(config, speed):
+        raise ValueError(problem)
     console = notify.passenger(out or notify.console("companion demo"))
     flight_log: DemoLog | None = None
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from companion import wire
 from companion.config import load_config, with_model
 from companion.daemon import preflight
+from companion.demo import square_problem
 from companion.missionfile import load_toml
 from experiments.fly import companion_command
 from sim_bridge.mission import DEFAULT_MISSION, load_bridge_mission
@@ -32,6 +33,8 @@ def check(path: str | None = None, model: str | None = None) -> list[str]:
         args, note = companion_command(c, model, pick)
         if args[1] != "demo":
             preflight(c)                   # the weights and fitted files as the companion loads them
+        elif problem := square_problem(c):
+            lines.append(f"error: {v.name}: the demo square fly would fly instead: {problem}")
         how = f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}"
         lines.append(f"warning: {v.name}: {note}; {how}" if args[1] == "demo" else f"# {v.name}: {note}; {how}")
         lines += [f"warning: {w}" for w in c.exposure_warnings()]

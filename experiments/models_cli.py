@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.config import folder_problem
 from experiments import datagen, selection
 from experiments.campaign.config import weights_digest
 from experiments.pool import add_engine_arguments, check_engine
@@ -211,24 +212,7 @@ def _dump_path(name: str) -> Path:
     return path
 
 
-def _check_out(option: str, folder: str) -> None:
-    """An output folder that can be made (its nearest existing parent a writable folder), checked before the work."""
-    there = Path(folder)
-    while not there.exists() and there != there.parent:
-        there = there.parent
-    if not there.is_dir() or not os.access(there, os.W_OK | os.X_OK):
-        raise ValueError(f"{option}: {folder} cannot be made or written ({there} is not a writable folder)")
 
-
-def _risk(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not 0.0 <= x <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a risk (P x severity, as [dependability] hover_risk) in [0, 1], "
-                                         f"got {text!r}")
-    return x
 
 
 def cmd_evaluate(args) -> int:
@@ -236,7 +220,8 @@ def cmd_evaluate(args) -> int:
     import torch
 
     dump_path = _dump_path(args.dump_predictions) if args.dump_predictions else None
-    _check_out("--out", args.out)
+    if problem := folder_problem(args.out):                # before the evaluation's minutes of work
+        raise ValueError(f"--out {args.out}: {problem}")
     torch.set_num_threads(train.THREADS)
     nets = wt.load_networks(args.weights_dir)
     models = evaluate.models_from(nets, args.seed)
@@ -377,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--workers", type=_positive, default=None)
     d.add_argument("--out", default=str(wt.DEFAULT_DIR / "dependability"), help="fitted files")
     d.add_argument("--eval-out", default="data/eval")
-    d.add_argument("--threshold", type=_risk, default=None,
+    d.add_argument("--threshold", type=_fraction, default=None,
                    help="evaluate: the alarm threshold on the total risk (default: [dependability] hover_risk)")
     for p in (g, t, e, c, d):
         p.add_argument("--data-dir", default="data", help="data sets and checkpoints (default data)")

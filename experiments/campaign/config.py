@@ -19,7 +19,8 @@ from typing import Iterable
 from companion.config import CameraFeedConfig, FailsafeConfig, load_config as load_companion
 from companion.dependability import DependabilityConfig, framework_files, missing_files
 from companion.gating import Limits, Thresholds
-from companion.missionfile import MissionError, Section, load_toml, top_level_field_error
+from companion.missionfile import (BRIDGE_TABLES, COMPANION_TABLES, MissionError, Section, load_toml,
+                                   top_level_field_error)
 from experiments.inprocess import FlightConfig, takeoff_altitude
 from experiments.pool import ENGINES, check_engine
 from models.catalog import MODEL_NAMES, SAMPLER_VERSION
@@ -180,14 +181,16 @@ def load_campaign(path: str | Path | None = None) -> CampaignConfig:
 
     path = DEFAULT_CONFIG if path is None else Path(path)
     doc = load_toml(path)
+    foreign = [k for k in doc if k not in TABLES and k in (*BRIDGE_TABLES, *COMPANION_TABLES, "vehicles")]
+    if "campaign" not in doc and foreign:        # [clock], [[vehicles]], [link]...: what a mission file has
+        raise MissionError(path, foreign[0], f"is not read from a campaign file, and this one has no [campaign] "
+                                             f"table: a mission file? fly it with `sim-bridge fly --mission {path}`")
     for key, value in doc.items():
         for name in (key, *(f"{key}.{field}" for field in (value if isinstance(value, dict) else ()))):
             if name in NOT_READ:
                 raise MissionError(path, name, f"is not read from a campaign file: {NOT_READ[name]}")
         if isinstance(value, dict) and key not in TABLES:
-            hint = ("" if "campaign" in doc else f"; a mission file (it has no [campaign] table)? fly it with "
-                                                  f"`sim-bridge fly --mission {path}`")
-            raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}{hint}")
+            raise MissionError(path, key, f"unknown table; allowed: {', '.join(TABLES)}")
         if not isinstance(value, dict) and key not in TOP_LEVEL:
             raise top_level_field_error(path, key, value, TOP_LEVEL, TABLES)
     top = Section(path, "", doc)

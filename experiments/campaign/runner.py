@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from companion.config import folder_problem
 from experiments.campaign.config import CampaignConfig
 from experiments.campaign.report import fault_markdown, find_ece, write_results
 from experiments.campaign.trial import CSV_FIELDS, fly_campaign_trial, keep_files, navigation_model
@@ -113,10 +114,10 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def preflight(cfg: CampaignConfig) -> None:
+def preflight(cfg: CampaignConfig, out: str | Path | None = None) -> None:
     """What is refused before any trial flies or any folder is made (one clear line each, not after hours of
     flying): what SITL cannot fly as the in-process loop does, weights that do not load, an ECE file that gives no
-    table, a results folder that cannot be made."""
+    table, a results folder (``out``, default the config's) that cannot be made."""
     if cfg.mode == "sitl":
         from experiments.campaign.sitl import check_sitl
 
@@ -124,12 +125,9 @@ def preflight(cfg: CampaignConfig) -> None:
     for m in sorted(set(cfg.models) - {"expert"}):
         navigation_model(m, cfg.weights)
     find_ece(cfg)
-    out = Path(cfg.out)
-    there = out
-    while not there.exists() and there != there.parent:
-        there = there.parent                    # the campaign makes the missing folders
-    if (there == out and not out.is_dir()) or not there.is_dir() or not os.access(there, os.W_OK | os.X_OK):
-        raise OSError(f"results folder {out}: {there} is not a writable folder")
+    out = cfg.out if out is None else out
+    if problem := folder_problem(out):
+        raise OSError(f"results folder {out}: {problem}")
 
 
 def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) -> dict:
@@ -139,7 +137,7 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
     import signal
     import threading
 
-    preflight(cfg)
+    preflight(cfg, out)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)

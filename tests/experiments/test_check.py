@@ -168,15 +168,28 @@ def test_a_mission_name_that_is_no_file_name_is_refused_by_both_readers(tmp_path
 def test_a_file_of_the_wrong_shape_or_kind_says_what_was_meant(tmp_path, capsys, text, message):
     """These said 'unknown top-level field' / 'unknown table' before."""
     from companion import cli as companion_cli
-    from experiments.campaign import cli as campaign_cli
 
     p = tmp_path / "m.toml"
     p.write_text(text)
     if "home" not in text:                            # a bridge table: not the companion's to read
         assert companion_cli.main(["check", "--mission", str(p)]) == 2
         assert message in capsys.readouterr().err
-    if "campaign" not in text:                        # sim-bridge check reads a campaign file as a campaign
-        assert cli.main(["fly", "--mission", str(p)]) == 2
-        assert message in capsys.readouterr().err
-    assert campaign_cli.main(["--config", str(ROOT / "missions" / "default.toml")]) == 2
-    assert "a mission file (it has no [campaign] table)? fly it with `sim-bridge fly" in capsys.readouterr().err
+    assert cli.main(["fly", "--mission", str(p)]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["default.toml", "multi.toml", "companion_example.toml"])
+def test_a_mission_file_given_to_the_campaign_says_how_to_fly_it(capsys, name):
+    from experiments.campaign import cli as campaign_cli
+
+    assert campaign_cli.main(["--config", str(ROOT / "missions" / name)]) == 2
+    assert "this one has no [campaign] table: a mission file? fly it with `sim-bridge fly" in capsys.readouterr().err
+
+
+def test_check_refuses_a_demo_square_beyond_the_missions_limits_as_the_demo_does(tmp_path, capsys):
+    """Without weights fly flies the demo square, which refuses limits it would break; check passed it."""
+    (tmp_path / "none").mkdir()
+    p = tmp_path / "m.toml"
+    p.write_text(f"[model]\nweights = {str(tmp_path / 'none')!r}\n[limits]\nvx = [-1.0, 1.5]\n")
+    assert cli.main(["check", "--mission", str(p)]) == 1
+    assert "error: f450: the demo square fly would fly instead: the square flies 2 m/s" in capsys.readouterr().err

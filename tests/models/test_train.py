@@ -300,7 +300,7 @@ def test_train_control_writes_the_refitted_cmvae_beside_the_policies(trained, tm
     (["generate", "dagger", "--driver-p", "1.5"], "--driver-p: must be a number in [0, 1], got '1.5'"),
     (["generate", "perception", "--seed", "-1"], "--seed: must be an integer >= 0, got '-1'"),
     (["dependability", "fit", "--levels", "5"], "--levels: invalid choice: 5"),
-    (["dependability", "evaluate", "--threshold", "nan"], "--threshold: must be a risk"),
+    (["dependability", "evaluate", "--threshold", "nan"], "--threshold: must be a number in [0, 1]"),
 ])
 def test_bad_options_are_refused_by_name_before_any_work(tmp_path, capsys, argv, message):
     """Before, --epochs 0 wrote an untrained network over the weights and --seed -1 left a data folder that
@@ -323,7 +323,7 @@ def test_an_unknown_dagger_driver_leaves_nothing_that_refuses_the_corrected_comm
 def test_evaluate_refuses_an_out_folder_it_could_not_write_before_evaluating(tmp_path, capsys):
     (tmp_path / "file").write_text("")
     assert main(["evaluate", "--out", str(tmp_path / "file" / "eval"), "--data-dir", str(tmp_path / "data")]) == 2
-    assert "--out: " in capsys.readouterr().err and not (tmp_path / "data").exists()
+    assert "is not a writable folder" in capsys.readouterr().err and not (tmp_path / "data").exists()
 
 
 def test_a_data_folder_that_is_a_file_is_a_clear_error(tmp_path, capsys):
