@@ -79,7 +79,7 @@ def preflight(config: CompanionConfig):
     try:
         config.framework()
     except DependabilityError as e:
-        raise MissionError(config.path, "dependability", str(e)) from None
+        raise MissionError(config.path, "dependability", str(e).removeprefix("dependability: ")) from None
     return model
 
 

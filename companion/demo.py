@@ -19,8 +19,9 @@ import numpy as np
 from companion import notify
 from companion.config import CompanionConfig
 from companion.gating import HOVER, Decision
+from companion.missionfile import finite_number
 from companion.pilot import OFFBOARD_AFTER_S as SETTLE_S
-from companion.pilot import quantise
+from companion.pilot import Phase, quantise
 
 TURN_RATE = math.radians(45.0)        # rad/s: a 90 degree turn takes 2 s
 LAND_TIMEOUT_S = 30.0
@@ -81,7 +82,7 @@ class DemoLog:
         self._lock = threading.Lock()
         self._texts: list[str] = []
         self._time = (0, 0.0)
-        self.phase = "takeoff"          # the phase lane: takeoff, offboard, ended (the landing)
+        self.phase = Phase.TAKEOFF      # the phase lane: take-off, offboard, ended (the landing)
 
     def text(self, line: str) -> None:
         with self._lock:
@@ -99,7 +100,7 @@ class DemoLog:
         fl, tel = self.flog, self.link.telemetry()
         fl.log_image(image)
         sent = np.asarray(HOVER if setpoint is None else setpoint, dtype=float)
-        fl.log_decision(Decision(sent, "pass"), self.phase)
+        fl.log_decision(Decision(sent, "pass"), self.phase.value)
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
 
     def close(self) -> str:
@@ -124,7 +125,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     from companion.vehicle_link import LinkError, VehicleLink
 
     for name, v, lo, hi in (("--speed", speed, 0.0, 10.0), ("--side-s", side_s, 0.1, 60.0), ("--sides", sides, 1, 16)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+        if not (finite_number(v) and lo <= v <= hi):
             raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
     if problem := square_problem(config, speed):
         raise ValueError(problem)
@@ -155,7 +156,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
                 pass
             sp = quantise(square_setpoint(0.0, speed, side_s, sides))
             link.start_offboard(sp)
-            flight_log.phase = "offboard"
+            flight_log.phase = Phase.OFFBOARD
             t_start = clock.t or 0.0
             say(f"offboard square: {sides} x ({speed:g} m/s for {side_s:g} s, then yaw 90 deg)")
             state = {"last": None, "done": False}
@@ -176,7 +177,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
             while not state["done"]:
                 clock.step(fly_square)
             link.stop_offboard()
-            flight_log.phase = "ended"
+            flight_log.phase = Phase.ENDED
             link.land()
             say("landing")
             t_land = clock.step()

@@ -41,18 +41,26 @@ def check_tables(path: str | Path, doc: dict[str, Any], other_tables: tuple[str,
             raise MissionError(path, key, f"unknown table; allowed: {', '.join(known)}")
 
 
+def is_array_of_tables(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def not_one_table(path: str | Path, name: str) -> MissionError:
+    return MissionError(path, name, f"is one table: write [{name}], not [[{name}]] (an array of tables)")
+
+
 def top_level_field_error(path: str | Path, key: str, value: Any, top_level: tuple[str, ...],
                           tables: tuple[str, ...]) -> MissionError:
     """A top-level ``key`` that is no field of ``top_level``: a table written as an array of tables ([[home]]),
     or an unknown field."""
-    if key in tables and isinstance(value, list):
-        return MissionError(path, key, f"is one table: write [{key}], not [[{key}]] (an array of tables)")
+    if key in tables and is_array_of_tables(value):
+        return not_one_table(path, key)
     return MissionError(path, key, f"unknown top-level field; allowed: {', '.join(top_level)}")
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     if str(path) in ("", "."):                   # e.g. --mission "$UNSET": never the default in its place
-        raise MissionError('""', "-", "an empty path names no mission file")
+        raise MissionError(repr(str(path)) if str(path) else '""', "-", "an empty path names no mission file")
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -112,8 +120,8 @@ class Section:
     """Typed access to one table of a mission file; unknown keys are errors (typos must not pass silently)."""
 
     def __init__(self, path: str | Path, name: str, table: Any, known: Iterable[str] | None = None):
-        if isinstance(table, list) and table and all(isinstance(t, dict) for t in table):
-            raise MissionError(path, name, f"is one table: write [{name}], not [[{name}]] (an array of tables)")
+        if is_array_of_tables(table):
+            raise not_one_table(path, name)
         if not isinstance(table, dict):
             raise MissionError(path, name, f"must be a table, got {type(table).__name__}")
         self.path, self.name, self.table = str(path), name, table
@@ -276,12 +284,10 @@ def _toml_value(v: Any) -> str:
 
 def dump_toml(doc: dict[str, Any]) -> str:
     """TOML text of scalars, lists, tables and arrays of tables: missions written by campaigns and tests."""
-    def array_of_tables(v: Any) -> bool:
-        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict) and not array_of_tables(v)]
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items()
+             if not isinstance(v, dict) and not is_array_of_tables(v)]
     for k, v in doc.items():
-        if array_of_tables(v):
+        if is_array_of_tables(v):
             for x in v:
                 lines.append(f"[[{k}]]")
                 lines.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in x.items())
@@ -292,7 +298,7 @@ def dump_toml(doc: dict[str, Any]) -> str:
         for k, v in t.items():
             if isinstance(v, dict):
                 subs.append((f"{name}.{k}", v, False))
-            elif array_of_tables(v):
+            elif is_array_of_tables(v):
                 subs.extend((f"{name}.{k}", x, True) for x in v)
             else:
                 lines.append(f"{k} = {_toml_value(v)}")

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from companion.gating import HOVER, VERDICTS, Decision, Limits, Thresholds, gate_prediction
+from companion.missionfile import finite_number
 
 if TYPE_CHECKING:
     from models.navigation import NavigationModel
@@ -87,7 +88,7 @@ class PilotRules:
         for k in ("takeoff_altitude_m", "offboard_after_s", "uncertain_for_s", "camera_stale_s", "camera_lost_s",
                   "max_duration_s"):
             v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (finite_number(v) and v > 0):
                 raise ValueError(f"{k} must be a finite number > 0, got {v!r}")
 
 

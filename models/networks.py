@@ -16,6 +16,7 @@ from models.catalog import LATENT_DIM
 IMAGE_SIZE = 64
 COMMAND_DIM = 4
 DROPOUT_PLACES = ("trunk", "head")
+MAX_MEMBERS = 64      # an ensemble's: a card asking for a million would build for minutes before its shapes failed
 LOGVAR_INIT = -6.0
 # The latent's fifth constrained dim: +1 when no gate is in view, -1 when one is (a linear readout of the
 # encoder's last features, fitted on the control flights' frames: models.train.fit_no_gate_dim). Without it the
@@ -289,8 +290,8 @@ class EnsemblePolicy(nn.Module):
 
     def __init__(self, members: int = 5):
         super().__init__()
-        if members < 1:
-            raise ValueError(f"an ensemble needs at least one member, got {members}")
+        if isinstance(members, bool) or not isinstance(members, int) or not 1 <= members <= MAX_MEMBERS:
+            raise ValueError(f"members must be an integer in [1, {MAX_MEMBERS}], got {members!r}")
         self.members = members
         protos = [ProbabilisticPolicy() for _ in range(members)]  # same init law as a single policy
         self._load_members(protos)

@@ -129,27 +129,21 @@ def cmvae_state(cmvae: nw.CMVAE) -> dict[str, torch.Tensor]:
     return {k: v for k, v in cmvae.state_dict().items() if not k.startswith("decoder.")}
 
 
-MAX_MEMBERS = 64      # an ensemble's members: a card asking for a million would build for minutes before failing
-
-
 def build_network(kind: str, config: dict, where: str = "config") -> torch.nn.Module:
-    """The network a card's kind and config describe; WeightsError naming ``where`` and the field when the config
-    cannot be one (checked before anything is built)."""
-    def bad(key: str, want: str) -> WeightsError:
-        return WeightsError(f"{where}: {key!r} must be {want}, got {config[key]!r}")
-
-    if kind == "cmvae":
-        rate, at = config.get("dropout_rate", 0.2), config.get("dropout_at", ["trunk"])
-        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 <= rate < 1.0:
-            raise bad("dropout_rate", "a number in [0, 1)")
-        if not isinstance(at, list) or not all(p in nw.DROPOUT_PLACES for p in at):
-            raise bad("dropout_at", f"a list of {', '.join(nw.DROPOUT_PLACES)}")
-        return nw.CMVAE(nw.EncoderConfig(float(rate), tuple(at)), decoder=None)
-    if kind == "ensemble":
-        members = config.get("members", 5)
-        if isinstance(members, bool) or not isinstance(members, int) or not 1 <= members <= MAX_MEMBERS:
-            raise bad("members", f"an integer in [1, {MAX_MEMBERS}]")
-        return nw.EnsemblePolicy(members)
+    """The network a card's kind and config describe; WeightsError naming ``where`` when the config cannot be one
+    (the networks' own checks name the field, before anything is built)."""
+    try:
+        if kind == "cmvae":
+            rate, at = config.get("dropout_rate", 0.2), config.get("dropout_at", ["trunk"])
+            if isinstance(rate, bool) or not isinstance(rate, (int, float)):
+                raise ValueError(f"dropout_rate must be a number, got {rate!r}")
+            if not isinstance(at, list):
+                raise ValueError(f"dropout_at must be a list of {', '.join(nw.DROPOUT_PLACES)}, got {at!r}")
+            return nw.CMVAE(nw.EncoderConfig(float(rate), tuple(at)), decoder=None)
+        if kind == "ensemble":
+            return nw.EnsemblePolicy(config.get("members", 5))
+    except ValueError as e:
+        raise WeightsError(f"{where}: {e}") from None
     if kind == "probabilistic":
         return nw.ProbabilisticPolicy()
     if kind == "deterministic":

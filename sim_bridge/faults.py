@@ -55,7 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.missionfile import Section
+from companion.missionfile import Section, finite_number
 from sim_bridge.control import wrap_pi
 from sim_bridge.world import Gate, Track, validate_track
 
@@ -135,7 +135,7 @@ class ImageFaults:
 
 def _window(kind: str, start_s: float, duration_s: float) -> None:
     for k, v in (("start_s", start_s), ("duration_s", duration_s)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        if not finite_number(v) or v < 0:
             raise ValueError(f"{kind} {k} must be a finite number >= 0, got {v!r}")
 
 

@@ -19,6 +19,7 @@ from companion.dependability.monitors import (CameraCheck, MonitorError, Monitor
                                               SystemState)
 from companion.dependability.risk import Risk, RiskError, RiskModel
 from companion.gating import Decision
+from companion.missionfile import finite_number
 from companion.pilot import END_ACTIONS
 
 if TYPE_CHECKING:
@@ -67,10 +68,10 @@ class DependabilityConfig:
                           ("unresponsive_p", 0.0, 1.0), ("cautious_factor", 0.0, 1.0),
                           ("search_yaw_rate", 0.0, 1.0), ("failsafe_after_s", 0.0, 60.0)):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo < v <= hi:
+            if not finite_number(v) or not lo < v <= hi:
                 raise DependabilityError(f"{k} must be a number in ({lo:g}, {hi:g}], got {v!r}", k)
         v = self.search_after_s
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 10.0:
+        if not finite_number(v) or not 0.0 <= v <= 10.0:
             raise DependabilityError(f"search_after_s must be a number in [0, 10], got {v!r}", "search_after_s")
         if self.hover_risk < self.cautious_risk:
             raise DependabilityError(f"hover_risk ({self.hover_risk}) must be >= cautious_risk "

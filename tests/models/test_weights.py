@@ -72,11 +72,12 @@ def test_shapes_that_do_not_fit_are_refused(tmp_path):
 
 
 @pytest.mark.parametrize("kind, config, message", [
-    ("cmvae", {"dropout_at": 5}, "'dropout_at' must be a list of trunk, head, got 5"),
-    ("cmvae", {"dropout_at": ["neck"]}, "'dropout_at' must be a list of trunk, head"),
-    ("cmvae", {"dropout_rate": "0.2"}, "'dropout_rate' must be a number in [0, 1)"),
-    ("ensemble", {"members": "five"}, "'members' must be an integer in [1, 64], got 'five'"),
-    ("ensemble", {"members": 1000000}, "'members' must be an integer in [1, 64]"),
+    ("cmvae", {"dropout_at": 5}, "dropout_at must be a list of trunk, head, got 5"),
+    ("cmvae", {"dropout_at": ["neck"]}, "dropout_at: unknown place 'neck'; allowed: trunk, head"),
+    ("cmvae", {"dropout_rate": "0.2"}, "dropout_rate must be a number, got '0.2'"),
+    ("cmvae", {"dropout_rate": 1.5}, "dropout_rate must be in [0, 1), got 1.5"),
+    ("ensemble", {"members": "five"}, "members must be an integer in [1, 64], got 'five'"),
+    ("ensemble", {"members": 1000000}, "members must be an integer in [1, 64]"),
 ])
 def test_a_card_config_that_builds_no_network_is_refused_naming_the_card_and_field(tmp_path, kind, config, message):
     """Before: a TypeError traceback (every command), a message naming neither file nor field, or minutes of

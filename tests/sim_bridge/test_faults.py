@@ -15,10 +15,10 @@ def _textured(k: int) -> np.ndarray:
     return np.random.default_rng(k).integers(20, 236, (64, 64, 3), dtype=np.uint8)
 
 
-def _occluded(out: np.ndarray, image: np.ndarray) -> np.ndarray:
+def _occluded(out: np.ndarray, image: np.ndarray) -> bool:
+    """A grey block over 40 % of the frame, the rest kept."""
     grey = np.all(out == 110, axis=2) & np.any(image != 110, axis=2)
-    assert abs(grey.mean() - 0.40) < 0.01 and np.array_equal(out[~grey], image[~grey])     # 40 %, the rest kept
-    return grey
+    return abs(grey.mean() - 0.40) < 0.01 and np.array_equal(out[~grey], image[~grey])
 
 
 # What each image fault makes of a frame (the table of sim_bridge/faults.py); frames (faulty, clean, first faulty
@@ -28,7 +28,7 @@ FAULTY = {
     "noise_burst": lambda out, image, first: 30 < np.std(out.astype(float) - image) < 45,
     "brightness": lambda out, image, first: np.array_equal(out, np.clip(image * 1.8, 0, 255).astype(np.uint8)),
     "contrast": lambda out, image, first: np.abs(out.astype(float) - 128 - (image - 128.0) * 0.3).max() <= 1,
-    "occlusion": lambda out, image, first: _occluded(out, image) is not None,
+    "occlusion": lambda out, image, first: _occluded(out, image),
     "freeze": lambda out, image, first: np.array_equal(out, first),
 }
 
