@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from companion.missionfile import MissionError
@@ -21,6 +22,8 @@ def _config(args: argparse.Namespace):
     config = load_config(DEFAULT_MISSION if args.mission is None else args.mission, vehicle=args.vehicle)
     for w in config.exposure_warnings():
         print(f"companion: warning: {w}", file=sys.stderr, flush=True)
+    if args.realtime:
+        config = replace(config, lockstep=replace(config.lockstep, enabled=False))
     return with_model(config, getattr(args, "model", None))
 
 
@@ -53,6 +56,9 @@ def _demo(args: argparse.Namespace) -> int:
 def _mission_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
     p.add_argument("--vehicle", help="which of the mission's [[vehicles]] to fly (required when it lists several)")
+    p.add_argument("--realtime", action="store_true",
+                   help="real time whatever the file's [clock] / [lockstep] say: no acks, the pipeline deadline on "
+                        "(as a bridge run with --realtime)")
 
 
 def parser() -> argparse.ArgumentParser:

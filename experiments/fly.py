@@ -24,12 +24,14 @@ BRIDGE_START_TIMEOUT_S = 30.0
 COMPANION_POLL_S = 0.2           # how often fly looks whether a companion has exited
 
 
-def companion_command(config: CompanionConfig, model: str | None = None, vehicle: str | None = None
-                      ) -> tuple[list[str], str]:
+def companion_command(config: CompanionConfig, model: str | None = None, vehicle: str | None = None,
+                      realtime: bool = False) -> tuple[list[str], str]:
     """(the companion's `python -m` arguments, what it will fly and why) for a companion config read with
-    ``vehicle`` (one of a [[vehicles]] mission's) and ``--model`` applied."""
+    ``vehicle`` (one of a [[vehicles]] mission's) and ``--model`` applied; ``realtime``: as the bridge is (fly
+    --realtime), whatever the file's clock says."""
     name, weights, mission_path = config.model.name, config.model.weights, str(config.path)
     picked = ["--vehicle", vehicle] if vehicle else []
+    picked += ["--realtime"] if realtime else []
     missing = missing_weights(name, weights)
     if missing:
         return (["companion", "demo", "--mission", mission_path, *picked],
@@ -74,7 +76,8 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
         if companion_args:
             commands.append(companion_args + (["--vehicle", pick] if pick else []))
         else:
-            args, note = companion_command(with_model(load_config(mission_path, vehicle=pick), model), model, pick)
+            args, note = companion_command(with_model(load_config(mission_path, vehicle=pick), model), model, pick,
+                                           realtime)
             print(f"fly: {pick}: {note}" if pick else f"fly: {note}", flush=True)
             commands.append(args)
     recorders: list[FlightRecorder] = []

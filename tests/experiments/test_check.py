@@ -193,3 +193,18 @@ def test_check_refuses_a_demo_square_beyond_the_missions_limits_as_the_demo_does
     p.write_text(f"[model]\nweights = {str(tmp_path / 'none')!r}\n[limits]\nvx = [-1.0, 1.5]\n")
     assert cli.main(["check", "--mission", str(p)]) == 1
     assert "error: f450: the demo square fly would fly instead: the square flies 2 m/s" in capsys.readouterr().err
+
+
+def test_fly_realtime_flies_the_companion_in_real_time_too(capsys):
+    """fly --realtime made only the bridge real time: the companion stayed in lockstep (default.toml's clock),
+    its acks ignored and without the pipeline deadline (hover, then Hold, on a hung pipeline)."""
+    from companion import cli as companion_cli
+    from companion.config import load_config
+    from experiments.fly import companion_command
+
+    default = ROOT / "missions" / "default.toml"
+    args, _ = companion_command(load_config(default), realtime=True)
+    assert args[:2] == ["companion", "run"] and "--realtime" in args
+    assert "--realtime" not in companion_command(load_config(default))[0]
+    assert companion_cli.main(["check", "--mission", str(default), *args[args.index("--realtime"):]]) == 0
+    assert "lockstep.enabled = false" in capsys.readouterr().out
