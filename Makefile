@@ -8,11 +8,13 @@ STAMP := $(VENV)/.installed
 
 venv: $(STAMP)
 
-# torch first, pinned to the CPU build, so nothing pulls a CUDA wheel.
+# torch first, pinned, from the machine's pip index (its CPU build where the index serves one, as this project's
+# CI machines' does); where it serves the CUDA build: make venv TORCH_INDEX=https://download.pytorch.org/whl/cpu
+TORCH_INDEX ?=
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 

@@ -38,6 +38,10 @@ def _check(args: argparse.Namespace) -> int:
     print(f"# the bridge's tables are not read here: sim-bridge check --mission {config.path}")
     if problem := config.log_problem():
         print(f"companion: warning: {problem}; run would fly without a log", file=sys.stderr)
+    if config.lockstep.enabled:
+        print("companion: warning: lockstep ([clock] mode or [lockstep] enabled): each frame waits for this "
+              "companion's ack, and a hung pipeline has no deadline (hover, then Hold); a vehicle's companion runs "
+              "real time ([clock] mode = \"realtime\", or --realtime)", file=sys.stderr)
     return 0
 
 

@@ -207,4 +207,7 @@ def test_fly_realtime_flies_the_companion_in_real_time_too(capsys):
     assert args[:2] == ["companion", "run"] and "--realtime" in args
     assert "--realtime" not in companion_command(load_config(default))[0]
     assert companion_cli.main(["check", "--mission", str(default), *args[args.index("--realtime"):]]) == 0
-    assert "lockstep.enabled = false" in capsys.readouterr().out
+    out = capsys.readouterr()
+    assert "lockstep.enabled = false" in out.out and "a hung pipeline has no deadline" not in out.err
+    assert companion_cli.main(["check", "--mission", str(default)]) == 0     # a deployment copying default.toml
+    assert "a hung pipeline has no deadline (hover, then Hold)" in capsys.readouterr().err
