@@ -211,3 +211,12 @@ def test_fly_realtime_flies_the_companion_in_real_time_too(capsys):
     assert "lockstep.enabled = false" in out.out and "a hung pipeline has no deadline" not in out.err
     assert companion_cli.main(["check", "--mission", str(default)]) == 0     # a deployment copying default.toml
     assert "a hung pipeline has no deadline (hover, then Hold)" in capsys.readouterr().err
+
+
+def test_python_dash_m_experiments_is_sim_bridge():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "experiments", "check", "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("usage: sim-bridge check"), r.stdout + r.stderr
