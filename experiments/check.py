@@ -34,7 +34,7 @@ def check(path: str | None = None, model: str | None = None) -> list[str]:
         if args[1] != "demo":
             preflight(c)                   # the weights and fitted files as the companion loads them
         elif problem := square_problem(c):
-            lines.append(f"error: {v.name}: the demo square fly would fly instead: {problem}")
+            lines.append(f"error: {v.name}: fly would fly the demo square, which refuses it: {problem}")
         how = f"{'lockstep' if c.lockstep.enabled else 'real time'}, link {c.link.url}"
         lines.append(f"warning: {v.name}: {note}; {how}" if args[1] == "demo" else f"# {v.name}: {note}; {how}")
         lines += [f"warning: {w}" for w in c.exposure_warnings()]

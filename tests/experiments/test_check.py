@@ -192,7 +192,8 @@ def test_check_refuses_a_demo_square_beyond_the_missions_limits_as_the_demo_does
     p = tmp_path / "m.toml"
     p.write_text(f"[model]\nweights = {str(tmp_path / 'none')!r}\n[limits]\nvx = [-1.0, 1.5]\n")
     assert cli.main(["check", "--mission", str(p)]) == 1
-    assert "error: f450: the demo square fly would fly instead: the square flies 2 m/s" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "error: f450: fly would fly the demo square, which refuses it: the square flies 2 m/s" in err, err
 
 
 def test_fly_realtime_flies_the_companion_in_real_time_too(capsys):
