@@ -40,8 +40,8 @@ def _check(args: argparse.Namespace) -> int:
         print(f"companion: warning: {problem}; run would fly without a log", file=sys.stderr)
     if config.lockstep.enabled:
         print("companion: warning: lockstep ([clock] mode or [lockstep] enabled): each frame waits for this "
-              "companion's ack, and a hung pipeline has no deadline (hover, then Hold); a vehicle's companion runs "
-              "real time ([clock] mode = \"realtime\", or --realtime)", file=sys.stderr)
+              "companion's ack, and the pipeline deadline (a hover, then Hold, when the pipeline hangs) is off; a "
+              "vehicle's companion runs real time ([clock] mode = \"realtime\", or --realtime)", file=sys.stderr)
     return 0
 
 

@@ -62,7 +62,8 @@ def load_navigation_model(config: CompanionConfig):
     missing = missing_weights(config.model.name, config.model.weights)
     if missing:
         raise DaemonError(f"model {config.model.name}: no weights in {config.model.weights} "
-                          f"(missing {', '.join(p.name for p in missing)}); train them or set [model] weights")
+                          f"(missing {', '.join(p.name for p in missing)}); train them or set [model] weights "
+                          "(`companion demo` flies a scripted square without them, as sim-bridge fly does then)")
     try:
         return load_model(config.model.name, config.model.weights, seed=config.model.seed)
     except ValueError as e:

@@ -104,10 +104,15 @@ class DemoLog:
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
 
     def close(self) -> str:
-        """Finish the file; the console line that names it ('' without a file)."""
+        """Finish the file and say where it is on the status topic, as the daemon does (fly prints it at the end);
+        the console line that names it ('' without a file)."""
         self._set_time(*self._time)             # what came after the last frame, on its time
         self.flog.close()
-        return self.flog.report()
+        line = self.flog.report()
+        if line:
+            self.bus.status(int(self._time[1] * 1e9), "flight_log", line, path=str(self.flog.path),
+                            complete=not self.flog.failed)
+        return line
 
 
 def square_problem(config: CompanionConfig, speed: float = 2.0) -> str:

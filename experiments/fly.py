@@ -43,6 +43,15 @@ def companion_command(config: CompanionConfig, model: str | None = None, vehicle
     return args, f"companion flies {name} from {weights}"
 
 
+def _no_summary(r: FlightRecorder) -> str:
+    """What fly says of a vehicle whose trial the referee did not end (the companion ended its mission first, as at
+    its max_duration_s, or the flight was stopped): the gates it passed and why it ended."""
+    gates = sum(1 for e in r.referee_events() if e.get("kind") == "gate_passed")
+    end = r.mission_end()
+    why = f"; the companion ended the mission: {end.get('text') or end.get('reason')}" if end else ""
+    return f"none for {r.vehicle} (the referee did not end its trial): {gates} gates passed{why}"
+
+
 def _wait_for_companions(names: list[str], companions: list[Process], timeout_s: float) -> None:
     """Until every companion has exited, one has failed (the others would wait for it: in lockstep the clock
     stands at t = 0 until every vehicle's companion has acked a frame) or ``timeout_s`` has passed."""
@@ -105,14 +114,13 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
     finally:                                   # every process ends with fly, whatever happened
         comp_rcs = [c.stop() for c in companions] or [1]
         bridge_rc = bridge.stop() if bridge is not None else 1
-        ends = [(r.vehicle, r.summary(), [d for d in r.companion_status() if d.get("kind") == "flight_log"])
-                for r in recorders]
+        ends = [(r.vehicle, r.summary(), _no_summary(r), [d for d in r.companion_status()
+                                                           if d.get("kind") == "flight_log"]) for r in recorders]
         for r in recorders:
             r.close()
     print(f"fly: mission {mission.name} ({'realtime' if realtime else mission.clock.mode})")
-    for name, summary, logs in ends:
-        print("fly: referee summary: " + (json.dumps({"vehicle": name, **summary}) if summary
-                                          else f"none (no trial ended for {name})"))
+    for name, summary, instead, logs in ends:
+        print("fly: referee summary: " + (json.dumps({"vehicle": name, **summary}) if summary else instead))
         for d in logs:
             print(f"fly: companion{f' {name}' if several else ''}: {d.get('text', '')}")
     print(f"fly: companion exit {', '.join(map(str, comp_rcs))}, sim-bridge exit {bridge_rc}")

@@ -209,9 +209,9 @@ def test_fly_realtime_flies_the_companion_in_real_time_too(capsys):
     assert "--realtime" not in companion_command(load_config(default))[0]
     assert companion_cli.main(["check", "--mission", str(default), *args[args.index("--realtime"):]]) == 0
     out = capsys.readouterr()
-    assert "lockstep.enabled = false" in out.out and "a hung pipeline has no deadline" not in out.err
+    assert "lockstep.enabled = false" in out.out and "the pipeline deadline" not in out.err
     assert companion_cli.main(["check", "--mission", str(default)]) == 0     # a deployment copying default.toml
-    assert "a hung pipeline has no deadline (hover, then Hold)" in capsys.readouterr().err
+    assert "the pipeline deadline (a hover, then Hold, when the pipeline hangs) is off" in capsys.readouterr().err
 
 
 def test_python_dash_m_experiments_is_sim_bridge():
@@ -221,3 +221,23 @@ def test_python_dash_m_experiments_is_sim_bridge():
     r = subprocess.run([sys.executable, "-m", "experiments", "check", "--help"], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("usage: sim-bridge check"), r.stdout + r.stderr
+
+
+def test_fly_says_what_a_flight_the_referee_did_not_end_did():
+    """A companion ending its mission first (max_duration_s) left fly saying only 'none (no trial ended)'."""
+    import socket
+
+    from experiments.fly import _no_summary
+    from experiments.processes import free_port
+    from experiments.recorder import FlightRecorder
+
+    r = FlightRecorder("f450", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}")
+    try:
+        for gate in range(3):
+            r._on_referee({"kind": "gate_passed", "gate": gate, "stamp_ns": gate})
+        assert _no_summary(r) == "none for f450 (the referee did not end its trial): 3 gates passed"
+        r._on_companion({"kind": "mission_end", "text": "mission end (max_duration_s 20 reached): land"})
+        assert _no_summary(r).endswith("3 gates passed; the companion ended the mission: mission end "
+                                       "(max_duration_s 20 reached): land")
+    finally:
+        r.close()

@@ -65,7 +65,9 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     assert "fly: companion exit 0, sim-bridge exit 0" in out
     assert not lockstep_timed_out(out), "the demo acks every frame after its setpoint went out"
     assert "its ack does not name" not in out, "the last hover is a frame's decision, acked as such"
-    # its flight log, as the daemon's: camera, setpoints, telemetry, phases, track, referee and console lines
+    # its flight log, as the daemon's: named in fly's closing lines; camera, setpoints, telemetry, phases, track,
+    # referee and console lines
+    assert re.search(r"^fly: companion: flight log: \S+\.rrd$", out.split("fly: mission default")[1], re.M), out[-2000:]
     static, rows = read_rrd(rrd_path(out))
     seen = frames_by_entity(rrd_path(out))
     for key in ("image", "cmd_vx", "cmd_yaw_rate", "position", "vehicle"):
