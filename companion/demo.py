@@ -78,7 +78,7 @@ class DemoLog:
 
         self.link, self.bus = link, bus
         self.flog = FlightLog(config.rrd_path(), config.logging.app_id, config.logging.live_url or None,
-                              config.logging.jpeg_quality, on_error=say, dependability=False)
+                              config.logging.jpeg_quality, on_error=say, dependability=False, model=False)
         self._lock = threading.Lock()
         self._texts: list[str] = []
         self._time = (0, 0.0)

@@ -88,9 +88,9 @@ class FlightLog:
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,
                  jpeg_quality: int = 80, on_error: Callable[[str], None] | None = None,
-                 free_bytes: Callable[[Path], int] = disk_free_bytes, dependability: bool = True):
+                 free_bytes: Callable[[Path], int] = disk_free_bytes, dependability: bool = True, model: bool = True):
         self.path = None if path is None else Path(path)
-        self._blueprint = default_blueprint(dependability)     # the framework's views only where it runs
+        self._blueprint = default_blueprint(dependability, model)   # views only of what the flight runs
         self._free_bytes = free_bytes
         self.jpeg_quality = jpeg_quality
         self.failed: str | None = None         # the first error, once the log gave up

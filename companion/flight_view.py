@@ -141,24 +141,27 @@ def quat_xyzw(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
             cr * cp * cy + sr * sp * sy]
 
 
-def default_blueprint(dependability: bool = True) -> rrb.Blueprint:
+def default_blueprint(dependability: bool = True, model: bool = True) -> rrb.Blueprint:
     """World and camera on the left; the verdict / phase / behaviour lanes, one plot per command, telemetry and
     (when the flight runs the dependability framework, so that no view stands empty) its risk and monitors on the
-    right."""
+    right. Without a model (the scripted demo square) no latent samples and no mixture in the plots' titles."""
     world = rrb.Spatial3DView(
         origin="world", name="world (NED)",
         line_grid=rrb.LineGrid3D(visible=True, spacing=2.0, color=(120, 120, 120, 90)),
         # the preset tracks are 8 m circles around the origin; double-click the view to fit another track
         eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(-13.0, -13.0, -11.0),
                                        look_target=(0.0, 0.0, -1.5), eye_up=(0.0, 0.0, -1.0)))
-    camera = rrb.Tabs(rrb.Spatial2DView(origin=ENTITIES["pinhole"], name="camera"),
-                      rrb.Spatial2DView(origin=ENTITIES["latent"], name="latent samples (rows) x dims"), active_tab=0)
+    views = [rrb.Spatial2DView(origin=ENTITIES["pinhole"], name="camera")]
+    if model:
+        views.append(rrb.Spatial2DView(origin=ENTITIES["latent"], name="latent samples (rows) x dims"))
+    camera = rrb.Tabs(*views, active_tab=0)
     events = rrb.TextLogView(origin="log", name="events",
                              rows=rrb.TextLogRows(filter_by_log_level=["INFO", "WARN", "ERROR", "CRITICAL"]))
     whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
     lanes = rrb.StateTimelineView(origin="timeline", name="verdict, phase and behaviour" if dependability else
                                   "verdict and phase", time_view=rrb.TimeAxis(view_range=whole))
-    key = ": sent red, mixture mean ±2σ blue, epistemic ±2σ orange"       # the legends would hide the plots
+    key = (": sent red, mixture mean ±2σ blue, epistemic ±2σ orange" if model     # legends would hide the plots
+           else ": sent red")
     axis = rrb.TimeAxis(link="Independent", view_range=whole)             # the whole flight, not the last seconds
     plots = [rrb.TimeSeriesView(origin=ENTITIES[f"cmd_{c}"], name=f"{c} ({UNITS[c]}){key if i == 0 else ''}",
                                 axis_x=axis, plot_legend=rrb.PlotLegend(visible=False))

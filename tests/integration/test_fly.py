@@ -78,6 +78,9 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     said = " ".join(r["TextLog:text"][0] for r in rows[ENTITIES["companion"]])
     assert "offboard square: 4 x" in said and "landing" in said and "landed" in said, said
     assert ENTITIES["gates"] in static and rows[ENTITIES["events"]], "the track and the referee's events"
+    views = blueprint_views(rrd_path(out))
+    assert not any(o in (ENTITIES["latent"], ENTITIES["risk"]) for _, o, _ in views), "no model, no framework views"
+    assert any(name == "vx (m/s): sent red" for _, _, name in views), views
 
 
 @pytest.mark.timeout(300)
