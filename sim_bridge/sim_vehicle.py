@@ -8,7 +8,6 @@ referee, the track it publishes and the gate numbers in its events count from th
 from __future__ import annotations
 
 import collections
-import json
 import os
 import threading
 import time
@@ -286,7 +285,8 @@ class SimVehicle:
 
     def referee_event(self, ev: RefereeEvent) -> None:
         d = ev.to_dict()
-        self.log(f"{self.tag}referee: {json.dumps(d)}")
+        lap = f" (lap {ev.lap})" if ev.kind == "gate_passed" else ""       # for people; programs read the topic
+        self.log(f"{self.tag}[{ev.stamp_s:8.3f}] referee: {ev.kind}" + (f": {ev.detail}{lap}" if ev.detail else lap))
         if self.zenoh is not None:
             d["stamp_ns"] = int(round(ev.stamp_s * 1e9))
             self._pub_referee.put(wire.encode_json(d))

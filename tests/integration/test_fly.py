@@ -62,6 +62,8 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     for step in ("offboard square: 4 x", "turn", "landing", "landed"):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
     assert "[bridge] [" in out and "mode OFFBOARD" in out and "mode AUTO_LAND" in out, out[-4000:]
+    # the referee's events as lines for people, on sim time (programs read the referee topic)
+    assert re.search(r"^\[bridge\] \[ *\d+\.\d{3}\] referee: summary: \d+ gates, \d+ laps", out, re.M), out[-3000:]
     assert "fly: companion exit 0, sim-bridge exit 0" in out
     assert not lockstep_timed_out(out), "the demo acks every frame after its setpoint went out"
     assert "its ack does not name" not in out, "the last hover is a frame's decision, acked as such"
