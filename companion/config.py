@@ -304,7 +304,7 @@ def load_config(path: str | Path, other_tables: tuple[str, ...] = (), vehicle: s
     try:
         gating = Thresholds(std=tuple(s.numbers("std", list(d.std), length=4)), **kw)
     except GatingError as e:
-        raise s.error(e.field, str(e).removeprefix(f"{e.field} ")) from None    # [gating.std] must be ...
+        raise s.error(e.field, e.problem) from None
 
     s = root.sub("limits", ["max_gates", "max_duration_s", "vx", "vy", "vz", "yaw_rate", "altitude_m"])
     d = Limits()

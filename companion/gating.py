@@ -25,11 +25,11 @@ SETPOINTS = ("mean", "mode")
 
 
 class GatingError(ValueError):
-    """Thresholds that cannot gate; ``field`` names the one at fault (a mission's [gating] key)."""
+    """Thresholds that cannot gate: ``field`` (a mission's [gating] key) and what is wrong with it (``problem``)."""
 
-    def __init__(self, message: str, field: str):
-        super().__init__(message)
-        self.field = field
+    def __init__(self, field: str, problem: str):
+        super().__init__(f"{field} {problem}")
+        self.field, self.problem = field, problem
 
 
 @dataclass(frozen=True)
@@ -49,14 +49,14 @@ class Thresholds:
 
     def __post_init__(self) -> None:
         if len(self.std) != 4 or not all(finite_number(s) and s > 0 for s in self.std):
-            raise GatingError(f"std must be 4 finite numbers > 0 (vx, vy, vz, yaw_rate), got {self.std!r}", "std")
+            raise GatingError("std", f"must be 4 finite numbers > 0 (vx, vy, vz, yaw_rate), got {self.std!r}")
         for k, (lo, hi) in self.RANGES.items():
             v = getattr(self, k)
             if not (finite_number(v) and lo <= v <= hi):
-                raise GatingError(f"{k} must be a finite number in [{lo:g}, {hi:g}], got {v!r}", k)
+                raise GatingError(k, f"must be a finite number in [{lo:g}, {hi:g}], got {v!r}")
         for k, allowed in self.CHOICES.items():
             if getattr(self, k) not in allowed:
-                raise GatingError(f"{k} must be one of {', '.join(allowed)}; got {getattr(self, k)!r}", k)
+                raise GatingError(k, f"must be one of {', '.join(allowed)}; got {getattr(self, k)!r}")
 
 
 @dataclass(frozen=True)

@@ -389,7 +389,8 @@ def onnx_encoder(cmvae: nw.CMVAE) -> bytes:
 def onnx_graph(cfg: ModelConfig, cmvae: nw.CMVAE, policy: torch.nn.Module, sites: tuple[str, ...]) -> bytes:
     """The model as one ONNX graph: inputs image [B, 64, 64, 3] uint8 and the noise as _OnnxRunner.prepare
     gives it (keep_trunk [B, M, 512], keep_head [B, M, 32] float32 0 / 1 dropout masks, eps [B, M, 10]); outputs
-    FIELDS, then "finite" [B] (finite iff every field is). Node names start with their stage: input, trunk, heads, sampling, policy, mixture, gate, outputs.
+    FIELDS, then "finite" [B] (finite iff every field is). Node names start with their stage: input, trunk,
+    heads, sampling, policy, mixture, gate, outputs.
 
     The layers after the trunk are _fold's; besides, the ensemble runs as 1x1 convolutions (grouped by member)
     and softplus as relu(x) + log(1 + exp(-|x|)) for many components (ONNX Runtime's Softplus is slow)."""

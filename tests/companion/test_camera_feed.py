@@ -198,7 +198,8 @@ def test_one_stray_message_does_not_lock_the_camera_out(sessions, monkeypatch):
 
 def test_re_sent_frames_and_a_fixed_size_never_start_a_new_stream(feed, monkeypatch):
     """A lockstep bridge re-sends its first frame until it is acked: however long, it is the same frame, never
-    taken again, and no reject (every lockstep flight warned of one). Frames of another size than a fixed expect_size stay refused and leave the staleness clock as is."""
+    taken again, and no reject (every lockstep flight warned of one). Frames of another size than a fixed
+    expect_size stay refused and leave the staleness clock as is."""
     monkeypatch.setattr(CameraFeed, "RESTART_AFTER_S", 0.2)
     f, pub = feed
     send(pub, 5, image(5))
