@@ -482,7 +482,7 @@ class Daemon:
             kind = ev.get("kind")
             if kind == "summary":
                 self.summary = ev
-                self.out(f"referee summary: {wire.encode_json(ev).decode()}")
+                self.out(f"referee summary: {ev.get('detail') or wire.encode_json(ev).decode()}")
             elif kind in ("miss", "crash", "fault"):
                 self.event(f"referee: {kind}: {ev.get('detail', '')}", "WARN")
             end = self.pilot.referee_event(kind) if self._commanded and self.pilot is not None else None

@@ -52,6 +52,15 @@ def _no_summary(r: FlightRecorder) -> str:
     return f"none for {r.vehicle} (the referee did not end its trial): {gates} gates passed{why}"
 
 
+def _summary_json(vehicle: str, summary: dict) -> str:
+    """The referee's summary as one JSON line for programs, its sim time in whole nanoseconds (the referee's
+    clock is a sum of physics steps: 53.800000000000004 reads 53.8)."""
+    stamp = summary.get("stamp_s")
+    if isinstance(stamp, float):
+        summary = {**summary, "stamp_s": round(stamp, 9)}
+    return json.dumps({"vehicle": vehicle, **summary})
+
+
 def _wait_for_companions(names: list[str], companions: list[Process], timeout_s: float) -> None:
     """Until every companion has exited, one has failed (the others would wait for it: in lockstep the clock
     stands at t = 0 until every vehicle's companion has acked a frame) or ``timeout_s`` has passed."""
@@ -120,7 +129,7 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
             r.close()
     print(f"fly: mission {mission.name} ({'realtime' if realtime else mission.clock.mode})")
     for name, summary, instead, logs in ends:
-        print("fly: referee summary: " + (json.dumps({"vehicle": name, **summary}) if summary else instead))
+        print("fly: referee summary: " + (_summary_json(name, summary) if summary else instead))
         for d in logs:
             print(f"fly: companion{f' {name}' if several else ''}: {d.get('text', '')}")
     print(f"fly: companion exit {', '.join(map(str, comp_rcs))}, sim-bridge exit {bridge_rc}")

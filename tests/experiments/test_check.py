@@ -241,3 +241,14 @@ def test_fly_says_what_a_flight_the_referee_did_not_end_did():
                                        "(max_duration_s 20 reached): land")
     finally:
         r.close()
+
+
+def test_fly_prints_the_summary_on_the_referee_s_clock_without_float_artefacts():
+    """The referee's clock is a sum of physics steps: fly printed 'stamp_s': 53.800000000000004."""
+    import json
+
+    from experiments.fly import _summary_json
+
+    line = _summary_json("f450", {"stamp_s": 0.004 * 13450, "stamp_ns": 53800000000, "kind": "summary"})
+    assert json.loads(line) == {"vehicle": "f450", "stamp_s": 53.8, "stamp_ns": 53800000000, "kind": "summary"}
+    assert "53.8," in line, line

@@ -96,7 +96,10 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
     assert "fly: companion flies M4" in out
-    assert summary(out)["kind"] == "summary"
+    result = summary(out)
+    assert result["kind"] == "summary"
+    # the companion says the result for people (its journal); fly's line above is the one for programs
+    assert f"companion: referee summary: {result['detail']}\n" in out, out[-3000:]
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
     # MAVSDK's own lines come through the companion's log (no colour codes, no debug lines), each line whole
     assert "\x1b[" not in out and "|Debug]" not in out, out[-3000:]
