@@ -18,6 +18,7 @@ import numpy as np
 
 from companion import notify
 from companion.config import CompanionConfig
+from companion.flight_view import SCRIPTED
 from companion.gating import HOVER, Decision
 from companion.missionfile import finite_number
 from companion.pilot import OFFBOARD_AFTER_S as SETTLE_S
@@ -100,7 +101,7 @@ class DemoLog:
         fl, tel = self.flog, self.link.telemetry()
         fl.log_image(image)
         sent = np.asarray(HOVER if setpoint is None else setpoint, dtype=float)
-        fl.log_decision(Decision(sent, "pass"), self.phase.value)
+        fl.log_decision(Decision(sent, SCRIPTED, ("the demo's square: no model, no gating",)), self.phase.value)
         fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed)
 
     def close(self) -> str:
@@ -174,7 +175,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
                 sp = quantise(nxt)
                 if sp != state["last"]:
                     what = "forward" if sp[0] else "turn" if sp[3] else "hover"
-                    say(f"t={t - t_start:5.2f} s: {what} {sp}")
+                    say(f"t={t - t_start:5.2f} s: {what} [{', '.join(f'{x:.3g}' for x in sp)}]")
                     state["last"] = sp
                 link.send_setpoint(sp)
                 return sp

@@ -30,7 +30,7 @@ import rerun as rr
 from companion import flight_view as view
 from companion.dependability.monitors import MONITORS
 from companion.dependability.risk import CRITICAL, HAZARDS
-from companion.flight_view import COMMANDS, ENTITIES, NO_SETPOINT, default_blueprint
+from companion.flight_view import COMMANDS, ENTITIES, NO_SETPOINT, SCRIPTED, default_blueprint
 from companion.wire import TrackInfo
 
 __all__ = ["COMMANDS", "ENTITIES", "FlightLog", "default_blueprint"]
@@ -49,7 +49,8 @@ def disk_free_bytes(folder: Path) -> int:
     return shutil.disk_usage(folder).free
 
 
-_LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN}
+_LEVELS = {"pass": rr.TextLogLevel.INFO, "slow": rr.TextLogLevel.WARN, "hold": rr.TextLogLevel.WARN,
+           SCRIPTED: rr.TextLogLevel.INFO}
 
 
 class _PathBuffer:

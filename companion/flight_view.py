@@ -66,7 +66,9 @@ RISK_SERIES = ("total risk", f"P({CRITICAL})", *(f"P({h})" for h in HAZARDS))
 MONITOR_SERIES = tuple(f"p {m}" for m in MONITORS)
 
 NO_SETPOINT = "no setpoint"       # verdict lane while nothing is sent (take-off, held, ended)
-VERDICT_COLORS = {"pass": 0x43A047FF, "slow": 0xFFB300FF, "hold": 0xE53935FF, NO_SETPOINT: 0x757575FF}
+SCRIPTED = "scripted"             # verdict lane of `companion demo`: its setpoints come from no model, no gating
+VERDICT_COLORS = {"pass": 0x43A047FF, "slow": 0xFFB300FF, "hold": 0xE53935FF, NO_SETPOINT: 0x757575FF,
+                  SCRIPTED: 0x1E88E5FF}
 PHASE_COLORS = {"takeoff": 0x42A5F5FF, "offboard": 0x43A047FF, "uncertain": 0xFFB300FF, "held": 0xFB8C00FF,
                 "ended": 0x757575FF}
 BEHAVIOUR_COLORS = {"failsafe": 0xE53935FF, "blind": 0x6D4C41FF, "search": 0x8E24AAFF, "hover": 0xFB8C00FF,

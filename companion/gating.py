@@ -81,7 +81,8 @@ class Limits:
 class Decision:
     setpoint: np.ndarray                  # [vx, vy, vz, yaw_rate], finite, inside limits
     verdict: str                          # one of VERDICTS; "hold": no flight along the track (a hover, or the
-                                          # framework's search turn in place): the mission pilot's UNCERTAIN
+                                          # framework's search turn in place): the mission pilot's UNCERTAIN;
+                                          # the demo's square: flight_view.SCRIPTED
     reasons: tuple[str, ...] = field(default=())
 
     @property

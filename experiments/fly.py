@@ -53,12 +53,10 @@ def _no_summary(r: FlightRecorder) -> str:
 
 
 def _summary_json(vehicle: str, summary: dict) -> str:
-    """The referee's summary as one JSON line for programs, its sim time in whole nanoseconds (the referee's
+    """The referee's summary as one JSON line for programs, its sim times in whole nanoseconds (the referee's
     clock is a sum of physics steps: 53.800000000000004 reads 53.8)."""
-    stamp = summary.get("stamp_s")
-    if isinstance(stamp, float):
-        summary = {**summary, "stamp_s": round(stamp, 9)}
-    return json.dumps({"vehicle": vehicle, **summary})
+    clock = {k: round(v, 9) for k in ("stamp_s", "time_s") if isinstance(v := summary.get(k), float)}
+    return json.dumps({"vehicle": vehicle, **summary, **clock})
 
 
 def _wait_for_companions(names: list[str], companions: list[Process], timeout_s: float) -> None:

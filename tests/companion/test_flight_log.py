@@ -20,7 +20,7 @@ from companion.dependability.behaviours import BEHAVIOURS
 from companion.dependability.monitors import MONITORS, Readout
 from companion.dependability.risk import CRITICAL, HAZARDS, Risk
 from companion.flight_log import COMMANDS, ENTITIES, FlightLog
-from companion.flight_view import MONITOR_SERIES, NO_SETPOINT, RISK_SERIES
+from companion.flight_view import MONITOR_SERIES, NO_SETPOINT, RISK_SERIES, SCRIPTED
 from companion.gating import Decision
 from experiments.processes import free_port
 from rrd_read import blueprint_views, frames_by_entity, read_rrd
@@ -206,7 +206,8 @@ def test_verdict_and_phase_lanes(flight):
     lane = {k: [(r["frame"], r["StateChange:state"][0]) for r in rows[ENTITIES[k]]] for k in ("verdict", "phase")}
     assert lane["verdict"] == [(0, NO_SETPOINT), (4, "pass"), (6, "slow"), (7, "pass"), (8, "hold"), (10, "pass")]
     assert lane["phase"] == [(0, "takeoff"), (4, "offboard"), (8, "uncertain"), (10, "offboard")]
-    assert set(static[ENTITIES["verdict"]]["StateConfiguration:values"]) == {"pass", "slow", "hold", NO_SETPOINT}
+    assert set(static[ENTITIES["verdict"]]["StateConfiguration:values"]) == {"pass", "slow", "hold", NO_SETPOINT,
+                                                                             SCRIPTED}
     assert len(static[ENTITIES["phase"]]["StateConfiguration:colors"]) == 5
 
 

@@ -249,6 +249,8 @@ def test_fly_prints_the_summary_on_the_referee_s_clock_without_float_artefacts()
 
     from experiments.fly import _summary_json
 
-    line = _summary_json("f450", {"stamp_s": 0.004 * 13450, "stamp_ns": 53800000000, "kind": "summary"})
-    assert json.loads(line) == {"vehicle": "f450", "stamp_s": 53.8, "stamp_ns": 53800000000, "kind": "summary"}
-    assert "53.8," in line, line
+    line = _summary_json("f450", {"stamp_s": 0.004 * 13450, "stamp_ns": 53800000000, "kind": "summary",
+                                  "time_s": 8.248000000000001, "mean_speed_mps": 0.6373652227383074})
+    assert json.loads(line) == {"vehicle": "f450", "stamp_s": 53.8, "stamp_ns": 53800000000, "kind": "summary",
+                                "time_s": 8.248, "mean_speed_mps": 0.6373652227383074}, line
+    assert '"stamp_s": 53.8,' in line and '"time_s": 8.248,' in line, line

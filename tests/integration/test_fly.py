@@ -59,7 +59,7 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
     assert "fly: no weights for M0" in out and "cmvae.pt" in out and "scripted demo" in out, out[-4000:]
-    for step in ("offboard square: 4 x", "turn", "landing", "landed"):
+    for step in ("offboard square: 4 x", "s: forward [2, 0, 0, 0]", "s: turn [0, 0, 0, 0.785]", "landing", "landed"):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
     assert "[bridge] [" in out and "mode OFFBOARD" in out and "mode AUTO_LAND" in out, out[-4000:]
     # the referee's events as lines for people, on sim time (programs read the referee topic)
@@ -75,6 +75,10 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     for key in ("image", "cmd_vx", "cmd_yaw_rate", "position", "vehicle"):
         assert len(seen[ENTITIES[key]]) > 200, (key, len(seen[ENTITIES[key]]))
     assert [r["StateChange:state"][0] for r in rows[ENTITIES["phase"]]] == ["takeoff", "offboard", "ended"]
+    # no gating judged the square: its verdict lane says so ("pass" read as if a model had been judged)
+    assert [r["StateChange:state"][0] for r in rows[ENTITIES["verdict"]]] == ["no setpoint", "scripted", "no setpoint"]
+    gating = [r["TextLog:text"][0] for r in rows[ENTITIES["gating"]]]
+    assert gating == ["scripted: the demo's square: no model, no gating"], gating
     forward = [r["Scalars:scalars"][0] for r in rows[ENTITIES["cmd_vx"]] if r["Scalars:scalars"][0] == 2.0]
     assert len(forward) > 100, "the square's 2 m/s sides"
     said = " ".join(r["TextLog:text"][0] for r in rows[ENTITIES["companion"]])
