@@ -179,15 +179,16 @@ class Bridge:
         when every companion has gone, frames wait (and time out) as ever, so the clock never races ahead."""
         if not self._acked_once:
             return pending
-        left = {v.name for v in self.vehicles if v.companion_left}
-        for name in sorted(left - self._left):
-            self.log(f"lockstep: {name}'s companion left (its token is gone)")
+        left = {v.name: v for v in self.vehicles if v.companion_left}
+        for name in sorted(left.keys() - self._left):
+            after = ", the vehicle on the ground" if left[name].autopilot.landed else ""     # as after a landing
+            self.log(f"lockstep: {name}'s companion left (its token is gone){after}")
         if len(left) == len(self.vehicles) > len(self._left):
             self.log(f"lockstep: no companion left: each frame waits {self.mission.clock.lockstep_timeout_s:g} s "
                      "for one ([clock] lockstep_timeout_s)")
-        for name in sorted(self._left - left):
+        for name in sorted(self._left - left.keys()):
             self.log(f"lockstep: {name}'s companion is back")
-        self._left = left
+        self._left = set(left)
         if len(left) == len(self.vehicles):
             return pending
         return [v for v in pending if v.name not in self._left]

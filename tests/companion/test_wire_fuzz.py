@@ -272,7 +272,7 @@ def fake_bridge(samples) -> Bridge:
     v._unscored = []
     v.companions, v.companion_seen = 1, True
     v.ack_rejects = wire.Rejects("lockstep: ack", b.log)
-    v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0], mode=None)
+    v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0], mode=None, landed=True)
     v.endpoint = SimpleNamespace(link_busy=lambda: False, link_faults=None)
     v._published, v._frame_period = True, 1 / 15
     v._done, v._early_step, v._early_trusted = False, None, True
@@ -333,3 +333,5 @@ def test_with_every_companion_gone_the_bridge_says_so_once_not_a_timeout_a_frame
     timeouts = [line for line in b.lines if "lockstep: timeout on frame" in line]
     assert len(timeouts) == 1 and "frame 1 " in timeouts[0], b.lines
     assert sum("no companion left" in line for line in b.lines) == 1 and b.lockstep_timeouts == 4, b.lines
+    # after a landing: the companion's normal exit, said as such
+    assert "lockstep: f450's companion left (its token is gone), the vehicle on the ground" in b.lines, b.lines
