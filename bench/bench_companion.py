@@ -8,14 +8,15 @@ within 1e-6, the bridge's lockstep test; first arrival after the frame). Frames 
 could be MAVSDK's 50 ms resend of it). Both processes use CLOCK_MONOTONIC, so their times compare.
 
 The companion runs with stage marks (``--companion``: `companion run` with its frame path wrapped), so each
-matched frame's time is split: Zenoh delivery, hand-off to the frame loop, the pilot (predict, gating, the
-dependability framework when on), the MAVSDK call, MAVLink to the bridge's read, and the logging after the
-ack (off the critical path while it ends before the next frame).
+matched frame's time is split: Zenoh delivery, hand-off to the frame loop, the pilot (predict() as it runs
+in flight, then gating, the mission pilot and the dependability framework when on), the MAVSDK call, MAVLink
+to the bridge's read, and the logging after the ack (off the critical path while it ends before the next frame).
 
 Baseline measured in the same run: the model's own predict() time on this machine, back to back and paced
 (one call per frame period, idle between, as in flight), so latency - paced predict says what the pipeline
-(Zenoh, gating, MAVSDK, UDP) adds. Targets with M0: p50 at most predict() + 1 ms, p99 at most
-2x p50, no frame dropped. Uses the shipped weights when present, random weights otherwise (the latency does
+(Zenoh, gating, MAVSDK, UDP) adds; so does latency - predict() in flight (on Zenoh's thread, just after the
+frame's decoding, it can run faster than the paced baseline): the verdict takes the larger of the two. Targets
+with M0: p50 at most predict() + 1 ms, p99 at most 2x p50, no frame dropped. Uses the shipped weights when present, random weights otherwise (the latency does
 not depend on the weights' values).
 
     python bench/bench_companion.py [--seconds 8] [--models M0 M4] [--threads 1] [--repeat 1]
@@ -89,7 +90,7 @@ def run_probed_bridge(mission_path: str, out_path: str) -> int:
 
 # -- the probed companion (`bench_companion.py --companion MISSION OUT.json`): `companion run` with stage marks --
 
-STAGES = ("arrived", "picked", "decided", "sent", "acked", "logged")
+STAGES = ("arrived", "picked", "decided", "sent", "acked", "logged", "predict_s")
 
 
 def run_probed_companion(mission_path: str, out_path: str) -> int:
@@ -109,9 +110,9 @@ def run_probed_companion(mission_path: str, out_path: str) -> int:
             marks[self._last.seq] = {"arrived": t}
         return accepted
 
-    def mark(name: str) -> None:
+    def mark(name: str, value: float | None = None) -> None:
         if current["seq"] is not None:
-            marks.setdefault(current["seq"], {})[name] = time.monotonic()
+            marks.setdefault(current["seq"], {})[name] = time.monotonic() if value is None else value
 
     def wrap(obj, attr: str, name: str) -> None:
         fn = getattr(obj, attr)
@@ -130,6 +131,14 @@ def run_probed_companion(mission_path: str, out_path: str) -> int:
             wrap(self.pilot, "frame", "decided")
             wrap(self.link, "send_setpoint", "sent")
             wrap(self.bus, "ack", "acked")
+            predict = self.model.predict
+
+            def probed_predict(*a, **kw):          # its own time, as the pilot calls it in flight
+                t = time.monotonic()
+                r = predict(*a, **kw)
+                mark("predict_s", time.monotonic() - t)
+                return r
+            self.model.predict = probed_predict
         frame(self, header, image, t)
         mark("logged")
         current["seq"] = None
@@ -236,10 +245,11 @@ def stage_profile(probe: dict, latency: dict[int, float]) -> list[tuple[str, np.
         m = probe["companion"].get(str(seq), {})
         if all(k in m for k in STAGES):
             t = [published[seq], *(m[k] for k in STAGES[:4])]
-            rows.append([b - a for a, b in zip(t, t[1:])] + [published[seq] + lat - m["sent"],
-                                                             m["logged"] - m["acked"]])
-    names = ("zenoh delivery", "hand-off to loop", "pilot (predict, gating, framework)", "MAVSDK send",
-             "MAVLink to bridge", "logging (after ack)")
+            zenoh, hand_off, pilot, mavsdk = (b - a for a, b in zip(t, t[1:]))
+            rows.append([zenoh, hand_off, pilot, m["predict_s"], pilot - m["predict_s"], mavsdk,
+                         published[seq] + lat - m["sent"], m["logged"] - m["acked"]])
+    names = ("zenoh delivery", "hand-off to loop", "pilot (predict, gating, framework)", "  of which predict()",
+             "  the rest (gating, mission pilot)", "MAVSDK send", "MAVLink to bridge", "logging (after ack)")
     a = np.array(rows).reshape(-1, len(names))
     return [(n, a[:, i]) for i, n in enumerate(names)]
 
@@ -286,7 +296,8 @@ def weights_for(model: str, tmp: Path) -> tuple[Path, str]:
 
 def flight_report(model: str, kind: str, weights: Path, tmp: Path, seconds: float, threads: int
                   ) -> tuple[float, float, float] | None:
-    """One flight after its own predict() baseline, printed; (p50 - paced predict s, p99 / p50, dropped)."""
+    """One flight after its own predict() baseline, printed; (p50 - predict s, the larger of paced and in flight,
+    p99 / p50, dropped)."""
     period = 1.0 / RATE_HZ
     hot, base = predict_baseline(model, weights, threads)
     probe = fly(tmp, model, weights, seconds, threads)
@@ -296,14 +307,17 @@ def flight_report(model: str, kind: str, weights: Path, tmp: Path, seconds: floa
         print(f"{model}: no setpoint matched a frame")
         return None
     p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
+    stages = stage_profile(probe, by_seq)
+    in_flight = float(np.median(dict(stages)["  of which predict()"]))
     print(f"{model} ({kind} weights): frame->setpoint p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms "
           f"over {len(lat)} frames ({ambiguous} left out); dropped {dropped * 100:.1f}% of frames; "
-          f"predict() alone {hot * 1e3:.2f} ms back to back, {base * 1e3:.2f} ms paced at {RATE_HZ:g} Hz: "
-          f"p50 - paced predict {(p50 - base) * 1e3:.2f} ms (target <= 1), "
+          f"predict() alone {hot * 1e3:.2f} ms back to back, {base * 1e3:.2f} ms paced at {RATE_HZ:g} Hz, "
+          f"{in_flight * 1e3:.2f} ms in flight (p50): p50 - paced predict {(p50 - base) * 1e3:.2f} ms, "
+          f"p50 - predict in flight {(p50 - in_flight) * 1e3:.2f} ms (target <= 1 for both), "
           f"p99/p50 {p99 / p50:.2f} (target <= 2), p99/frame period {p99 / period:.2f}", flush=True)
-    for name, ms in stage_profile(probe, by_seq):
+    for name, ms in stages:
         print(f"  {name:<36} p50 {np.percentile(ms, 50) * 1e3:6.2f} ms   p99 {np.percentile(ms, 99) * 1e3:6.2f} ms")
-    return p50 - base, p99 / p50, dropped
+    return max(p50 - base, p50 - in_flight), p99 / p50, dropped
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -323,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
                       if (r := flight_report(model, kind, weights, tmp, args.seconds, args.threads)) is not None]
             if len(rounds) > 1:
                 extra, ratio, dropped = np.array(rounds).T
-                print(f"{model}, median of {len(rounds)} flights: p50 - paced predict {np.median(extra) * 1e3:.2f} ms "
+                print(f"{model}, median of {len(rounds)} flights: p50 - predict (the larger of paced and in "
+                      f"flight) {np.median(extra) * 1e3:.2f} ms "
                       f"(target <= 1; <= 1 in {int((extra <= 1e-3).sum())} of {len(rounds)}), p99/p50 "
                       f"{np.median(ratio):.2f} (target <= 2), dropped at most {dropped.max() * 100:.1f}%")
     return 0
