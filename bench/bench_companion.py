@@ -16,8 +16,8 @@ Baseline measured in the same run: the model's own predict() time on this machin
 (one call per frame period, idle between, as in flight), so latency - paced predict says what the pipeline
 (Zenoh, gating, MAVSDK, UDP) adds; so does latency - predict() in flight (on Zenoh's thread, just after the
 frame's decoding, it can run faster than the paced baseline): the verdict takes the larger of the two. Targets
-with M0: p50 at most predict() + 1 ms, p99 at most 2x p50, no frame dropped. Uses the shipped weights when present, random weights otherwise (the latency does
-not depend on the weights' values).
+with M0: p50 at most predict() + 1 ms, p99 at most 2x p50, no frame dropped. Uses the shipped weights when
+present, random weights otherwise (the latency does not depend on the weights' values).
 
     python bench/bench_companion.py [--seconds 8] [--models M0 M4] [--threads 1] [--repeat 1]
 """
