@@ -482,9 +482,9 @@ class Daemon:
             kind = ev.get("kind")
             if kind == "summary":
                 self.summary = ev
-                self.out(f"referee summary: {ev.get('detail') or wire.encode_json(ev).decode()}")
+                self.out(f"referee {wire.referee_text(ev)}")
             elif kind in ("miss", "crash", "fault"):
-                self.event(f"referee: {kind}: {ev.get('detail', '')}", "WARN")
+                self.event(f"referee: {wire.referee_text(ev)}", "WARN")
             end = self.pilot.referee_event(kind) if self._commanded and self.pilot is not None else None
             if end is not None:
                 self._ending(end)

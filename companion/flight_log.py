@@ -31,7 +31,7 @@ from companion import flight_view as view
 from companion.dependability.monitors import MONITORS
 from companion.dependability.risk import CRITICAL, HAZARDS
 from companion.flight_view import COMMANDS, ENTITIES, NO_SETPOINT, SCRIPTED, default_blueprint
-from companion.wire import TrackInfo
+from companion.wire import TrackInfo, referee_text
 
 __all__ = ["COMMANDS", "ENTITIES", "FlightLog", "default_blueprint"]
 
@@ -451,10 +451,9 @@ class FlightLog:
         """A referee event as text, and as a marker where it happened: ``position_ned`` (the true position
         then), else the last true or telemetry position."""
         kind = str(event.get("kind", "?"))
-        rest = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "stamp_ns"))
         level = (rr.TextLogLevel.ERROR if kind in ("crash", "miss") else
                  rr.TextLogLevel.WARN if kind == "fault" else rr.TextLogLevel.INFO)
-        self._log(ENTITIES["events"], rr.TextLog(f"{kind}: {rest}" if rest else kind, level=level))
+        self._log(ENTITIES["events"], rr.TextLog(referee_text(event), level=level))
         try:
             where = _flat(position_ned) if position_ned is not None else (
                 self._truth if self._truth is not None else self._last_pos)

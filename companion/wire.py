@@ -425,6 +425,17 @@ def decode_referee(payload: bytes) -> dict:
     return d
 
 
+def referee_text(event: dict) -> str:
+    """A referee event for people, as the bridge's console, the companion's and its flight log say it
+    ("gate_passed: gate 0 offset 0.16 m (lap 1)"); an event without a detail lists its fields. Programs read the
+    JSON."""
+    kind = str(event.get("kind", "?"))
+    detail = event.get("detail") or ", ".join(f"{k}={v}" for k, v in event.items()
+                                              if k not in ("kind", "stamp_s", "stamp_ns", "detail"))
+    lap = f" (lap {event['lap']})" if kind == "gate_passed" and "lap" in event else ""
+    return f"{kind}: {detail}{lap}" if detail else f"{kind}{lap}"
+
+
 class Rejects:
     """Counts rejected messages by reason and logs at most one line per reason per ``period_s``: a flood of
     malformed messages costs a counter, never the log or the process. Safe to call from Zenoh's threads."""

@@ -285,8 +285,7 @@ class SimVehicle:
 
     def referee_event(self, ev: RefereeEvent) -> None:
         d = ev.to_dict()
-        lap = f" (lap {ev.lap})" if ev.kind == "gate_passed" else ""       # for people; programs read the topic
-        self.log(f"{self.tag}[{ev.stamp_s:8.3f}] referee: {ev.kind}" + (f": {ev.detail}{lap}" if ev.detail else lap))
+        self.log(f"{self.tag}[{ev.stamp_s:8.3f}] referee: {wire.referee_text(d)}")   # programs read the topic
         if self.zenoh is not None:
             d["stamp_ns"] = int(round(ev.stamp_s * 1e9))
             self._pub_referee.put(wire.encode_json(d))

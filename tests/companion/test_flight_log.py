@@ -197,8 +197,8 @@ def test_text_levels_mean_something(flight):
     assert [f for f, *_ in gating] == [0, 4, 6, 7, 8, 9, 10], "the verdict text only on change"
     assert (levels[4], levels[6], levels[8], levels[9]) == ("INFO", "WARN", "WARN", "ERROR"), gating
     assert "ERROR" not in [lvl for f, lvl, _ in gating if f < TAKEOFF]
-    events = {r["frame"]: r["TextLog:level"][0] for r in rows[ENTITIES["events"]]}
-    assert events == {3: "INFO", 10: "ERROR"}
+    events = {r["frame"]: (r["TextLog:level"][0], r["TextLog:text"][0]) for r in rows[ENTITIES["events"]]}
+    assert events == {3: ("INFO", "gate_passed: gate=0"), 10: ("ERROR", "crash: hit gate 1")}, events
 
 
 def test_verdict_and_phase_lanes(flight):

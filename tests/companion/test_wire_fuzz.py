@@ -335,3 +335,15 @@ def test_with_every_companion_gone_the_bridge_says_so_once_not_a_timeout_a_frame
     assert sum("no companion left" in line for line in b.lines) == 1 and b.lockstep_timeouts == 4, b.lines
     # after a landing: the companion's normal exit, said as such
     assert "lockstep: f450's companion left (its token is gone), the vehicle on the ground" in b.lines, b.lines
+
+
+def test_a_referee_event_reads_as_people_say_it_on_every_console_and_in_the_flight_log():
+    """The flight log's events listed every field ('summary: stamp_s=53.800000000000004, gate=3, ... path_m=130.2...')
+    where the bridge's console said the detail: one spelling for both now, and the companion's lines."""
+    summary = {"stamp_s": 53.800000000000004, "stamp_ns": 53_800_000_000, "kind": "summary", "gate": 3, "lap": 2,
+               "detail": "19 gates, 2 laps, 53.3 s, 2.44 m/s; miss: passed beside gate 3", "path_m": 130.20563643273582}
+    assert wire.referee_text(summary) == "summary: 19 gates, 2 laps, 53.3 s, 2.44 m/s; miss: passed beside gate 3"
+    passed = {"stamp_ns": 1, "kind": "gate_passed", "gate": 0, "lap": 1, "detail": "gate 0 offset 0.16 m"}
+    assert wire.referee_text(passed) == "gate_passed: gate 0 offset 0.16 m (lap 1)"
+    assert wire.referee_text({"stamp_ns": 1, "kind": "crash", "gate": 1, "detail": ""}) == "crash: gate=1"
+    assert wire.referee_text({"kind": "summary"}) == "summary"
