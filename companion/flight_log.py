@@ -398,7 +398,7 @@ class FlightLog:
             return
         self._column(ENTITIES["position"], "scalars", p)
         self._column(ENTITIES["attitude"], "scalars", att)
-        status = f"{mode} {'armed' if armed else 'disarmed'}"
+        status = f"telemetry: mode {mode}, {'armed' if armed else 'disarmed'}"
         if status != self._status:
             self._status = status
             self._log(ENTITIES["status"], rr.TextLog(status, level=rr.TextLogLevel.INFO))

@@ -127,6 +127,9 @@ def test_every_frame_has_every_per_frame_entity(flight):
         assert seen[ENTITIES[key]] == set(range(FRAMES)) - {9}, f"{ENTITIES[key]}: every frame with a prediction"
     assert seen[ENTITIES["events"]] == {3, 10}
     assert seen[ENTITIES["status"]] == {0, TAKEOFF}, "mode/armed text only on change"
+    _, rows = read_rrd(flight[0])
+    assert [r["TextLog:text"][0] for r in rows[ENTITIES["status"]]] == [
+        "telemetry: mode TAKEOFF, armed", "telemetry: mode OFFBOARD, armed"]
 
 
 def test_image_and_one_plot_per_command(flight):
