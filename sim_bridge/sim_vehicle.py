@@ -287,7 +287,6 @@ class SimVehicle:
         d = ev.to_dict()
         self.log(f"{self.tag}[{ev.stamp_s:8.3f}] referee: {wire.referee_text(d)}")   # programs read the topic
         if self.zenoh is not None:
-            d["stamp_ns"] = int(round(ev.stamp_s * 1e9))
             self._pub_referee.put(wire.encode_json(d))
 
     def vehicle_event(self, t: float, text: str) -> None:
