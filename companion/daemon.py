@@ -170,6 +170,11 @@ class Bus:
     def status(self, stamp_ns: int, kind: str, text: str = "", **fields) -> None:
         self._status.put(wire.encode_status(stamp_ns, kind, text, **fields))
 
+    def report_flight_log(self, stamp_ns: int, flog) -> None:
+        """Where a finished flight log is and whether it is whole, on the status topic (fly prints it at the end)."""
+        if flog.path is not None:
+            self.status(stamp_ns, "flight_log", flog.report(), path=str(flog.path), complete=not flog.failed)
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
@@ -656,9 +661,8 @@ class Daemon:
             self.flog.close()
         log_line = self.flog.report() if self.flog is not None else ""
         if self.bus is not None:
-            if log_line:
-                self.bus.status(self._stamp_ns, "flight_log", log_line, path=str(self.flog.path),
-                                complete=not self.flog.failed)
+            if self.flog is not None:
+                self.bus.report_flight_log(self._stamp_ns, self.flog)
             feed = self.bus.feed
             self.out(f"frames: processed {self.stats.processed}, dropped {self.stats.dropped}, "
                      f"skipped {feed.frames_skipped}, lost on the wire {feed.frames_dropped}, "

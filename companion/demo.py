@@ -44,13 +44,13 @@ class FrameClock:
         with it (the lockstep bridge steps only once that setpoint has arrived); returns the time in s."""
         frame = self.bus.feed.latest(0.1)
         if frame is not None:
-            header, _ = frame
+            header, image = frame
             self.t = header.stamp_ns / 1e9
             self._last_frame = time.monotonic()
             setpoint = decide(self.t)
             self.bus.ack(header, setpoint)
             if self.on_frame is not None:
-                self.on_frame(header, frame[1], setpoint)
+                self.on_frame(header, image, setpoint)
             return self.t
         if not self.lockstep and time.monotonic() - self._last_frame > 1.0:
             self.t = (self.t or 0.0) + 0.1                  # no camera: wall time
@@ -109,11 +109,8 @@ class DemoLog:
         the console line that names it ('' without a file)."""
         self._set_time(*self._time)             # what came after the last frame, on its time
         self.flog.close()
-        line = self.flog.report()
-        if line:
-            self.bus.status(int(self._time[1] * 1e9), "flight_log", line, path=str(self.flog.path),
-                            complete=not self.flog.failed)
-        return line
+        self.bus.report_flight_log(int(self._time[1] * 1e9), self.flog)
+        return self.flog.report()
 
 
 def square_problem(config: CompanionConfig, speed: float = 2.0) -> str:

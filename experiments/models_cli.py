@@ -212,9 +212,6 @@ def _dump_path(name: str) -> Path:
     return path
 
 
-
-
-
 def cmd_evaluate(args) -> int:
     import numpy as np
     import torch
