@@ -178,13 +178,18 @@ def fly(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> d
     return fly_probed(mission(tmp, model, weights, seconds, threads), tmp, model, seconds + 90)
 
 
-def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float) -> dict:
-    """The probed bridge and companion on one mission until the companion exits: both probes' marks."""
+def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float, cpus: list | None = None) -> dict:
+    """The probed bridge and companion on one mission until the companion exits: both probes' marks. ``cpus``:
+    the bridge's and the companion's CPUs, as `sim-bridge fly` sets them (experiments.processes.cpu_groups)."""
+    from experiments.processes import pin
+
+    bridge_cpus, companion_cpus = cpus or (None, None)
     probe, cprobe = tmp / f"{model}-probe.json", tmp / f"{model}-companion-probe.json"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     blog, clog = open(tmp / f"{model}-bridge.log", "w"), open(tmp / f"{model}-companion.log", "w")
     bridge = subprocess.Popen([sys.executable, __file__, "--bridge", str(path), str(probe)], cwd=ROOT, env=env,
                               stdout=blog, stderr=subprocess.STDOUT)
+    pin(bridge.pid, bridge_cpus)
     comp = None
     try:
         deadline = time.monotonic() + 30
@@ -194,6 +199,7 @@ def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float) -> dict:
             time.sleep(0.05)
         comp = subprocess.Popen([sys.executable, __file__, "--companion", str(path), str(cprobe)], cwd=ROOT,
                                 env=env, stdout=clog, stderr=subprocess.STDOUT)
+        pin(comp.pid, companion_cpus)
         comp.wait(timeout_s)
     finally:
         for p in (comp, bridge):

@@ -5,9 +5,10 @@ model seed and limits as ``fly_trial_inprocess``; tests/integration/test_campaig
 the same trajectory). Baseline, measured in the same run: the in-process loop (world, autopilot, camera,
 referee and the companion's pilot in one process, no Zenoh and no MAVLink), timed around the flight, once just
 before and once just after each lockstep flight (together: this VM's speed drifts within seconds).
-SITL: `sim-bridge fly --mission` (the bridge and `companion run` as processes), timed by a Zenoh peer of ours
-on the bridge's pose topic: the flight runs from the second frame's pose (the first waits while the companion
-starts, arms and takes off) to the last pose before the referee's summary; start-up (processes, model load, MAVSDK discovery, health, take-off) is reported apart.
+SITL: `sim-bridge fly --mission` (the bridge and `companion run` as processes, each on CPUs of its own as fly
+starts them; --no-pin: anywhere), timed by a Zenoh peer of ours on the bridge's pose topic: the flight runs from
+the second frame's pose (the first waits while the companion starts, arms and takes off) to the last pose before
+the referee's summary; start-up (processes, model load, MAVSDK discovery, health, take-off) is reported apart.
 
 Target: lockstep at least 0.7x the in-process loop's sim seconds per wall second. Also printed: the wall ms a
 camera frame takes in each, and their difference, lockstep's own cost a frame (the MAVLink telemetry, the
@@ -19,7 +20,8 @@ companion): it does not shrink with the machine's speed as the rest does, so the
 callback, its frame path (on Zenoh's thread, in lockstep), the pilot, the MAVSDK call, the ack's put, the
 bridge stepping on (in offboard, mostly on the setpoint before the ack), its next publish.
 
-    python bench/bench_lockstep.py [--model M0] [--level 0 --seed 0 --trial 0] [--repeat 1] [--no-log] [--stages]
+    python bench/bench_lockstep.py [--model M0] [--level 0 --seed 0 --trial 0] [--repeat 1] [--no-log] [--no-pin]
+                                   [--stages]
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ from experiments.campaign.config import CampaignConfig, load_campaign  # noqa: E
 from experiments.campaign.sitl import SITL_VEHICLE, trial_mission  # noqa: E402
 from experiments.campaign.trial import fly_trial_inprocess, navigation_model  # noqa: E402
 from experiments.fly import fly  # noqa: E402
-from experiments.processes import free_port  # noqa: E402
+from experiments.processes import cpu_groups, free_port  # noqa: E402
 
 
 def inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> tuple[float, float]:
@@ -97,7 +99,7 @@ class PoseClock:
 
 
 def sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp: Path,
-         log: bool) -> tuple[float, float, float]:
+         log: bool, pin: bool = True) -> tuple[float, float, float]:
     """(sim s, wall s) of the lockstep flight, and the wall s of the whole `sim-bridge fly`."""
     mav, bridge_ep, clock_ep = (free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{free_port()}",
                                 f"tcp/127.0.0.1:{free_port()}")
@@ -109,7 +111,7 @@ def sitl(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp
     clock = PoseClock(clock_ep)
     try:
         t0 = time.perf_counter()
-        rc = fly(str(path))
+        rc = fly(str(path), pin=pin)
         total = time.perf_counter() - t0
         if rc != 0:
             raise RuntimeError(f"sim-bridge fly exited {rc}")
@@ -129,7 +131,7 @@ STAGES = (("Zenoh: frame to the companion's callback", "published", "arrived"),
 
 
 def stages(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, tmp: Path,
-           log: bool) -> list[tuple[str, np.ndarray]]:
+           log: bool, pin: bool = True) -> list[tuple[str, np.ndarray]]:
     """Per stage, its wall ms for every frame of a probed lockstep flight (the first 20 frames left out)."""
     import bench_companion
 
@@ -138,7 +140,8 @@ def stages(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, t
     doc["zenoh"]["listen"], doc["zenoh"]["connect"] = [bridge_ep], []
     doc["link"]["url"] = f"udpin://127.0.0.1:{mav}"
     doc["logging"] = {"rrd": str(tmp / "{mission}.rrd") if log else ""}
-    probe = bench_companion.fly_probed(write_toml(tmp / "mission.toml", doc), tmp, model, 600)
+    probe = bench_companion.fly_probed(write_toml(tmp / "mission.toml", doc), tmp, model, 600,
+                                       cpu_groups(2) if pin else None)
     published, stepped = dict(probe["frames"]), dict(probe["waits"])
     rows = []
     for seq, t in sorted(published.items()):
@@ -159,15 +162,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads, both modes")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--no-log", action="store_true", help="SITL without the companion's .rrd")
+    p.add_argument("--no-pin", action="store_true", help="as sim-bridge fly --no-pin: processes on any CPU")
     p.add_argument("--stages", action="store_true", help="where a lockstep frame's wall time goes, stage by stage")
     args = p.parse_args(argv)
     cfg = replace(load_campaign(), threads=args.threads)     # missions/campaign.toml: the default campaign
     key = (args.model, args.level, args.seed, args.trial)
     print(f"{os.cpu_count()} CPUs, torch threads {args.threads}; trial {args.model} L{args.level} "
-          f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}")
+          f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}; processes "
+          f"{'on any CPU' if args.no_pin else 'on CPUs of their own'}")
     if args.stages:
         with tempfile.TemporaryDirectory() as d:
-            table = stages(cfg, *key, Path(d), not args.no_log)
+            table = stages(cfg, *key, Path(d), not args.no_log, not args.no_pin)
         total = sum(ms for _, ms in table)
         print(f"{len(total)} lockstep frames: wall per frame p50 {np.median(total):.2f} ms, mean {total.mean():.2f}")
         for name, ms in table:
@@ -182,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         # within seconds, so the baseline is the two together
         ip_sim, wall_a = inprocess(cfg, *key)
         with tempfile.TemporaryDirectory() as d:
-            sim_s, wall_s, total = sitl(cfg, *key, Path(d), not args.no_log)
+            sim_s, wall_s, total = sitl(cfg, *key, Path(d), not args.no_log, not args.no_pin)
         _, wall_b = inprocess(cfg, *key)
         ip, ls = 2 * ip_sim / (wall_a + wall_b), sim_s / wall_s
         best_ip, best_ls = max(best_ip, ip), max(best_ls, ls)

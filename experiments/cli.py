@@ -20,7 +20,7 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _fly(args: argparse.Namespace) -> int:
-    return fly(args.mission, model=args.model, realtime=args.realtime)
+    return fly(args.mission, model=args.model, realtime=args.realtime, pin=not args.no_pin)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mission", help="mission TOML (default missions/default.toml)")
     p.add_argument("--model", default=None, choices=MODEL_NAMES, help="navigation model (default from the mission)")
     p.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
+    p.add_argument("--no-pin", action="store_true",
+                   help="leave the processes to the scheduler (by default, in lockstep with enough CPUs, the bridge "
+                        "and each companion run on CPUs of their own)")
     p.set_defaults(func=_fly)
     p = sub.add_parser("campaign", help="fly every (model, level, seed, trial) of a campaign and tabulate")
     campaign.add_arguments(p)

@@ -15,7 +15,7 @@ import sys
 import time
 
 from companion.config import CompanionConfig, load_config, with_model
-from experiments.processes import Process, free_port
+from experiments.processes import Process, cpu_groups, free_port
 from experiments.recorder import FlightRecorder
 from models.catalog import missing_weights
 from sim_bridge.mission import DEFAULT_MISSION, load_bridge_mission
@@ -76,8 +76,9 @@ def _wait_for_companions(names: list[str], companions: list[Process], timeout_s:
 
 
 def fly(mission_path: str | None = None, model: str | None = None, realtime: bool = False,
-        companion_args: list[str] | None = None, timeout_s: float = 600.0) -> int:
-    """Fly one mission end to end, one companion per vehicle; returns 0 when every process ended cleanly."""
+        companion_args: list[str] | None = None, timeout_s: float = 600.0, pin: bool = True) -> int:
+    """Fly one mission end to end, one companion per vehicle; returns 0 when every process ended cleanly.
+    ``pin``: in lockstep, the bridge and each companion on CPUs of their own when there are enough (``cpu_groups``)."""
     mission_path = str(DEFAULT_MISSION if mission_path is None else mission_path)
     mission = load_bridge_mission(mission_path)          # fail early, with the file's own error
     if not mission.zenoh.enabled:
@@ -96,6 +97,8 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
                                            realtime)
             print(f"fly: {pick}: {note}" if pick else f"fly: {note}", flush=True)
             commands.append(args)
+    lockstep = mission.clock.mode == "lockstep" and not realtime
+    groups = (cpu_groups(1 + len(names)) if pin and lockstep else None) or [None] * (1 + len(names))
     recorders: list[FlightRecorder] = []
     bridge = None
     companions: list[Process] = []
@@ -107,13 +110,13 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
             bridge_args += ["--zenoh-connect", r.listen]
         if realtime:
             bridge_args.append("--realtime")
-        bridge = Process(bridge_args, echo="[bridge]")
+        bridge = Process(bridge_args, echo="[bridge]", cpus=groups[0])
         ready = all(r.wait(lambda r=r: r.ready, BRIDGE_START_TIMEOUT_S, bridge.running) for r in recorders)
         if not ready:
             print("fly: sim-bridge did not start", file=sys.stderr)
             return 1
-        for name, args in zip(names, commands):
-            companions.append(Process(args, echo=f"[{name}]" if several else "[companion]"))
+        for name, args, cpus in zip(names, commands, groups[1:]):
+            companions.append(Process(args, echo=f"[{name}]" if several else "[companion]", cpus=cpus))
         try:
             _wait_for_companions(names, companions, timeout_s)
         except KeyboardInterrupt:
@@ -125,7 +128,7 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
                                                            if d.get("kind") == "flight_log"]) for r in recorders]
         for r in recorders:
             r.close()
-    print(f"fly: mission {mission.name} ({'realtime' if realtime else mission.clock.mode})")
+    print(f"fly: mission {mission.name} ({'lockstep' if lockstep else 'realtime'})")
     for name, summary, instead, logs in ends:
         print("fly: referee summary: " + (_summary_json(name, summary) if summary else instead))
         for d in logs:

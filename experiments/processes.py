@@ -2,7 +2,8 @@
 
 One wrapper for `sim-bridge fly`, the campaign's SITL trials and the tests: the output goes to a log file
 (kept for a post-mortem) and/or is echoed line by line with a prefix (for a person watching), and ``stop``
-leaves the child ended whatever state it is in. The processes report to each other over Zenoh
+leaves the child ended whatever state it is in; ``cpus`` keeps a child on some of this machine's CPUs (see
+``cpu_groups``). The processes report to each other over Zenoh
 (experiments/recorder.py); the output is for people and logs, not parsed for decisions.
 """
 from __future__ import annotations
@@ -53,13 +54,38 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     raise OSError(f"no free port on 127.0.0.1 in {first}-{low - 1}")
 
 
+def cpu_groups(n: int) -> list[set[int]] | None:
+    """This process's CPUs in ``n`` groups of neighbours (the first ones get fewer when they do not divide), one
+    for each process of a lockstep flight; None with fewer CPUs than processes, or where the OS has no affinity.
+    Why: a lockstep frame goes back and forth between the bridge and the companion, each idle while the other
+    works; kept on CPUs of their own, each finds its code and data still in that CPU's caches (on the 2-core VM
+    of the README's figures, lockstep's own cost a frame fell by about a fifth; docs/frame-to-setpoint.md)."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if n < 1 or len(cpus) < n:
+        return None
+    return [set(cpus[len(cpus) * i // n:len(cpus) * (i + 1) // n]) for i in range(n)]
+
+
+def pin(pid: int, cpus: set[int] | None) -> None:
+    """Keep a child just started on ``cpus`` (None: leave it be); set while its interpreter starts, so the threads
+    it starts later inherit it."""
+    if cpus:
+        try:
+            os.sched_setaffinity(pid, cpus)
+        except ProcessLookupError:           # it has exited already: its output says why
+            pass
+
+
 class Process:
     """``python -m <args>``: stdout and stderr to ``log_path`` and/or echoed as ``<echo> <line>``.
 
-    ``cwd`` None keeps the caller's working directory (relative paths in a user's mission stay valid)."""
+    ``cwd`` None keeps the caller's working directory (relative paths in a user's mission stay valid); ``cpus``
+    the CPUs the child (and the threads it starts) may run on, None: any."""
 
     def __init__(self, args: list[str], log_path: Path | None = None, echo: str | None = None,
-                 cwd: Path | None = None):
+                 cwd: Path | None = None, cpus: set[int] | None = None):
         self.args = list(args)
         self.log_path = Path(log_path) if log_path is not None else None
         self._lines: list[str] = []
@@ -69,9 +95,11 @@ class Process:
         if echo is None and self.log_path is not None:
             with open(self.log_path, "w") as log:         # the child keeps its own descriptor
                 self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=cwd)
+            pin(self.proc.pid, cpus)
             return
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      errors="replace", env=env, cwd=cwd)
+        pin(self.proc.pid, cpus)
         self._pump = threading.Thread(target=self._read, args=(echo,), daemon=True)
         self._pump.start()
 

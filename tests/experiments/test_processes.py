@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import itertools
+import os
 import signal
 import socket
 import time
@@ -55,3 +56,30 @@ def test_free_ports_lie_below_the_ephemeral_range_differ_until_bound_and_skip_he
         held.bind(("127.0.0.1", first))
         held.listen()
         assert free_port() != first
+
+
+def test_cpu_groups_split_this_process_cpus_into_disjoint_neighbours(monkeypatch):
+    monkeypatch.setattr(processes.os, "sched_getaffinity", lambda pid: {4, 1, 2, 3, 0})
+    assert processes.cpu_groups(2) == [{0, 1}, {2, 3, 4}]         # the later groups (companions) get more
+    assert processes.cpu_groups(5) == [{0}, {1}, {2}, {3}, {4}]
+    assert processes.cpu_groups(1) == [{0, 1, 2, 3, 4}]
+    assert processes.cpu_groups(6) is None, "fewer CPUs than processes: no pinning"
+    monkeypatch.delattr(processes.os, "sched_getaffinity")
+    assert processes.cpu_groups(2) is None, "no affinity on this OS: no pinning"
+
+
+PRINT_CPUS = """import os, threading
+print(sorted(os.sched_getaffinity(0)), flush=True)
+t = threading.Thread(target=lambda: print(sorted(os.sched_getaffinity(0)), flush=True))
+t.start(); t.join()
+"""
+
+
+def test_a_pinned_child_and_the_threads_it_starts_run_only_on_its_cpus(tmp_path):
+    (tmp_path / "cpus.py").write_text(PRINT_CPUS)
+    one = min(os.sched_getaffinity(0))
+    p = Process(["cpus"], tmp_path / "pinned.log", cwd=tmp_path, cpus={one})
+    assert p.wait(20) == 0, p.output()
+    assert p.output() == f"[{one}]\n[{one}]\n"
+    free = Process(["cpus"], tmp_path / "free.log", cwd=tmp_path)
+    assert free.wait(20) == 0 and free.output() == f"{sorted(os.sched_getaffinity(0))}\n" * 2

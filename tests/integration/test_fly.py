@@ -11,6 +11,7 @@ import re
 import socket
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -40,10 +41,31 @@ def default_mission_with_free_ports(tmp_path: Path, seed: int | None = None, **t
     return write_mission(tmp_path / "fly.toml", doc)
 
 
-def run_fly(mission: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def run_fly(mission: Path, *extra: str, timeout: float = 300,
+            cpus: dict[str, set[int]] | None = None) -> subprocess.CompletedProcess:
+    """`sim-bridge fly`; ``cpus`` is filled while it runs with the CPUs the kernel lets its children use (by
+    "sim_bridge" and "companion"), read while each runs."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.run([sys.executable, "-m", "experiments.cli", "fly", "--mission", str(mission), *extra],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    cmd = [sys.executable, "-m", "experiments.cli", "fly", "--mission", str(mission), *extra]
+    if cpus is None:
+        return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    out, err = (mission.parent / "fly.stdout"), (mission.parent / "fly.stderr")
+    with open(out, "w") as o, open(err, "w") as e:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=o, stderr=e, text=True)
+        deadline = time.monotonic() + timeout
+        while proc.poll() is None:
+            if time.monotonic() > deadline:
+                proc.kill()
+                raise subprocess.TimeoutExpired(cmd, timeout)
+            for pid in [int(d) for d in os.listdir("/proc") if d.isdigit()]:
+                try:
+                    argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                    if str(mission).encode() in argv and b"run" in argv:
+                        cpus.setdefault(argv[argv.index(b"-m") + 1].decode(), os.sched_getaffinity(pid))
+                except (OSError, ValueError, IndexError):    # gone, or not one of ours
+                    continue
+            time.sleep(0.2)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out.read_text(), err.read_text())
 
 
 def summary(out: str) -> dict:
@@ -96,10 +118,18 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
         tmp_path, model={"weights": str(weights)}, link={"takeoff_altitude_m": 2.0},
         gating={"std": [100.0, 100.0, 100.0, 100.0], "latent_dispersion": 1e6},
         limits={"vx": [-0.3, 0.3], "vy": [-0.3, 0.3], "vz": [-0.1, 0.1], "yaw_rate": [-0.1, 0.1]})
-    r = run_fly(mission, "--model", "M4")
+    cpus: dict[str, set[int]] = {}
+    r = run_fly(mission, "--model", "M4", cpus=cpus)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
     assert "fly: companion flies M4" in out
+    # the bridge and the companion each on CPUs of their own, where there are two (experiments.processes.cpu_groups)
+    mine = os.sched_getaffinity(0)
+    assert set(cpus) == {"sim_bridge", "companion"}, cpus
+    if len(mine) >= 2:
+        assert not cpus["sim_bridge"] & cpus["companion"] and cpus["sim_bridge"] | cpus["companion"] == mine, cpus
+    else:
+        assert cpus["sim_bridge"] == cpus["companion"] == mine, cpus
     result = summary(out)
     assert result["kind"] == "summary"
     # the companion says the result for people (its journal); fly's line above is the one for programs
