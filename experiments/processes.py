@@ -59,7 +59,8 @@ def cpu_groups(n: int) -> list[set[int]] | None:
     for each process of a lockstep flight; None with fewer CPUs than processes, or where the OS has no affinity.
     Why: a lockstep frame goes back and forth between the bridge and the companion, each idle while the other
     works; kept on CPUs of their own, each finds its code and data still in that CPU's caches (on the 2-core VM
-    of the README's figures, lockstep's own cost a frame fell by about a fifth; docs/frame-to-setpoint.md)."""
+    of the README's figures, lockstep's own cost a frame fell from 2.2 to 1.2 ms, medians of eight runs each;
+    docs/frame-to-setpoint.md). In real time, where nothing waits on the other, it costs latency instead."""
     if not hasattr(os, "sched_getaffinity"):
         return None
     cpus = sorted(os.sched_getaffinity(0))
