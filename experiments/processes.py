@@ -58,9 +58,9 @@ def cpu_groups(n: int) -> list[set[int]] | None:
     """This process's CPUs in ``n`` groups of neighbours (the first ones get fewer when they do not divide), one
     for each process of a lockstep flight; None with fewer CPUs than processes, or where the OS has no affinity.
     Why: a lockstep frame goes back and forth between the bridge and the companion, each idle while the other
-    works; kept on CPUs of their own, each finds its code and data still in that CPU's caches (on the 2-core VM
-    of the README's figures, lockstep's own cost a frame fell from 2.2 to 1.2 ms, medians of eight runs each;
-    docs/frame-to-setpoint.md). In real time, where nothing waits on the other, it costs latency instead."""
+    works; on CPUs of their own (likely because each CPU's caches then keep one process's code and data), on the
+    2-core VM of the README's figures, lockstep's own cost a frame fell from 2.2 to 1.2 ms, medians of eight runs
+    each (docs/frame-to-setpoint.md). In real time, where neither waits for the other, it cost latency instead."""
     if not hasattr(os, "sched_getaffinity"):
         return None
     cpus = sorted(os.sched_getaffinity(0))
@@ -75,7 +75,7 @@ def pin(pid: int, cpus: set[int] | None) -> None:
     if cpus:
         try:
             os.sched_setaffinity(pid, cpus)
-        except ProcessLookupError:           # it has exited already: its output says why
+        except OSError:                      # exited already (its output says why), or refused: it runs anywhere
             pass
 
 
