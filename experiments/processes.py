@@ -59,8 +59,9 @@ def cpu_groups(n: int) -> list[set[int]] | None:
     for each process of a lockstep flight; None with fewer CPUs than processes, or where the OS has no affinity.
     Why: a lockstep frame goes back and forth between the bridge and the companion, each idle while the other
     works; on CPUs of their own (likely because each CPU's caches then keep one process's code and data), on the
-    2-core VM of the README's figures, lockstep's own cost a frame fell from 2.2 to 1.2 ms, medians of eight runs
-    each (docs/frame-to-setpoint.md). In real time, where neither waits for the other, it cost latency instead."""
+    2-core VM of the README's figures, lockstep's own cost a frame was 1.54 against 1.98 ms, medians of 38 runs
+    each, some quarter hours with no gain (docs/frame-to-setpoint.md). In real time, where neither waits for the
+    other, it cost latency instead."""
     if not hasattr(os, "sched_getaffinity"):
         return None
     cpus = sorted(os.sched_getaffinity(0))
