@@ -52,6 +52,14 @@ def _no_summary(r: FlightRecorder) -> str:
     return f"none for {r.vehicle} (the referee did not end its trial): {gates} gates passed{why}"
 
 
+def _cpus_text(cpus: set[int]) -> str:
+    """'CPU 3', 'CPUs 0-7', 'CPUs 0,2,4'."""
+    c = sorted(cpus)
+    if len(c) == 1:
+        return f"CPU {c[0]}"
+    return f"CPUs {c[0]}-{c[-1]}" if c[-1] - c[0] == len(c) - 1 else "CPUs " + ",".join(map(str, c))
+
+
 def _summary_json(vehicle: str, summary: dict) -> str:
     """The referee's summary as one JSON line for programs, its sim times in whole nanoseconds (the referee's
     clock is a sum of physics steps: 53.800000000000004 reads 53.8)."""
@@ -98,7 +106,12 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
             print(f"fly: {pick}: {note}" if pick else f"fly: {note}", flush=True)
             commands.append(args)
     lockstep = mission.clock.mode == "lockstep" and not realtime
-    groups = (cpu_groups(1 + len(names)) if pin and lockstep else None) or [None] * (1 + len(names))
+    groups = cpu_groups(1 + len(names)) if pin and lockstep else None
+    if groups:
+        who = ["the bridge", *([f"{n}'s companion" for n in names] if several else ["the companion"])]
+        where = ", ".join(f"{w} on {_cpus_text(c)}" for w, c in zip(who, groups))
+        print(f"fly: lockstep: {where} (--no-pin: anywhere)", flush=True)
+    groups = groups or [None] * (1 + len(names))
     recorders: list[FlightRecorder] = []
     bridge = None
     companions: list[Process] = []

@@ -22,6 +22,7 @@ from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames
 
 from companion.config import DEFAULT_WEIGHTS
 from companion.flight_log import ENTITIES
+from experiments.fly import _cpus_text
 from rrd_read import blueprint_views, read_rrd
 from models.catalog import missing_weights
 
@@ -128,6 +129,9 @@ def test_fly_runs_the_daemon_in_lockstep_and_reports_summary_and_log(tmp_path):
     assert set(cpus) == {"sim_bridge", "companion"}, cpus
     if len(mine) >= 2:
         assert not cpus["sim_bridge"] & cpus["companion"] and cpus["sim_bridge"] | cpus["companion"] == mine, cpus
+        said = (f"fly: lockstep: the bridge on {_cpus_text(cpus['sim_bridge'])}, the companion on "
+                f"{_cpus_text(cpus['companion'])} (--no-pin: anywhere)\n")
+        assert said in out, out[:2000]
     else:
         assert cpus["sim_bridge"] == cpus["companion"] == mine, cpus
     result = summary(out)
