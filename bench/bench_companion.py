@@ -178,7 +178,8 @@ def fly(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> d
     return fly_probed(mission(tmp, model, weights, seconds, threads), tmp, model, seconds + 90)
 
 
-def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float, cpus: list | None = None) -> dict:
+def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float,
+               cpus: list[set[int]] | None = None) -> dict:
     """The probed bridge and companion on one mission until the companion exits: both probes' marks. ``cpus``:
     the bridge's and the companion's CPUs, as `sim-bridge fly` sets them (experiments.processes.cpu_groups)."""
     from experiments.processes import pin

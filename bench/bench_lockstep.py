@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     key = (args.model, args.level, args.seed, args.trial)
     print(f"{os.cpu_count()} CPUs, torch threads {args.threads}; trial {args.model} L{args.level} "
           f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}; processes "
-          f"{'on any CPU' if args.no_pin else 'on CPUs of their own'}")
+          f"{'on CPUs of their own' if cpu_groups(2) and not args.no_pin else 'on any CPU'}")
     if args.stages:
         with tempfile.TemporaryDirectory() as d:
             table = stages(cfg, *key, Path(d), not args.no_log, not args.no_pin)

@@ -86,7 +86,8 @@ def _wait_for_companions(names: list[str], companions: list[Process], timeout_s:
 def fly(mission_path: str | None = None, model: str | None = None, realtime: bool = False,
         companion_args: list[str] | None = None, timeout_s: float = 600.0, pin: bool = True) -> int:
     """Fly one mission end to end, one companion per vehicle; returns 0 when every process ended cleanly.
-    ``pin``: in lockstep, the bridge and each companion on CPUs of their own when there are enough (``cpu_groups``)."""
+    ``pin``: in lockstep, the bridge and each companion on CPUs of their own when there are enough for each
+    companion's [model] threads (``cpu_groups``)."""
     mission_path = str(DEFAULT_MISSION if mission_path is None else mission_path)
     mission = load_bridge_mission(mission_path)          # fail early, with the file's own error
     if not mission.zenoh.enabled:
@@ -95,23 +96,26 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
         return 1
     names = [v.name for v in mission.vehicles]
     several = len(names) > 1
-    commands = []
+    commands, threads = [], []            # threads: each companion's [model] threads
     for name in names:
         pick = name if several else None
         if companion_args:
             commands.append(companion_args + (["--vehicle", pick] if pick else []))
+            threads.append(1)
         else:
-            args, note = companion_command(with_model(load_config(mission_path, vehicle=pick), model), model, pick,
-                                           realtime)
+            config = with_model(load_config(mission_path, vehicle=pick), model)
+            args, note = companion_command(config, model, pick, realtime)
             print(f"fly: {pick}: {note}" if pick else f"fly: {note}", flush=True)
             commands.append(args)
+            threads.append(config.model.threads)
     lockstep = mission.clock.mode == "lockstep" and not realtime
-    groups = cpu_groups(1 + len(names)) if pin and lockstep else None
-    if groups:
+    groups = (cpu_groups(1 + len(names)) if pin and lockstep else None) or [None] * (1 + len(names))
+    if any(g is not None and t > len(g) for t, g in zip(threads, groups[1:])):
+        groups = [None] * (1 + len(names))      # a companion with more threads than its CPUs: not pinned
+    if groups[0] is not None:
         who = ["the bridge", *([f"{n}'s companion" for n in names] if several else ["the companion"])]
         where = ", ".join(f"{w} on {_cpus_text(c)}" for w, c in zip(who, groups))
         print(f"fly: lockstep: {where} (--no-pin: anywhere)", flush=True)
-    groups = groups or [None] * (1 + len(names))
     recorders: list[FlightRecorder] = []
     bridge = None
     companions: list[Process] = []

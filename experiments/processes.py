@@ -55,19 +55,30 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 def cpu_groups(n: int) -> list[set[int]] | None:
-    """This process's CPUs in ``n`` groups of neighbours (the first ones get fewer when they do not divide), one
-    for each process of a lockstep flight; None with fewer CPUs than processes, or where the OS has no affinity.
+    """This process's CPUs in ``n`` groups, one for each process of a lockstep flight (the later ones, the
+    companions, get more when they do not divide); None with fewer CPUs than processes, or where the OS has no
+    affinity. The groups are cut from the CPUs ordered by core, so a core's hardware threads stay in one group
+    where the counts divide.
     Why: a lockstep frame goes back and forth between the bridge and the companion, each idle while the other
-    works; on CPUs of their own (likely because each CPU's caches then keep one process's code and data), on the
-    2-core VM of the README's figures, lockstep's own cost a frame was 1.54 against 1.98 ms, medians of 38 runs
-    each, some quarter hours with no gain (docs/frame-to-setpoint.md). In real time, where neither waits for the
-    other, it cost latency instead."""
+    works; on CPUs of their own, likely because each CPU's caches then keep one process's code and data, lockstep
+    flew faster on the README's 2-core VM, though not in every quarter hour (docs/frame-to-setpoint.md). In real
+    time, where neither waits for the other, it cost latency instead."""
     if not hasattr(os, "sched_getaffinity"):
         return None
-    cpus = sorted(os.sched_getaffinity(0))
+    cpus = sorted(os.sched_getaffinity(0), key=_core_of)
     if n < 1 or len(cpus) < n:
         return None
     return [set(cpus[len(cpus) * i // n:len(cpus) * (i + 1) // n]) for i in range(n)]
+
+
+def _core_of(cpu: int) -> tuple[int, int, int]:
+    """(package, core, cpu): sorted by it, a core's hardware threads are neighbours (Linux numbers a core's second
+    thread far from its first); without sysfs, the CPU's number alone."""
+    topology = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
+    try:
+        return int((topology / "physical_package_id").read_text()), int((topology / "core_id").read_text()), cpu
+    except (OSError, ValueError):
+        return 0, cpu, cpu
 
 
 def pin(pid: int, cpus: set[int] | None) -> None:

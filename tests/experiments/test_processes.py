@@ -58,12 +58,17 @@ def test_free_ports_lie_below_the_ephemeral_range_differ_until_bound_and_skip_he
         assert free_port() != first
 
 
-def test_cpu_groups_split_this_process_cpus_into_disjoint_neighbours(monkeypatch):
+def test_cpu_groups_split_this_process_cpus_into_disjoint_groups_of_whole_cores(monkeypatch):
     monkeypatch.setattr(processes.os, "sched_getaffinity", lambda pid: {4, 1, 2, 3, 0})
+    monkeypatch.setattr(processes, "_core_of", lambda cpu: (0, cpu, cpu))      # one hardware thread a core
     assert processes.cpu_groups(2) == [{0, 1}, {2, 3, 4}]         # the later groups (companions) get more
     assert processes.cpu_groups(5) == [{0}, {1}, {2}, {3}, {4}]
     assert processes.cpu_groups(1) == [{0, 1, 2, 3, 4}]
     assert processes.cpu_groups(6) is None, "fewer CPUs than processes: no pinning"
+    # two threads a core, numbered as Linux does: core 0 is CPUs 0 and 2, core 1 CPUs 1 and 3
+    monkeypatch.setattr(processes.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    monkeypatch.setattr(processes, "_core_of", lambda cpu: (0, cpu % 2, cpu))
+    assert processes.cpu_groups(2) == [{0, 2}, {1, 3}]
     monkeypatch.delattr(processes.os, "sched_getaffinity")
     assert processes.cpu_groups(2) is None, "no affinity on this OS: no pinning"
 

@@ -23,6 +23,7 @@ from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames
 from companion.config import DEFAULT_WEIGHTS
 from companion.flight_log import ENTITIES
 from experiments.fly import _cpus_text
+from experiments.processes import cpu_groups
 from rrd_read import blueprint_views, read_rrd
 from models.catalog import missing_weights
 
@@ -45,14 +46,14 @@ def default_mission_with_free_ports(tmp_path: Path, seed: int | None = None, **t
 def run_fly(mission: Path, *extra: str, timeout: float = 300,
             cpus: dict[str, set[int]] | None = None) -> subprocess.CompletedProcess:
     """`sim-bridge fly`; ``cpus`` is filled while it runs with the CPUs the kernel lets its children use (by
-    "sim_bridge" and "companion"), read while each runs."""
+    "sim_bridge" and "companion"), as last read while each ran."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "experiments.cli", "fly", "--mission", str(mission), *extra]
     if cpus is None:
         return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
     out, err = (mission.parent / "fly.stdout"), (mission.parent / "fly.stderr")
     with open(out, "w") as o, open(err, "w") as e:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=o, stderr=e, text=True)
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=o, stderr=e)
         deadline = time.monotonic() + timeout
         while proc.poll() is None:
             if time.monotonic() > deadline:
@@ -61,8 +62,9 @@ def run_fly(mission: Path, *extra: str, timeout: float = 300,
             for pid in [int(d) for d in os.listdir("/proc") if d.isdigit()]:
                 try:
                     argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-                    if str(mission).encode() in argv and b"run" in argv:
-                        cpus.setdefault(argv[argv.index(b"-m") + 1].decode(), os.sched_getaffinity(pid))
+                    module = argv[argv.index(b"-m") + 1].decode()
+                    if str(mission).encode() in argv and module in ("sim_bridge", "companion"):
+                        cpus[module] = os.sched_getaffinity(pid)         # the last reading: after the pinning
                 except (OSError, ValueError, IndexError):    # gone, or not one of ours
                     continue
             time.sleep(0.2)
@@ -78,9 +80,12 @@ def summary(out: str) -> dict:
 def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     (tmp_path / "none").mkdir()
     mission = default_mission_with_free_ports(tmp_path, model={"weights": str(tmp_path / "none")})
-    r = run_fly(mission)
+    cpus: dict[str, set[int]] = {}
+    r = run_fly(mission, "--no-pin", cpus=cpus)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
+    mine = os.sched_getaffinity(0)
+    assert cpus == {"sim_bridge": mine, "companion": mine} and "fly: lockstep:" not in out, "--no-pin: anywhere"
     assert "fly: no weights for M0" in out and "cmvae.pt" in out and "scripted demo" in out, out[-4000:]
     for step in ("offboard square: 4 x", "s: forward [2, 0, 0, 0]", "s: turn [0, 0, 0, 0.785]", "landing", "landed"):
         assert step in out, f"{step!r} missing:\n{out[-4000:]}"
@@ -167,6 +172,8 @@ def test_shipped_model_flies_all_32_gates_of_the_default_mission_in_lockstep(tmp
     r = run_fly(mission, timeout=580)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
+    groups = cpu_groups(2)        # pinned only where the companion's CPUs hold its threads
+    assert ("fly: lockstep: the bridge on" in out) == (groups is not None and threads <= len(groups[1])), out[:2000]
     s = summary(out)
     assert s["gates_passed"] == 32, s
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
