@@ -181,7 +181,7 @@ def fly(tmp: Path, model: str, weights: Path, seconds: float, threads: int) -> d
 def fly_probed(path: Path, tmp: Path, model: str, timeout_s: float,
                cpus: list[set[int]] | None = None) -> dict:
     """The probed bridge and companion on one mission until the companion exits: both probes' marks. ``cpus``:
-    the bridge's and the companion's CPUs, as `sim-bridge fly` sets them (experiments.processes.cpu_groups)."""
+    the bridge's and the companion's CPUs, as `sim-bridge fly` sets them (experiments.fly.lockstep_cpus)."""
     from experiments.processes import pin
 
     bridge_cpus, companion_cpus = cpus or (None, None)

@@ -46,8 +46,8 @@ from companion.missionfile import write_toml  # noqa: E402
 from experiments.campaign.config import CampaignConfig, load_campaign  # noqa: E402
 from experiments.campaign.sitl import SITL_VEHICLE, trial_mission  # noqa: E402
 from experiments.campaign.trial import fly_trial_inprocess, navigation_model  # noqa: E402
-from experiments.fly import fly  # noqa: E402
-from experiments.processes import cpu_groups, free_port  # noqa: E402
+from experiments.fly import fly, lockstep_cpus  # noqa: E402
+from experiments.processes import free_port  # noqa: E402
 
 
 def inprocess(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> tuple[float, float]:
@@ -141,7 +141,7 @@ def stages(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int, t
     doc["link"]["url"] = f"udpin://127.0.0.1:{mav}"
     doc["logging"] = {"rrd": str(tmp / "{mission}.rrd") if log else ""}
     probe = bench_companion.fly_probed(write_toml(tmp / "mission.toml", doc), tmp, model, 600,
-                                       cpu_groups(2) if pin else None)
+                                       lockstep_cpus([cfg.threads]) if pin else None)
     published, stepped = dict(probe["frames"]), dict(probe["waits"])
     rows = []
     for seq, t in sorted(published.items()):
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     key = (args.model, args.level, args.seed, args.trial)
     print(f"{os.cpu_count()} CPUs, torch threads {args.threads}; trial {args.model} L{args.level} "
           f"s{args.seed} t{args.trial}; companion log {'off' if args.no_log else 'on'}; processes "
-          f"{'on CPUs of their own' if cpu_groups(2) and not args.no_pin else 'on any CPU'}")
+          f"{'on CPUs of their own' if lockstep_cpus([args.threads]) and not args.no_pin else 'on any CPU'}")
     if args.stages:
         with tempfile.TemporaryDirectory() as d:
             table = stages(cfg, *key, Path(d), not args.no_log, not args.no_pin)

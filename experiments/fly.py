@@ -52,6 +52,15 @@ def _no_summary(r: FlightRecorder) -> str:
     return f"none for {r.vehicle} (the referee did not end its trial): {gates} gates passed{why}"
 
 
+def lockstep_cpus(threads: list[int]) -> list[set[int]] | None:
+    """The CPUs of a lockstep flight's bridge and of each companion (running ``threads[i]`` torch threads), or None
+    where they cannot have their own (too few CPUs for the processes or for a companion's threads)."""
+    groups = cpu_groups(1 + len(threads))
+    if groups is None or any(t > len(g) for t, g in zip(threads, groups[1:])):
+        return None
+    return groups
+
+
 def _cpus_text(cpus: set[int]) -> str:
     """'CPU 3', 'CPUs 0-7', 'CPUs 0,2,4'."""
     c = sorted(cpus)
@@ -86,8 +95,8 @@ def _wait_for_companions(names: list[str], companions: list[Process], timeout_s:
 def fly(mission_path: str | None = None, model: str | None = None, realtime: bool = False,
         companion_args: list[str] | None = None, timeout_s: float = 600.0, pin: bool = True) -> int:
     """Fly one mission end to end, one companion per vehicle; returns 0 when every process ended cleanly.
-    ``pin``: in lockstep, the bridge and each companion on CPUs of their own when there are enough for each
-    companion's [model] threads (``cpu_groups``)."""
+    ``pin``: in lockstep, the bridge and each companion on CPUs of their own where there are enough
+    (``lockstep_cpus``)."""
     mission_path = str(DEFAULT_MISSION if mission_path is None else mission_path)
     mission = load_bridge_mission(mission_path)          # fail early, with the file's own error
     if not mission.zenoh.enabled:
@@ -109,13 +118,12 @@ def fly(mission_path: str | None = None, model: str | None = None, realtime: boo
             commands.append(args)
             threads.append(config.model.threads)
     lockstep = mission.clock.mode == "lockstep" and not realtime
-    groups = (cpu_groups(1 + len(names)) if pin and lockstep else None) or [None] * (1 + len(names))
-    if any(g is not None and t > len(g) for t, g in zip(threads, groups[1:])):
-        groups = [None] * (1 + len(names))      # a companion with more threads than its CPUs: not pinned
-    if groups[0] is not None:
+    groups = lockstep_cpus(threads) if pin and lockstep else None
+    if groups is not None:
         who = ["the bridge", *([f"{n}'s companion" for n in names] if several else ["the companion"])]
         where = ", ".join(f"{w} on {_cpus_text(c)}" for w, c in zip(who, groups))
         print(f"fly: lockstep: {where} (--no-pin: anywhere)", flush=True)
+    groups = groups or [None] * (1 + len(names))
     recorders: list[FlightRecorder] = []
     bridge = None
     companions: list[Process] = []

@@ -22,8 +22,7 @@ from test_daemon import (PER_FRAME, check_world_and_levels, flown_frames, frames
 
 from companion.config import DEFAULT_WEIGHTS
 from companion.flight_log import ENTITIES
-from experiments.fly import _cpus_text
-from experiments.processes import cpu_groups
+from experiments.fly import _cpus_text, lockstep_cpus
 from rrd_read import blueprint_views, read_rrd
 from models.catalog import missing_weights
 
@@ -172,8 +171,8 @@ def test_shipped_model_flies_all_32_gates_of_the_default_mission_in_lockstep(tmp
     r = run_fly(mission, timeout=580)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
-    groups = cpu_groups(2)        # pinned only where the companion's CPUs hold its threads
-    assert ("fly: lockstep: the bridge on" in out) == (groups is not None and threads <= len(groups[1])), out[:2000]
+    # pinned only where the companion's CPUs hold its threads: on 2 CPUs, with 1 thread and not with 2
+    assert ("fly: lockstep: the bridge on" in out) == (lockstep_cpus([threads]) is not None), out[:2000]
     s = summary(out)
     assert s["gates_passed"] == 32, s
     assert "lockstep: timeout" not in out.split("companion: landed")[0], "every frame acked until landed"
