@@ -126,8 +126,9 @@ class Process:
                     log.flush()
                 else:
                     self._lines.append(line)
-                if echo is not None:
-                    print(f"{echo} {line}", flush=True)
+                if echo is not None:                  # one write a line: print's two let another child's in between
+                    sys.stdout.write(f"{echo} {line}\n")
+                    sys.stdout.flush()
         finally:
             if log is not None:
                 log.close()

@@ -5,6 +5,7 @@ import itertools
 import os
 import signal
 import socket
+import sys
 import time
 
 from experiments import processes
@@ -88,3 +89,20 @@ def test_a_pinned_child_and_the_threads_it_starts_run_only_on_its_cpus(tmp_path)
     assert p.output() == f"[{one}]\n[{one}]\n"
     free = Process(["cpus"], tmp_path / "free.log", cwd=tmp_path)
     assert free.wait(20) == 0 and free.output() == f"{sorted(os.sched_getaffinity(0))}\n" * 2
+
+
+def test_two_echoed_children_never_print_into_each_others_lines(tmp_path, capsys):
+    (tmp_path / "chatty.py").write_text("import sys\nfor i in range(20000):\n    print(sys.argv[1] * 20)\n")
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)              # threads switch often: a line written in two parts gets split
+    try:
+        kids = [Process(["chatty", c], echo=f"[{c}]", cwd=tmp_path) for c in "ab"]
+        assert all(k.wait(30) == 0 for k in kids)
+        for k in kids:
+            k._pump.join(10)
+    finally:
+        sys.setswitchinterval(interval)
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 40000
+    assert all(line in ("[a] " + "a" * 20, "[b] " + "b" * 20) for line in lines), \
+        next(line for line in lines if line not in ("[a] " + "a" * 20, "[b] " + "b" * 20))
