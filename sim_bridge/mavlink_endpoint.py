@@ -268,7 +268,6 @@ class MavlinkEndpoint:
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
         }
         self._handlers = {
-            "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
             "COMMAND_INT": self._on_command_int,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
@@ -471,6 +470,9 @@ class MavlinkEndpoint:
             src = (msg.get_srcSystem(), msg.get_srcComponent())
             if src == (self.sysid, self.compid):
                 continue                         # our own message looped back
+            if src not in self._peers:           # at its first message: MAVSDK's commands come before its heartbeat
+                self._peers.add(src)
+                self.log(f"mavlink: peer system {src[0]} component {src[1]} connected (first message {kind})")
             handler = self._handlers.get(kind)
             if handler is not None:
                 handler(msg, src)
@@ -490,11 +492,6 @@ class MavlinkEndpoint:
             self._warn(f"other_{kind}", f"mavlink: ignored {kind} for system {ts} component {tc}")
             return False
         return True
-
-    def _on_heartbeat(self, msg, src) -> None:
-        if src not in self._peers:
-            self._peers.add(src)
-            self.log(f"mavlink: peer system {src[0]} component {src[1]} (type {msg.type}) connected")
 
     def _on_ping(self, msg, src) -> None:
         if msg.target_system == 0 and msg.target_component == 0:

@@ -382,6 +382,9 @@ def test_commands_ack_and_modes(link):
     t = time.monotonic()
     peer.command(mavlink.MAV_CMD_DO_SET_MODE, 129, 6, 0)            # OFFBOARD without a setpoint stream
     assert peer.ack(mavlink.MAV_CMD_DO_SET_MODE, t).result == mavlink.MAV_RESULT_DENIED
+    # a peer that never sent a heartbeat (MAVSDK's commands come before its first): said once, at its first message
+    said = f"mavlink: peer system {PEER_SYS} component {PEER_COMP} connected (first message COMMAND_LONG)"
+    assert [line for line in sim.logs if "connected" in line] == [said], sim.logs
     assert sim.ap.mode == Mode.AUTO_LOITER
     time.sleep(0.1)
     text = "".join(m.text for m in peer.messages("STATUSTEXT", t))       # MAVLink 2 chunks, in order
