@@ -108,13 +108,13 @@ class Process:
         if echo is None and self.log_path is not None:
             with open(self.log_path, "w") as log:         # the child keeps its own descriptor
                 self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=cwd)
-            pin(self.proc.pid, cpus)
-            return
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     errors="replace", env=env, cwd=cwd)
+        else:
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                         errors="replace", env=env, cwd=cwd)
         pin(self.proc.pid, cpus)
-        self._pump = threading.Thread(target=self._read, args=(echo,), daemon=True)
-        self._pump.start()
+        if self.proc.stdout is not None:
+            self._pump = threading.Thread(target=self._read, args=(echo,), daemon=True)
+            self._pump.start()
 
     def _read(self, echo: str | None) -> None:
         log = open(self.log_path, "w") if self.log_path is not None else None
