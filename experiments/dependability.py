@@ -188,7 +188,7 @@ def auroc(score: np.ndarray, label: np.ndarray) -> float:
 def assess_frames(monitors: Monitors, risk: RiskModel, data: dict) -> dict[str, np.ndarray]:
     """Per frame: every hazard's P and the critical P, as the framework computes them in flight."""
     p = monitors.probabilities(data["features"])
-    sys_p, _ = monitors.system_p(SystemState(monitors.camera_period_s))
+    sys_p, _ = monitors.system_p(SystemState(frame_interval_s=monitors.camera_period_s))   # frames on time
     out = {h: np.empty(len(data["t"])) for h in (*HAZARDS, CRITICAL, "total")}
     from companion.dependability.monitors import Readout
     for i in range(len(data["t"])):

@@ -259,9 +259,10 @@ def cmd_evaluate(args) -> int:
 
 def dependability_frames(data_dir: Path, cfg, weights: str = "") -> Path:
     """Where the framework's flown frames are kept: named by the flights, the weights' digest (calibration
-    included) and a digest of everything else that decides the flights (every seed, the fault mix, the default
-    campaign's settings they fly by), so other weights or settings fly them again instead of fitting on frames
-    that are not theirs."""
+    included) and a digest of everything else that decides the flights or what is kept of them (every seed, the
+    fault mix, the default campaign's settings they fly by, the monitors' feature columns), so other weights,
+    settings or features fly them again instead of fitting on frames that are not theirs."""
+    from companion.dependability.monitors import FEATURES
     from experiments.dependability import COLLECT_FAULTS, campaign_settings
 
     def digest(x) -> str:
@@ -269,7 +270,7 @@ def dependability_frames(data_dir: Path, cfg, weights: str = "") -> Path:
 
     settings = {k: v for k, v in campaign_settings().fingerprint().items() if k not in ("weights", "weights_sha256")}
     flights = ({k: v for k, v in asdict(cfg).items() if k != "workers"}
-               | {"faults": COLLECT_FAULTS, "campaign": settings})
+               | {"faults": COLLECT_FAULTS, "campaign": settings, "features": FEATURES})
     return data_dir / "dependability" / (f"frames_{cfg.model}_L{''.join(map(str, cfg.levels))}"
                                          f"_s{cfg.seeds[0]}-{cfg.seeds[-1]}_t{cfg.trials}"
                                          f"_w{digest(weights_digest(weights))}_c{digest(flights)}.npz")

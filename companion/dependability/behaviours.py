@@ -55,7 +55,7 @@ class FrameInputs:
     p_unresponsive: float
     p_no_gate: float
     gate_side: float               # +1 right, -1 left: where the gate was last seen
-    stopped_since: float | None    # since when the vehicle stops (hover / search) for re-acquisition; None: flying
+    stopped_since: float | None    # since when the vehicle stops (hover, search, blind); None: flying
     camera: str | None = None      # how the camera failed on this frame ("black", "frozen", "stuck"), None: not
     camera_since: float | None = None   # since when it has failed
 
@@ -102,7 +102,7 @@ def build_tree(params: TreeParams) -> tuple[py_trees.behaviour.Behaviour, py_tre
 
         def command(self, f, p):
             why = (f"vehicle unresponsive (P {f.p_unresponsive:.2f})" if f.p_unresponsive >= p.unresponsive_p
-                   else f"hovering or searching for {f.t - f.stopped_since:.1f} s")
+                   else f"stopped (hover, search or blind) for {f.t - f.stopped_since:.1f} s")
             return Output(HOVER.copy(), "hold", f"failsafe: {why}", end=True)
 
     class Blind(Situation):

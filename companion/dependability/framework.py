@@ -46,8 +46,9 @@ class DependabilityConfig:
 
     The defaults were chosen on validation tracks (seeds 300-305, levels 1 and 2, M0; README): slowing down hurt
     these imitation-trained policies there (x0.6 everywhere: 20.3 -> 12.6 gates at level 1), so cautious_risk =
-    hover_risk and "cautious" never engages by default. Searching at once and failing safe after 3 s crashed
-    least when re-checked for the current weights there (README "What it does" has the table)."""
+    hover_risk and "cautious" never engages by default. Searching once no gate has been in view for 1 s and failing
+    safe after 3 s crashed least when re-checked for the current weights there (README "What it does" has the
+    table)."""
     enabled: bool = False
     params_dir: str = ""               # "": models/weights/dependability
     cautious_risk: float = 0.07
@@ -90,7 +91,12 @@ def missing_files(config: DependabilityConfig, model: str) -> str:
     if not missing:
         return ""
     return (f"no fitted {' and '.join(p.name for p in missing)} for model {model} in {missing[0].parent} (fit it "
-            f"with `python -m models dependability fit --model {model}`)")
+            f"with `{fit_command(model)}`)")
+
+
+def fit_command(model: str) -> str:
+    """What makes ``model``'s fitted files (experiments/dependability.py flies validation tracks and fits them)."""
+    return f"python -m models dependability fit --model {model}"
 
 
 def framework_files(config: DependabilityConfig, model: str) -> tuple[Path, Path]:
@@ -179,8 +185,8 @@ def load_framework(config: DependabilityConfig, model: str, camera_period_s: flo
     try:
         params = MonitorParams.load(monitors_path)
         risk = RiskModel.load(risk_path)
-    except (MonitorError, RiskError) as e:
-        raise DependabilityError(f"dependability: {e}") from None
+    except (MonitorError, RiskError) as e:     # broken, or fitted for other monitors or another network
+        raise DependabilityError(f"dependability: {e} (fit them again with `{fit_command(model)}`)") from None
     if params.model != model:
         raise DependabilityError(f"dependability: {monitors_path} was fitted for {params.model}, not {model}")
     return Dependability(config, Monitors(params, camera_period_s, altitude_band), risk)

@@ -1,6 +1,7 @@
 """Monitoring functions: each frame's arrays turned into the probability that a property is violated.
 
-Every monitor is stateless per frame. Its output is soft evidence for the risk network (risk.py): p in [0, 1],
+Every monitor is a function of its frame (the system monitor's frame interval, the shorter of the last two, is
+kept by ``Dependability``). Its output is soft evidence for the risk network (risk.py): p in [0, 1],
 the probability that its property is violated on this frame, and a verdict (p >= 0.5). The parameters are fitted
 on data by ``experiments/dependability.py`` (in-process flights on validation tracks only) and saved with a card
 beside the weights (``MonitorParams``); nothing here is tuned by hand except the system monitor's rules, which
@@ -55,12 +56,20 @@ FEATURES = (tuple(f"latent_mean_{i}" for i in range(LATENT_DIM)) + ("latent_entr
             + tuple(f"aleatoric_std_{i}" for i in range(N_COMMANDS))
             + tuple(f"epistemic_std_{i}" for i in range(N_COMMANDS))
             + tuple(f"multimodal_{i}" for i in range(N_COMMANDS)) + ("mutual_info",))
-_LATENT = slice(0, LATENT_DIM)
-_ENTROPY = LATENT_DIM
-_ALEATORIC = slice(LATENT_DIM + 1, LATENT_DIM + 1 + N_COMMANDS)
-_EPISTEMIC = slice(LATENT_DIM + 1 + N_COMMANDS, LATENT_DIM + 1 + 2 * N_COMMANDS)
-_MULTIMODAL = slice(LATENT_DIM + 1 + 2 * N_COMMANDS, LATENT_DIM + 1 + 3 * N_COMMANDS)
-_MI = len(FEATURES) - 1
+
+
+def _columns(prefix: str, n: int) -> slice:
+    """Where FEATURES keeps prefix_0 .. prefix_{n-1}: found by name, so a feature added anywhere moves nothing."""
+    start = FEATURES.index(f"{prefix}_0")
+    return slice(start, start + n)
+
+
+_LATENT = _columns("latent_mean", LATENT_DIM)
+_ENTROPY = FEATURES.index("latent_entropy")
+_ALEATORIC = _columns("aleatoric_std", N_COMMANDS)
+_EPISTEMIC = _columns("epistemic_std", N_COMMANDS)
+_MULTIMODAL = _columns("multimodal", N_COMMANDS)
+_MI = FEATURES.index("mutual_info")
 
 
 class MonitorError(ValueError):
@@ -311,7 +320,9 @@ class Monitors:
         return out
 
     def system_p(self, system: SystemState) -> tuple[float, float]:
-        """(p, score): 1 with the link down; frames late by more than 2.5 periods; altitude out of its band."""
+        """(p, score): 1 with the link down; frames late by more than 2.5 periods; 0.9 with the altitude out of its
+        band (weak evidence: alone it leaves P(unresponsive) at 0.079, since the gating keeps the band itself, no
+        descent below it and no climb above; docs/hazard_analysis.md)."""
         if not system.connected:
             return 1.0, math.inf
         late = 0.0 if system.frame_interval_s is None else system.frame_interval_s / self.camera_period_s

@@ -14,7 +14,8 @@ from companion.dependability import DependabilityConfig, DependabilityError, loa
 from companion.dependability.behaviours import Arbiter, FrameInputs
 from companion.dependability.framework import Dependability
 from companion.dependability.monitors import (CALIBRATED, FEATURES, MONITORS, CameraCheck, MonitorParams, Monitors,
-                                              Readout, SystemState, fit_monitors, multimodality)
+                                              Readout, SystemState, fit_monitors, frame_features,
+                                              multimodality)
 from companion.dependability.risk import CRITICAL, HAZARD_NODE, HAZARDS, LEARNED, RiskModel, learn_network, structure
 from companion.gating import Decision, Limits
 from companion.missionfile import MissionError
@@ -97,6 +98,10 @@ def test_unresponsive_posterior_by_hand():
     assert model.assess(readout(system=p)).p["unresponsive"] == pytest.approx(expected, rel=1e-9)
     sure = model.assess(readout(system=1.0))          # the link is down: the failsafe's default 0.5 is passed
     assert sure.p["unresponsive"] > DependabilityConfig().unresponsive_p
+    # an altitude out of its band alone (p 0.9) is weak evidence: below every intervention, as the analysis says
+    band = model.assess(readout(system=0.9))
+    assert band.p["unresponsive"] == pytest.approx(0.079, abs=0.001)
+    assert band.risk["unresponsive"] < DependabilityConfig().hover_risk
 
 
 def test_learned_tables_are_the_smoothed_frequencies():
@@ -139,13 +144,39 @@ def test_bimodality_coefficient_of_one_gaussian_a_uniform_and_two_modes():
     assert np.all(multimodality(two, np.full_like(two, 0.01)) > 0.95)
 
 
+def columns(*prefixes: str) -> list[int]:
+    """The FEATURES columns whose names start with any of ``prefixes``."""
+    return [i for i, name in enumerate(FEATURES) if name.startswith(prefixes)]
+
+
+def test_every_feature_lands_in_its_named_column():
+    from models.navigation import Prediction
+
+    rng = np.random.default_rng(3)
+    z, means, variances = rng.normal(size=(32, 10)), rng.normal(size=(160, 4)), rng.uniform(0.1, 1.0, (160, 4))
+    ale, epi = variances.mean(axis=0), means.var(axis=0)
+    pred = Prediction(latent=z, means=means, variances=variances, mean=means.mean(axis=0), variance=ale + epi,
+                      aleatoric=ale, epistemic=epi, gate_pose=None)
+    got = dict(zip(FEATURES, frame_features(pred)))
+    want = {"latent_entropy": 0.5 * np.log(z.var(axis=0) + 1e-6).sum(),
+            "mutual_info": 0.5 * np.log((ale + epi) / ale).sum(),
+            **{f"latent_mean_{i}": v for i, v in enumerate(z.mean(axis=0))},
+            **{f"aleatoric_std_{i}": v for i, v in enumerate(np.sqrt(ale))},
+            **{f"epistemic_std_{i}": v for i, v in enumerate(np.sqrt(epi))},
+            **{f"multimodal_{i}": v for i, v in enumerate(multimodality(means, variances))}}
+    assert set(got) == set(want), "a feature without its check here"
+    for name, value in want.items():
+        assert got[name] == pytest.approx(value, rel=1e-9, abs=1e-12), name
+
+
 def synthetic_params() -> MonitorParams:
     rng = np.random.default_rng(1)
     n = 600
     f = rng.normal(0.0, 1.0, (n, len(FEATURES)))
-    f[:, 11:19] = np.abs(f[:, 11:19]) * 0.1           # stds
-    f[:, 19:23] = rng.uniform(0, 0.2, (n, 4))          # multimodality
-    f[:, 23] = np.abs(f[:, 23])
+    stds = columns("aleatoric_std", "epistemic_std")
+    f[:, stds] = np.abs(f[:, stds]) * 0.1
+    f[:, columns("multimodal")] = rng.uniform(0, 0.2, (n, 4))
+    f[:, columns("mutual_info")] = np.abs(f[:, columns("mutual_info")])
     views = np.where(f[:, 0] > 1.0, 0, np.where(f[:, 0] < -1.0, 2, 1))
     return fit_monitors(f, np.ones(n, bool), views, "M0", {"data": "synthetic"}), f
 
@@ -420,6 +451,28 @@ def test_framework_refuses_parameters_fitted_for_another_model(tmp_path):
     RiskModel(random_tables(0)).save(tmp_path / "risk_M4.bifxml")
     with pytest.raises(DependabilityError, match="fitted for M0, not M4"):
         load_framework(DependabilityConfig(enabled=True, params_dir=str(tmp_path)), "M4", 0.1, (0.5, 10))
+
+
+def test_files_fitted_for_other_monitors_say_how_to_fit_them_again(tmp_path):
+    import json
+
+    params, _ = synthetic_params()
+    d = params.to_json()
+    del d["calibration"]["multimodal"]                 # fitted before that monitor existed
+    (tmp_path / "monitors_M0.json").write_text(json.dumps(d))
+    RiskModel(random_tables(0)).save(tmp_path / "risk_M0.bifxml")
+    with pytest.raises(DependabilityError, match=r"calibration lacks \['multimodal'\].*fit them again with "
+                                                 r"`python -m models dependability fit --model M0`"):
+        load_framework(DependabilityConfig(enabled=True, params_dir=str(tmp_path)), "M0", 0.1, (0.5, 10))
+
+
+def test_the_tree_tries_the_behaviours_in_their_named_order():
+    from companion.dependability.behaviours import BEHAVIOURS
+    from companion.dependability.framework import STOPPED
+
+    root = Arbiter(CFG.tree_params()).root
+    assert tuple(c.name for c in root.children) == BEHAVIOURS, "the log's lanes and colours are named by BEHAVIOURS"
+    assert set(STOPPED) < set(BEHAVIOURS)
 
 
 def test_search_waits_for_the_gate_to_stay_out_of_view_for_search_after_s():

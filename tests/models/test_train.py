@@ -188,7 +188,7 @@ def test_the_ece_table_says_which_models_fly_recalibrated(trained):
         evaluate.markdown_table(results)
 
 
-def test_dependability_frames_are_flown_again_for_other_weights_calibration_seeds_or_faults(tmp_path, monkeypatch):
+def test_dependability_frames_are_flown_again_for_other_weights_calibration_seeds_faults_or_features(tmp_path, monkeypatch):
     from experiments.dependability import CollectConfig
     from experiments.models_cli import dependability_frames
 
@@ -206,6 +206,10 @@ def test_dependability_frames_are_flown_again_for_other_weights_calibration_seed
     other = [CollectConfig(seeds=(100, 105, 111)), CollectConfig(fault_fraction=0.3)]
     assert len({paths[-1], *(dependability_frames(tmp_path, c, str(w)) for c in other)}) == 3
     monkeypatch.setattr("experiments.dependability.COLLECT_FAULTS", ("blackout",))
+    assert dependability_frames(tmp_path, CollectConfig(), str(w)) != paths[-1]
+    monkeypatch.undo()
+    from companion.dependability import monitors
+    monkeypatch.setattr(monitors, "FEATURES", monitors.FEATURES + ("a_new_feature",))    # frames stored by column
     assert dependability_frames(tmp_path, CollectConfig(), str(w)) != paths[-1]
 
 
