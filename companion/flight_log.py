@@ -385,19 +385,27 @@ class FlightLog:
                 line = f"{behaviour}, risk {total:.2f}: {text}"
             self._log(ENTITIES["dependability"], rr.TextLog(line, level=level))
 
-    def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool) -> None:
-        """Position and attitude as series, mode/armed as text on change, the vehicle's pose, the path so far."""
+    def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool,
+                      battery: tuple[float, float] | None = None) -> None:
+        """Position and attitude as series, mode/armed as text on change, the vehicle's pose, the path so far;
+        ``battery`` (volts, remaining %; NaN until the autopilot sent it) as two series of the battery plot."""
         if not self._recs:
             return
         try:
             p, att = _flat(position_ned), _flat(attitude_deg)
             if len(p) != 3 or len(att) != 3:
                 raise ValueError(f"position and attitude must have 3 values, got {len(p)} and {len(att)}")
+            bat = None if battery is None else _flat(battery)
+            if bat is not None and len(bat) != 2:
+                raise ValueError(f"battery must be (volts, remaining %), got {len(bat)} values")
         except Exception as e:                 # noqa: BLE001
             self._bad_input("telemetry", e)
             return
         self._column(ENTITIES["position"], "scalars", p)
         self._column(ENTITIES["attitude"], "scalars", att)
+        if bat is not None:
+            self._column(ENTITIES["battery_v"], "scalars", bat[:1])
+            self._column(ENTITIES["battery_pct"], "scalars", bat[1:])
         status = f"telemetry: mode {mode}, {'armed' if armed else 'disarmed'}"
         if status != self._status:
             self._status = status

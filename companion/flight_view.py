@@ -45,6 +45,8 @@ ENTITIES = {
     # telemetry
     "position": "telemetry/position_ned",
     "attitude": "telemetry/attitude_deg",
+    "battery_v": "telemetry/battery/voltage_v",
+    "battery_pct": "telemetry/battery/remaining_pct",
     # text, with levels: DEBUG normal non-flying frames, INFO normal, WARN interventions, ERROR failures
     "gating": "log/gating",                 # the verdict and its reasons, on change
     "status": "log/mode",                   # flight mode and armed, on change
@@ -88,6 +90,8 @@ def static_styles() -> list[tuple[str, list]]:
     out.append((ENTITIES["std"], [rr.SeriesLines(names=STD_NAMES)]))
     out.append((ENTITIES["position"], [rr.SeriesLines(names=["north", "east", "down"])]))
     out.append((ENTITIES["attitude"], [rr.SeriesLines(names=["roll", "pitch", "yaw"])]))
+    out.append((ENTITIES["battery_v"], [rr.SeriesLines(names=["voltage (V)"])]))
+    out.append((ENTITIES["battery_pct"], [rr.SeriesLines(names=["remaining (%)"])]))
     out.append((ENTITIES["risk"], [rr.SeriesLines(names=list(RISK_SERIES))]))
     out.append((ENTITIES["monitors"], [rr.SeriesLines(names=list(MONITOR_SERIES))]))
     for key, colors in (("verdict", VERDICT_COLORS), ("phase", PHASE_COLORS), ("behaviour", BEHAVIOUR_COLORS)):
@@ -170,6 +174,8 @@ def default_blueprint(dependability: bool = True, model: bool = True) -> rrb.Blu
              for i, c in enumerate(COMMANDS)]
     telemetry = rrb.Tabs(rrb.TimeSeriesView(origin=ENTITIES["position"], name="position NED (m)", axis_x=axis),
                          rrb.TimeSeriesView(origin=ENTITIES["attitude"], name="attitude (deg)", axis_x=axis),
+                         rrb.TimeSeriesView(origin=ENTITIES["battery_v"], name="battery (V)", axis_x=axis),
+                         rrb.TimeSeriesView(origin=ENTITIES["battery_pct"], name="battery remaining (%)", axis_x=axis),
                          active_tab=0)
     right = [lanes, *plots, telemetry]
     if dependability:

@@ -1,7 +1,7 @@
 """The link to the autopilot through MAVSDK 4.x (native binding, synchronous plugins).
 
 One job: turn "arm, take off, fly these body velocities, stop, land" into MAVSDK calls that survive the
-known pitfalls (REFERENCE section 3): discovery keeps retrying, offboard start is retried with the setpoint
+known pitfalls of MAVSDK 4 with PX4: discovery keeps retrying, offboard start is retried with the setpoint
 set again on NO_SETPOINT_SET, and a restarted daemon can ask whether the vehicle is already flying before
 it arms or takes off. Telemetry arrives by subscription into one snapshot, so reading it never blocks.
 """
@@ -82,6 +82,8 @@ class TelemetrySnapshot:
     armed: bool = False
     in_air: bool = False
     connected: bool = False
+    battery_v: float = math.nan     # V, the whole pack (of the battery MAVSDK reported last, with several)
+    battery_remaining_pct: float = math.nan   # 0-100
     updated_s: float = 0.0          # time.monotonic() of the latest update
 
     @property
@@ -93,7 +95,7 @@ class VehicleLink:
     """Call connect() first; every other call needs the autopilot found. telemetry_hz: the position and attitude
     rate asked of the autopilot on connecting (0: its own rates)."""
 
-    def __init__(self, url: str = "udpin://0.0.0.0:14540", on_event: Callable[[str], None] | None = None,
+    def __init__(self, url: str, on_event: Callable[[str], None] | None = None,
                  telemetry_hz: float = 0.0):
         self.url = url
         self.telemetry_hz = telemetry_hz
@@ -157,6 +159,8 @@ class VehicleLink:
         t.subscribe_flight_mode(lambda m, _ud: self._update("flight_mode", flight_mode=m.name))
         t.subscribe_armed(lambda a, _ud: self._update("armed", armed=bool(a)))
         t.subscribe_in_air(lambda a, _ud: self._update("in_air", in_air=bool(a)))
+        t.subscribe_battery(lambda b, _ud: self._update(
+            "battery", battery_v=float(b.voltage_v), battery_remaining_pct=float(b.remaining_percent)))
 
     def _set_rates(self) -> None:
         """Ask the autopilot for the position and attitude streams at telemetry_hz (MAV_CMD_SET_MESSAGE_INTERVAL;
@@ -219,7 +223,7 @@ class VehicleLink:
             return self._snap
 
     def wait_for(self, what: str, timeout_s: float) -> bool:
-        """Wait until a telemetry field (position, attitude, flight_mode, armed, in_air) has been received."""
+        """Wait until a telemetry field (position, attitude, flight_mode, armed, in_air, battery) has been received."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:

@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from sim_bridge.attitude_control import AttitudeControl, AttitudeSetpoint
+from sim_bridge.battery import Battery
 from sim_bridge.commander import Commander, FailureDetector
 from sim_bridge.land_detector import LandDetector, LandedState
 from sim_bridge.navigator import Navigator, RtlPhase
@@ -60,6 +61,7 @@ class Autopilot:
         self._navigator.loiter.hold_here(s, pending=False)
         self._commander = Commander(v, p, status, self._navigator, self._offboard, self._land, self._event,
                                     self._reset_control)
+        self.battery = Battery(p)          # full again after reset(), as every module here
 
     # -- public state -----------------------------------------------------------------------------
 
@@ -181,6 +183,7 @@ class Autopilot:
                 v.set_controls(0.0, 0.0, 0.0, IDLE_THROTTLE)
         else:
             v.set_controls(0.0, 0.0, 0.0, 0.0)
+        self.battery.update(v.dt, st.armed)
         v.step()
 
     def _outer(self, s: tuple, og: bool) -> None:

@@ -41,6 +41,7 @@ DEFAULT_INTERVALS: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.2,
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 0.2,
     mavlink.MAVLINK_MSG_ID_ALTITUDE: 0.1,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
 }
 HEARTBEAT_PERIOD_S = 1.0
 # A stream falls due at the multiples of its interval, so the streams of one rate (and of rates that divide each
@@ -264,6 +265,7 @@ class MavlinkEndpoint:
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: tm.extended_sys_state,
             mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: tm.gps_raw,
             mavlink.MAVLINK_MSG_ID_ALTITUDE: tm.altitude,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: tm.battery_status,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: tm.autopilot_version,
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
         }

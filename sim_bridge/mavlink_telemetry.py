@@ -16,7 +16,7 @@ from sim_bridge.land_detector import LandedState
 
 SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-           | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
+           | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
 PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -41,8 +41,20 @@ class Telemetry:
 
     def sys_status(self, _state) -> mavlink.MAVLink_message:
         health = SENSORS | (0 if self.autopilot.prearm_failures else PREARM)
-        return self._mav.sys_status_encode(SENSORS | PREARM, SENSORS | PREARM, health, 0, 65535, -1, -1,
-                                           0, 0, 0, 0, 0, 0)
+        b = self.autopilot.battery
+        # voltage mV, current cA (-1: not measured), remaining %
+        return self._mav.sys_status_encode(SENSORS | PREARM, SENSORS | PREARM, health, 0,
+                                           _clip_int(b.voltage_v * 1000.0, 0, 65534), -1,
+                                           _clip_int(b.remaining * 100.0, 0, 100), 0, 0, 0, 0, 0, 0)
+
+    def battery_status(self, _state) -> mavlink.MAVLink_message:
+        """BATTERY_STATUS of battery 0 as PX4 sends it: the cells' voltage in the first of ten cell fields (the rest
+        UINT16_MAX), current and consumption not measured."""
+        b = self.autopilot.battery
+        volts = [_clip_int(b.voltage_v * 1000.0, 0, 65534)] + [65535] * 9
+        return self._mav.battery_status_encode(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO,
+                                               32767, volts, -1, -1, -1, _clip_int(b.remaining * 100.0, 0, 100),
+                                               0, mavlink.MAV_BATTERY_CHARGE_STATE_OK)
 
     @staticmethod
     def boot_ms(state) -> int:

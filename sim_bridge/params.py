@@ -68,6 +68,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MC_PITCH_P", 5.0, 0.0, 12.0, "1/s", "Pitch angle gain (PX4 6.5)"),
     ParamSpec("MC_YAW_P", 2.8, 0.0, 5.0, "1/s", "Yaw angle gain"),
     ParamSpec("MC_YAWRATE_I", 2.0, 0.0, 10.0, "1/s", "Yaw rate integrator on top of the F450's slow yaw loop"),
+    # battery (PX4 SITL's battery_simulator; sim_bridge/battery.py)
+    ParamSpec("BAT1_N_CELLS", 4, 1, 14, "", "Number of cells in series (PX4 SITL: 4)", is_int=True),
+    ParamSpec("BAT1_V_CHARGED", 4.05, 3.0, 4.5, "V", "Cell voltage when full"),
+    ParamSpec("BAT1_V_EMPTY", 3.6, 2.5, 4.0, "V", "Cell voltage when empty"),
+    ParamSpec("SIM_BAT_DRAIN", 60.0, 1.0, 86400.0, "s", "Armed time to drain the simulated battery from full to "
+              "SIM_BAT_MIN_PCT"),
+    ParamSpec("SIM_BAT_MIN_PCT", 50.0, 0.0, 100.0, "%", "The simulated battery drains no lower than this"),
 )
 
 _BY_NAME = {s.name: s for s in PARAM_SPECS}

@@ -53,6 +53,11 @@ def circle_track() -> wire.TrackInfo:
                                                                           "hfov_deg": 60.0}))
 
 
+def battery(i: int) -> tuple[float, float]:
+    """Volts and remaining %; NaN on frame 0, before the autopilot's first battery message."""
+    return (math.nan, math.nan) if i == 0 else (16.2 - 0.05 * i, 100.0 - i)
+
+
 def position(i: int) -> list[float]:
     return [0.5 * i, 0.25 * i, -min(2.0, 0.5 * i)]
 
@@ -99,7 +104,8 @@ def write_flight(path, live_url: str | None = None) -> list[FakePrediction]:
                 decision = Decision(np.array([1.0, 0, 0, 0.1]), verdict, reasons)
                 fl.log_decision(decision, "uncertain" if verdict == "hold" else "offboard")
                 fl.log_dependability(tick(i, decision))
-            fl.log_telemetry(position(i), [0.0, -5.0, 90.0], "OFFBOARD" if i >= TAKEOFF else "TAKEOFF", True)
+            fl.log_telemetry(position(i), [0.0, -5.0, 90.0], "OFFBOARD" if i >= TAKEOFF else "TAKEOFF", True,
+                             battery(i))
             fl.log_truth(position(i))
             if i == 3:
                 fl.log_event({"stamp_ns": 150_000_000, "kind": "gate_passed", "gate": 0}, position_ned=[1, 2, -2])
@@ -119,7 +125,7 @@ def flight(tmp_path_factory) -> tuple[Path, list[FakePrediction]]:
 
 def test_every_frame_has_every_per_frame_entity(flight):
     seen = frames_by_entity(flight[0])
-    per_frame = ["image", "position", "attitude", "vehicle", "trajectory_tail", "truth",
+    per_frame = ["image", "position", "attitude", "battery_v", "battery_pct", "vehicle", "trajectory_tail", "truth",
                  *(f"cmd_{c}" for c in COMMANDS)]
     for key in per_frame:
         assert seen[ENTITIES[key]] == set(range(FRAMES)), f"{ENTITIES[key]} missing frames"
@@ -222,8 +228,28 @@ def test_default_blueprint_shows_world_camera_plots_lanes_telemetry_events(fligh
     assert ("StateTimeline", "timeline") in kinds and ("TextLog", "log") in kinds
     assert ("TimeSeries", ENTITIES["position"]) in kinds and ("TimeSeries", ENTITIES["attitude"]) in kinds
     assert ("TimeSeries", ENTITIES["risk"]) in kinds and ("TimeSeries", ENTITIES["monitors"]) in kinds
+    assert ("TimeSeries", ENTITIES["battery_v"]) in kinds and ("TimeSeries", ENTITIES["battery_pct"]) in kinds
     assert ENTITIES["behaviour"].startswith("timeline/") and ENTITIES["dependability"].startswith("log/"), \
         "the behaviour lane and its text are under the lanes' and the events' views"
+
+
+def test_battery_plot_volts_and_percent(flight):
+    static, rows = read_rrd(flight[0])
+    assert static[ENTITIES["battery_v"]]["SeriesLines:names"] == ["voltage (V)"]
+    assert static[ENTITIES["battery_pct"]]["SeriesLines:names"] == ["remaining (%)"]
+    for key, want in (("battery_v", lambda i: 16.2 - 0.05 * i), ("battery_pct", lambda i: 100.0 - i)):
+        got = [r["Scalars:scalars"] for r in rows[ENTITIES[key]]]
+        assert len(got) == FRAMES and math.isnan(got[0][0]), key
+        assert [g[0] for g in got[1:]] == pytest.approx([want(i) for i in range(1, FRAMES)]), key
+
+
+def test_every_plotted_entity_is_in_a_default_view(flight):
+    """A series logged but under no view of the default blueprint is invisible until someone adds a view by hand."""
+    static, _ = read_rrd(flight[0])
+    origins = [o for cls, o, _ in blueprint_views(flight[0]) if cls == "TimeSeries"]
+    for entity, comps in static.items():
+        if "SeriesLines:names" in comps and entity != ENTITIES["std"]:      # std: for analysis, no view
+            assert any(entity == o or entity.startswith(o + "/") for o in origins), f"{entity}: in no plot"
 
 
 def test_without_the_framework_the_blueprint_has_no_empty_risk_and_monitor_views(tmp_path):

@@ -74,7 +74,7 @@ def test_a_setpoint_yields_the_cpu_to_mavsdks_sender(monkeypatch):
         def set_velocity_body(self, msg):
             calls.append(("set_velocity_body", msg.forward_m_s, msg.yawspeed_deg_s))
 
-    link = VehicleLink()
+    link = VehicleLink("udpin://127.0.0.1:14540")          # never connected
     link._system, link.offboard = object(), Offboard()
     monkeypatch.setattr(vehicle_link, "_yield_cpu", lambda: calls.append("yield"))
     link.send_setpoint([1.0, 0.0, 0.0, math.pi])
@@ -137,6 +137,22 @@ def test_the_link_asks_the_autopilot_for_its_telemetry_rate(bridge):
     slow = _updates_per_s(bridge.mavsdk_url, 5.0)
     assert default["position"] >= 40 and default["attitude"] >= 40, default
     assert 2 <= slow["position"] <= 15 and 2 <= slow["attitude"] <= 15, slow
+
+
+def test_battery_arrives_through_mavsdk_and_drains_while_armed(start_bridge):
+    """The bridge's simulated battery (SYS_STATUS and BATTERY_STATUS, as PX4 SITL) reaches MAVSDK's telemetry
+    battery: volts of the whole pack, remaining in percent (0-100, MAVSDK 2 and later), draining while armed."""
+    bridge = start_bridge({"clock": {"mode": "realtime"}, "zenoh": {"enabled": False},
+                           "params": {"SIM_BAT_DRAIN": 4.0, "SIM_BAT_MIN_PCT": 50.0}})
+    with VehicleLink(bridge.mavsdk_url) as link:
+        link.connect(timeout_s=20)
+        assert link.wait_for("battery", 5), "no battery telemetry from MAVSDK"
+        t = link.telemetry()
+        assert t.battery_v == pytest.approx(4 * 4.05, abs=0.01) and t.battery_remaining_pct == pytest.approx(100.0)
+        link.wait_healthy(timeout_s=20)
+        link.arm()
+        assert wait_until(lambda: link.telemetry().battery_remaining_pct <= 80.0, 5), link.telemetry()
+        assert link.telemetry().battery_v < 4 * 4.05
 
 
 def test_mavsdk_log_lines_become_our_log_records(caplog):

@@ -27,8 +27,8 @@ from companion import wire
 from companion.config import DEFAULT_WEIGHTS
 from companion.flight_log import COMMANDS, ENTITIES
 
-PER_FRAME = ["image", "latent", "std", "gate", *(f"cmd_{c}" for c in COMMANDS), "position", "attitude", "vehicle",
-             "trajectory_tail"]
+PER_FRAME = ["image", "latent", "std", "gate", *(f"cmd_{c}" for c in COMMANDS), "position", "attitude", "battery_v",
+             "battery_pct", "vehicle", "trajectory_tail"]
 
 
 def save_random_weights(d: Path, seed: int = 0) -> Path:

@@ -99,7 +99,7 @@ def test_without_weights_fly_says_why_and_flies_the_demo_square(tmp_path):
     assert re.search(r"^fly: companion: flight log: \S+\.rrd$", out.split("fly: mission default")[1], re.M), out[-2000:]
     static, rows = read_rrd(rrd_path(out))
     seen = frames_by_entity(rrd_path(out))
-    for key in ("image", "cmd_vx", "cmd_yaw_rate", "position", "vehicle"):
+    for key in ("image", "cmd_vx", "cmd_yaw_rate", "position", "battery_v", "vehicle"):
         assert len(seen[ENTITIES[key]]) > 200, (key, len(seen[ENTITIES[key]]))
     assert [r["StateChange:state"][0] for r in rows[ENTITIES["phase"]]] == ["takeoff", "offboard", "ended"]
     # no gating judged the square: its verdict lane says so ("pass" read as if a model had been judged)

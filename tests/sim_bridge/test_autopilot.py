@@ -358,6 +358,19 @@ def test_armed_reset_in_the_air_holds_there():
     assert np.linalg.norm(s.pos_ned - (5.0, 5.0, -3.0)) < 0.5 and not ap.crashed
 
 
+def test_the_readmes_parameter_table_is_param_specs():
+    """sim_bridge/README.md shows "the one table" row for row (a parameter added to one alone fails here)."""
+    import re
+    from pathlib import Path
+
+    from sim_bridge.params import PARAM_SPECS
+
+    readme = Path(__file__).resolve().parents[2] / "sim_bridge" / "README.md"
+    shown = [line for line in readme.read_text().splitlines() if re.match(r"\| `[A-Z0-9_]+` \|", line)]
+    assert shown == [f"| `{s.name}` | {s.default:g} | {s.lo:g} .. {s.hi:g} | {s.unit} | {s.description} |"
+                     for s in PARAM_SPECS]
+
+
 def test_params_table_and_checks():
     p = Params()
     names = p.names()                       # as PARAM_VALUE carries them: its index, a param_id of <= 16 chars

@@ -216,6 +216,36 @@ def test_heartbeat_and_streams_content_and_rate(link):
     assert math.hypot(lp.x, lp.y) < 0.05 and abs(lp.z) < 0.05
 
 
+def test_battery_in_sys_status_and_battery_status_drains_while_armed():
+    peer = Peer()
+    sim = Sim(peer, {"SIM_BAT_DRAIN": 4.0, "SIM_BAT_MIN_PCT": 50.0})
+    try:
+        t0 = time.monotonic() + 0.2
+        time.sleep(2.3)
+        t1 = time.monotonic()
+        assert 1 <= len(peer.messages("BATTERY_STATUS", t0, t1)) <= 3, "BATTERY_STATUS at 1 Hz"
+        full_v = 4 * 4.05
+        s = peer.messages("SYS_STATUS", t0, t1)[-1]
+        assert s.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+        assert (s.voltage_battery, s.current_battery, s.battery_remaining) == (round(full_v * 1000), -1, 100)
+        b = peer.messages("BATTERY_STATUS", t0, t1)[-1]
+        assert b.id == 0 and b.voltages[0] == round(full_v * 1000) and set(b.voltages[1:]) == {65535}
+        assert b.battery_remaining == 100 and b.current_battery == -1
+
+        wait_armable(peer)
+        t = time.monotonic()
+        peer.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert peer.ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, t).result == mavlink.MAV_RESULT_ACCEPTED
+        low = peer.wait("SYS_STATUS", lambda m: m.battery_remaining <= 75, timeout=3.0, since=t)
+        assert low is not None, "no drain while armed"
+        assert low.voltage_battery < round(full_v * 1000)
+        b = peer.wait("BATTERY_STATUS", lambda m: m.battery_remaining <= 75, timeout=2.0, since=t)
+        assert b is not None and b.voltages[0] < round(full_v * 1000)
+    finally:
+        peer.close()
+        sim.close()
+
+
 def test_streams_due_at_one_tick_share_a_datagram_and_all_arrive(link):
     _, peer = link
     time.sleep(1.0)
