@@ -507,8 +507,7 @@ class Daemon:
         fl.log_decision(step.decision, step.phase.value)
         if step.dependability is not None:
             fl.log_dependability(step.dependability)
-        fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed,
-                         (tel.battery_v, tel.battery_remaining_pct))
+        fl.log_link_telemetry(tel)
         self._log_truth(header.seq, t, header.stamp_ns)
 
     def _log_truth(self, seq: int, t: float, stamp_ns: int) -> None:
@@ -640,8 +639,7 @@ class Daemon:
             self.bus.ack(header, None)
             self._set_time(header.seq, t)
             self.flog.log_image(image)
-            self.flog.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed,
-                                    (tel.battery_v, tel.battery_remaining_pct))
+            self.flog.log_link_telemetry(tel)
             if t >= t_end:
                 self.event(f"not landed after {LANDING_TIMEOUT_S:.0f} s of sim time: leaving it to the autopilot",
                            "WARN")

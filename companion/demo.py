@@ -102,8 +102,7 @@ class DemoLog:
         fl.log_image(image)
         sent = np.asarray(HOVER if setpoint is None else setpoint, dtype=float)
         fl.log_decision(Decision(sent, SCRIPTED, ("the demo's square: no model, no gating",)), self.phase.value)
-        fl.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed,
-                         (tel.battery_v, tel.battery_remaining_pct))
+        fl.log_link_telemetry(tel)
 
     def close(self) -> str:
         """Finish the file and say where it is on the status topic, as the daemon does (fly prints it at the end);

@@ -84,7 +84,7 @@ class FlightLog:
 
     Per frame call set_time(frame, sim_time_s) first, then those that apply in this order: log_image,
     log_prediction, log_decision (its plots use the prediction logged for this frame), log_dependability (when
-    the mission runs the dependability framework), log_telemetry, log_truth. log_track, log_event and log_text
+    the mission runs the dependability framework), log_telemetry (or log_link_telemetry), log_truth. log_track, log_event and log_text
     whenever they come (after a set_time; log_news all three at once).
     """
 
@@ -419,6 +419,11 @@ class FlightLog:
         if self._path.whole_due():
             self._log_path()
         self._column(ENTITIES["trajectory_tail"], "strip", self._path.tail().copy())     # styles: static
+
+    def log_link_telemetry(self, tel) -> None:
+        """``log_telemetry`` of the link's snapshot (a companion.vehicle_link.TelemetrySnapshot)."""
+        self.log_telemetry(tel.position_ned, tel.attitude_deg, tel.flight_mode, tel.armed,
+                           (tel.battery_v, tel.battery_remaining_pct))
 
     def _log_path(self) -> None:
         self._log(ENTITIES["trajectory"], rr.LineStrips3D([self._path.whole()]))
