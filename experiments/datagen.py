@@ -33,6 +33,7 @@ from tqdm import tqdm
 from experiments.pool import check_settings, map_unordered
 from models.datasets import DAGGER, DEFAULT_DIR, FLIGHT_PERCEPTION, SUBSETS
 from models.navigation import load_model
+from models.weights import DEFAULT_DIR as WEIGHTS_DIR, folder_digest
 from models.networks import GATE_HIGH, GATE_LOW
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.camera import NEAR_M, CameraConfig, Randomization, Renderer, quat_to_matrix
@@ -408,7 +409,10 @@ def generate_control(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = Cont
     if cfg.driver:
         _driver(cfg)        # an unknown, missing or corrupt model fails here, in one line, before the folder's meta
     folder = Path(data_dir) / (f"{DAGGER}{cfg.round}" if cfg.driver else "control")
-    _check_meta(folder, {"kind": "control", "seed": seed, "format": FORMAT, **asdict(cfg)})
+    meta = {"kind": "control", "seed": seed, "format": FORMAT, **asdict(cfg)}
+    if cfg.driver:                       # the shipped weights fly it: a round is resumed only with the same ones
+        meta["driver_weights"] = folder_digest(WEIGHTS_DIR)
+    _check_meta(folder, meta)
     _generate(folder, control_chunk, cfg, seed, "D_c", progress, workers, engine, address)
     return folder
 
@@ -417,9 +421,10 @@ def generate_subsets(data_dir: str | Path = DEFAULT_DIR, cfg: ControlData = Cont
                      size: int = SUBSET_SIZE, progress: bool = True, max_frames: int = 200_000) -> Path:
     """Validation sub-sets from separate flights (seed stream [seed, 'subsets']), more pushes, 1 in 5 frames."""
     folder = Path(data_dir) / "subsets"
+    flights = {k: v for k, v in asdict(cfg).items() if k not in ("count", "chunk")}     # D_c's size is not theirs
+    _check_meta(folder, {"kind": "subsets", "seed": seed, "format": FORMAT, "size": size, **flights})
     if all((folder / f"{n}.npz").is_file() for n in SUBSETS):
         return folder
-    folder.mkdir(parents=True, exist_ok=True)
     cfg = ControlData(**{**asdict(cfg), "recovery_every_s": 2.0, "perturb_s": (0.5, 2.5)})
     rng = np.random.default_rng([seed, 0x5B5E7])
     sets: dict[str, list] = {"one": [], "none": [], "several": []}

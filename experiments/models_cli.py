@@ -7,14 +7,18 @@ training, calibration and evaluation of M0-M4, and the dependability framework's
   python -m models train perception [--data-dir data] [--count 30000] [--flight-count 0] [--epochs 8] [--seed 0]
                                    [--out models/weights]   # --flight-count: D_p frames from the expert's flights
   python -m models train control    [--data-dir data] [--epochs 40] [--seed 0] [--out models/weights]
-                                   # first fits the CMVAE's no-gate latent dim, writes cmvae.pt to --out
+                                   # first fits the CMVAE's no-gate latent dim; cmvae.pt goes to --out
+                                   # with the policies
   python -m models calibrate [--data-dir data] [--weights-dir models/weights] [--count 6000] [--seed 100]
                             # each model's variance scale, fitted on flights of another seed stream than D_c's
   python -m models evaluate [--data-dir data] [--weights-dir models/weights] [--out data/eval]
-                            [--dump-predictions FILE.npz]
+                            [--dump-predictions FILE.npz]   # D_c and the sub-sets as generate makes them (made
+                            # or completed when missing, refused when made otherwise); the gate-pose errors on
+                            # the CMVAE's own validation frames, when the D_p it was trained on is in --data-dir
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
-Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an interruption.
+Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an
+interruption (Ctrl-C: exit 130; the same command resumes). A DAgger round records the weights that fly it.
 The shipped weights (about 35 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
 --epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
 pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
@@ -119,14 +123,14 @@ def _perception_data(args) -> tuple[dict, dict]:
 
 def _fit_no_gate_dim(args):
     """The CMVAE the policies learn on: its no-gate dim fitted on every control frame (DAgger frames without a
-    gate included: the image, not the expert's label, is what is fitted), written to --out beside them."""
+    gate included: the image, not the expert's label, is what is fitted), and its card; written to --out beside
+    the policies once they are (a run cut off leaves the set there as it was)."""
     cmvae, card = wt.load_network(Path(args.weights_dir or args.out) / "cmvae.pt")
     d = datasets.load_control(args.data_dir, dagger_without_gate=True)
     fit = train.fit_no_gate_dim(cmvae, d["images"], d["visible"], args.seed)
     print(f"cmvae: no-gate dim {fit['dim']} fitted on {fit['frames']} frames ({fit['no_gate_frames']} without a "
           f"gate): recall {fit['recall']:.3f}, false alarms {fit['false_alarms']:.4f}")
-    wt.save_weights(wt.cmvae_state(cmvae), Path(args.out) / "cmvae.pt", {**card, "no_gate_dim": fit})
-    return cmvae
+    return cmvae, {**card, "no_gate_dim": fit}
 
 
 def _data_info(folder: Path) -> dict:
@@ -137,6 +141,8 @@ def _data_info(folder: Path) -> dict:
 def cmd_train(args) -> int:
     import torch
 
+    if problem := folder_problem(args.out):                # before the training's minutes of work
+        raise ValueError(f"--out {args.out}: {problem}")
     train.THREADS = args.threads
     torch.set_num_threads(train.THREADS)
     _, cd = _data_cfgs(args)
@@ -149,7 +155,7 @@ def cmd_train(args) -> int:
         print(f"cmvae: {card['file']} in {args.out}, validation {card['validation']}")
     else:
         datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
-        cmvae = _fit_no_gate_dim(args)
+        cmvae, cmvae_card = _fit_no_gate_dim(args)
         d = datasets.load_control(args.data_dir)
         cfg = train.ControlConfig() if args.epochs is None else replace(train.ControlConfig(), epochs=args.epochs)
         dagger = [_data_info(f) for f in sorted(Path(args.data_dir).glob(datasets.DAGGER + "*"))]
@@ -157,7 +163,8 @@ def cmd_train(args) -> int:
                                     {**_data_info(Path(args.data_dir) / "control"), "dagger": dagger,
                                      "dagger_frames": "only those with a gate in view (models.datasets.load_control)"},
                                     scorer=selection.scorer())
-        print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()))
+        wt.save_weights(wt.cmvae_state(cmvae), Path(args.out) / "cmvae.pt", cmvae_card)
+        print(f"policies in {args.out}: " + ", ".join(c["file"] for c in cards.values()) + ", with cmvae.pt")
     stale = Path(args.out) / wt.CALIBRATION
     if stale.is_file():
         stale.unlink()
@@ -226,9 +233,9 @@ def cmd_evaluate(args) -> int:
     control = Path(args.data_dir) / "control"
     if not any(control.glob("chunk_*.npz")):     # a new user checking the shipped weights: make what is needed
         print(f"no D_c in {control}: generating it (the recipe's default data config, seed {args.seed})")
-        datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
-    if not all((Path(args.data_dir) / "subsets" / f"{n}.npz").is_file() for n in datasets.SUBSETS):
-        datagen.generate_subsets(args.data_dir, cd, args.seed)
+    # always: a D_c made with other settings is refused, one cut off is completed (never scored as it is)
+    datagen.generate_control(args.data_dir, cd, args.seed, workers=args.workers)
+    datagen.generate_subsets(args.data_dir, cd, args.seed)
     dc = datasets.load_chunks(control)
     _, va = train.split_laps(dc["lap"], nets["cards"]["ensemble"].get("split", {}).get("val_every_lap", 10))
     subsets = datasets.load_subsets(args.data_dir)
@@ -236,11 +243,12 @@ def cmd_evaluate(args) -> int:
     t0 = time.perf_counter()
     results = evaluate.evaluate_models(models, (dc["images"][va], dc["commands"][va]), subsets, dump)
     gate_mae = None
-    dp_dir = Path(args.data_dir) / "perception"
-    if dp_dir.is_dir():
-        dp = datasets.load_chunks(dp_dir)
-        split = nets["cards"]["cmvae"].get("split", {})
-        _, pva = train.split_indices(len(dp["images"]), split.get("val_fraction", 0.2), split.get("split_seed", 0))
+    dp, why = _cmvae_training_data(Path(args.data_dir), nets["cards"]["cmvae"])
+    if dp is None:
+        print(f"no gate-pose errors: {why}")
+    else:
+        split = nets["cards"]["cmvae"]["split"]
+        _, pva = train.split_indices(len(dp["images"]), split["val_fraction"], split["split_seed"])
         gate_mae = train.gate_errors(nets["cmvae"], dp["images"][pva], dp["gate"][pva])
     examples = {}
     for name, (images, _) in subsets.items():
@@ -255,6 +263,26 @@ def cmd_evaluate(args) -> int:
     print(evaluate.markdown_table(results, gate_mae))
     print(f"evaluated in {time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in paths))
     return 0
+
+
+def _cmvae_training_data(data_dir: Path, card: dict) -> tuple[dict | None, str]:
+    """(D_p as the CMVAE was trained on it: its perception folder and, where its card has one, the flight part after
+    it, so that the card's split gives its validation frames), or (None, why not) when the data here is another."""
+    info = card.get("data", {})
+    parts = [(data_dir / "perception", {k: v for k, v in info.items() if k != "flight"})]
+    if "flight" in info:
+        parts.append((data_dir / datasets.FLIGHT_PERCEPTION, info["flight"]))
+    for folder, made_with in parts:
+        if not (folder / "meta.json").is_file():
+            return None, f"no {folder} (the D_p the cmvae was trained on; `python -m models train perception` makes it)"
+        if _data_info(folder) != made_with:
+            return None, f"{folder} is not the D_p the cmvae was trained on (its meta.json differs from the card's data)"
+    loaded = [datasets.load_chunks(folder) for folder, _ in parts]
+    d = {k: np.concatenate([x[k] for x in loaded]) for k in ("images", "gate")}
+    split = card.get("split", {})
+    if len(d["images"]) != split.get("train", -1) + split.get("val", 0):
+        return None, f"D_p in {data_dir} has {len(d['images'])} frames, the cmvae's split {split}: not all generated"
+    return d, ""
 
 
 def dependability_frames(data_dir: Path, cfg, weights: str = "") -> Path:
@@ -344,7 +372,10 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out", default="data/eval", help="the table and figures (default data/eval)")
     e.add_argument("--dump-predictions", default=None, metavar="FILE.npz")
     e.add_argument("--workers", type=_positive, default=None, help="generation processes when data is missing")
-    e.add_argument("--count", type=_positive, default=None, help="D_c frames to generate when it is missing")
+    e.add_argument("--count", type=_positive, default=None,
+                   help=f"D_c frames (default {cd.count}; a D_c made with other settings is refused)")
+    e.add_argument("--vehicle", choices=("jsbsim", "kinematic"), default=None,
+                   help=f"D_c flights (default {cd.vehicle})")
     c = sub.add_parser("calibrate", help="fit each model's variance scale on calibration flights")
     c.add_argument("--weights-dir", default=None, help="the weights to calibrate; calibration.json goes there")
     c.add_argument("--count", type=_positive, default=None, help=f"calibration frames (default {CALIBRATION_FRAMES})")
@@ -373,6 +404,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, RuntimeError) as e:        # OSError: a path that is not a folder, unwritable...
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:                                 # every command resumes where it was cut off
+        print(f"python -m models {args.cmd}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

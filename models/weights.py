@@ -40,6 +40,19 @@ def hardware() -> dict:
             "python": platform.python_version()}
 
 
+def folder_digest(folder: str | Path) -> dict[str, str]:
+    """{weights file: sha256 from its card, or of the file for one without (calibration.json)}: what a folder of
+    results or data made with these weights is keyed by."""
+    out = {}
+    for card in sorted(Path(folder).glob("*.json")):
+        try:
+            text = card.read_bytes()
+            out[card.stem] = json.loads(text).get("sha256") or hashlib.sha256(text).hexdigest()
+        except (OSError, ValueError):
+            out[card.stem] = "unreadable"
+    return out
+
+
 def card_path(path: str | Path) -> Path:
     return Path(path).with_suffix(".json")
 

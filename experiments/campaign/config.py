@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Iterable
@@ -144,15 +143,7 @@ def weights_digest(weights: str) -> dict[str, str]:
         return {}
     from models import weights as wt
 
-    folder = Path(weights) if weights else wt.DEFAULT_DIR
-    out = {}
-    for card in sorted(folder.glob("*.json")):
-        try:
-            text = card.read_bytes()
-            out[card.stem] = json.loads(text).get("sha256") or hashlib.sha256(text).hexdigest()
-        except (OSError, ValueError):
-            out[card.stem] = "unreadable"
-    return out
+    return wt.folder_digest(Path(weights) if weights else wt.DEFAULT_DIR)
 
 
 def _int_list(sec: Section, key: str, default: Iterable[int], lo: int, hi: int) -> tuple[int, ...]:

@@ -72,6 +72,22 @@ def test_subsets_have_the_gate_counts_they_claim(tmp_path):
     for name, want in (("one", lambda v: v == 1), ("none", lambda v: v == 0), ("several", lambda v: v >= 2)):
         z = np.load(tmp_path / "subsets" / f"{name}.npz")
         assert len(z["images"]) == 6 and all(want(v) for v in z["visible"])
+    data.generate_subsets(tmp_path, data.ControlData(vehicle="kinematic", count=7), seed=0, size=6)  # D_c's size
+    with pytest.raises(ValueError, match="another config or seed"):      # were returned as they were
+        data.generate_subsets(tmp_path, cfg, seed=5, size=6, progress=False)
+
+
+def test_a_dagger_round_is_resumed_only_with_the_weights_that_flew_it(tmp_path, monkeypatch):
+    import json
+
+    from models.weights import DEFAULT_DIR, folder_digest
+    cfg = data.ControlData(vehicle="kinematic", driver="M4", round=1, count=20, chunk=10)
+    folder = data.generate_control(tmp_path, cfg, seed=0, progress=False, workers=1)
+    assert json.loads((folder / "meta.json").read_text())["driver_weights"] == folder_digest(DEFAULT_DIR)
+    (folder / "chunk_00001.npz").unlink()                     # cut off
+    monkeypatch.setattr(data, "folder_digest", lambda d: {"ensemble": "other weights"})
+    with pytest.raises(ValueError, match="another config or seed.*driver_weights"):
+        data.generate_control(tmp_path, cfg, seed=0, progress=False, workers=1)
 
 
 def test_flight_frames_carry_the_next_gates_pose_as_dp_labels_it():

@@ -113,7 +113,7 @@ def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
         np.savez(data / "subsets" / f"{name}.npz", images=images[:8], commands=commands[:8])
     out = tmp_path / "eval"
     rc = main(["evaluate", "--data-dir", str(data), "--weights-dir", str(root / "w"), "--out", str(out),
-               "--dump-predictions", str(tmp_path / "pred.npz")])
+               "--dump-predictions", str(tmp_path / "pred.npz"), "--count", str(len(images))])
     assert rc == 0
     rows = list(csv.DictReader(open(out / "ece.csv")))
     assert {r["model"] for r in rows} == {"M0", "M1", "M2", "M3", "M4"}
@@ -126,6 +126,43 @@ def test_evaluate_cli_writes_the_ece_table(trained, tmp_path):
         name, s = r["model"], r["set"]
         u = cal.pit(dump[f"{s}/labels"], dump[f"{name}/{s}/means"], dump[f"{name}/{s}/variances"])
         assert float(r["ece"]) == pytest.approx(cal.ece(u).mean(), abs=1e-6)
+
+
+def test_evaluate_scores_the_gate_pose_on_the_cmvaes_own_validation_frames_and_refuses_other_data(
+        trained, tmp_path, capsys):
+    """The gate-pose errors come from the D_p the CMVAE was trained on, split as its card says (they were taken
+    on a re-split of another D_p, mostly training frames), and an existing D_c made with other settings is refused,
+    not scored."""
+    import json
+    root, (images, gates, commands, laps), _, _ = trained
+    w, data, out = tmp_path / "w", tmp_path / "data", tmp_path / "eval"
+    shutil.copytree(root / "w", w)
+    made_with = {"kind": "perception", "count": len(images), "seed": 0}
+    card = json.loads((w / "cmvae.json").read_text())
+    (w / "cmvae.json").write_text(json.dumps({**card, "data": made_with}))       # as `train perception` writes it
+    (data / "control").mkdir(parents=True)
+    np.savez(data / "control" / "chunk_00000.npz", images=images, commands=commands, lap=laps)
+    (data / "subsets").mkdir()
+    for name in ("one", "none", "several"):
+        np.savez(data / "subsets" / f"{name}.npz", images=images[:8], commands=commands[:8])
+    (data / "perception").mkdir()
+    np.savez(data / "perception" / "chunk_00000.npz", images=images, gate=gates)
+    evaluate_cmd = ["evaluate", "--data-dir", str(data), "--weights-dir", str(w), "--out", str(out),
+                    "--count", str(len(images))]
+    for meta, said in (({**made_with, "count": 999}, "is not the D_p the cmvae was trained on"), (made_with, None)):
+        (data / "perception" / "meta.json").write_text(json.dumps(meta))
+        assert main(evaluate_cmd) == 0, capsys.readouterr().err
+        shown = (out / "ece.md").read_text()
+        if said:
+            assert said in capsys.readouterr().out and "Gate pose" not in shown
+    cmvae, _ = load_network(w / "cmvae.pt")
+    _, val = train.split_indices(len(images), card["split"]["val_fraction"], card["split"]["split_seed"])
+    want = train.gate_errors(cmvae, images[val], gates[val])
+    assert json.loads((out / "metrics.json").read_text())["gate_mae"] == pytest.approx(want)
+    control_meta = json.loads((data / "control" / "meta.json").read_text())
+    (data / "control" / "meta.json").write_text(json.dumps({**control_meta, "seed": 7}))
+    assert main(evaluate_cmd) == 2
+    assert "data made with another config or seed (it differs in seed)" in capsys.readouterr().err
 
 
 def test_evaluate_refuses_a_dump_path_it_could_not_write_before_evaluating(tmp_path, capsys):
@@ -274,9 +311,10 @@ def test_the_no_gate_dim_tells_frames_without_a_gate_and_changes_nothing_else(tr
         train.fit_no_gate_dim(cmvae, images[:160], visible[:160])
 
 
-def test_train_control_writes_the_refitted_cmvae_beside_the_policies(trained, tmp_path):
+def test_train_control_refits_the_cmvae_and_leaves_out_as_it_was_until_the_policies_are_done(trained, tmp_path):
     """The CLI's first step of `train control`: the CMVAE from --weights-dir, its no-gate dim fitted on every
-    control frame (a DAgger round's frames without a gate included), written to --out with the fit on its card."""
+    control frame (a DAgger round's frames without a gate included), the fit on its card; it goes to --out only
+    beside the policies (written there first, a run cut off left a new cmvae.pt beside the old policies)."""
     import argparse
     from experiments.models_cli import _fit_no_gate_dim
     root, _, _, _ = trained
@@ -289,12 +327,13 @@ def test_train_control_writes_the_refitted_cmvae_beside_the_policies(trained, tm
                  lap=np.arange(n) // 10, recovery=np.zeros(n, bool), visible=visible[part],
                  pose=np.zeros((n, 7), np.float32))
     args = argparse.Namespace(weights_dir=str(root / "w"), out=str(tmp_path / "w"), data_dir=str(data), seed=0)
-    cmvae = _fit_no_gate_dim(args)
-    loaded, card = load_network(tmp_path / "w" / "cmvae.pt")            # sha256 and shapes checked
+    cmvae, card = _fit_no_gate_dim(args)
     assert card["no_gate_dim"]["frames"] == 80 and card["no_gate_dim"]["no_gate_frames"] == 40
     assert card["kind"] == "cmvae" and "history" in card
+    assert not (tmp_path / "w").exists(), "nothing written before the policies"
+    original, _ = load_network(root / "w" / "cmvae.pt")
     import torch
-    assert torch.equal(loaded.encoder.fc3.weight, cmvae.encoder.fc3.weight)
+    assert not torch.equal(original.encoder.fc3.weight, cmvae.encoder.fc3.weight), "the no-gate dim refitted"
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -313,6 +352,20 @@ def test_bad_options_are_refused_by_name_before_any_work(tmp_path, capsys, argv,
         main([*argv, "--data-dir", str(tmp_path / "data")])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
+
+
+def test_train_checks_out_before_training_and_an_interrupt_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    from experiments import models_cli
+    (tmp_path / "afile").write_text("")
+    assert main(["train", "perception", "--out", str(tmp_path / "afile"), "--data-dir", str(tmp_path / "data")]) == 2
+    assert f"--out {tmp_path / 'afile'}: " in capsys.readouterr().err, "named, before any work"
+    assert not (tmp_path / "data").exists()
+
+    def cut_off(args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(models_cli, "cmd_generate", cut_off)
+    assert main(["generate", "control", "--data-dir", str(tmp_path / "data")]) == 130
+    assert "interrupted; run the same command again to resume" in capsys.readouterr().err
 
 
 def test_an_unknown_dagger_driver_leaves_nothing_that_refuses_the_corrected_command(tmp_path, capsys):
