@@ -48,7 +48,9 @@ def _check(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from companion import daemon
 
-    return daemon.run(_config(args))
+    config = _config(args)
+    model = daemon.preflight(config)    # weights or fitted files missing: the mission's fault, exit 2 as check
+    return daemon.run(config, model)    # (systemd's RestartPreventExitStatus=2: no restart can fix it)
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -89,18 +89,22 @@ class FrameStats:
     processed: int = 0
     first_seq: int | None = None
     last_seq: int | None = None
+    earlier: int = 0                    # frames in the ranges of earlier streams (a bridge restarted from 0)
 
     def seen(self, seq: int) -> None:
         self.processed += 1
+        if self.last_seq is not None and seq < self.last_seq:     # a new stream: its range counts on its own
+            self.earlier += self.last_seq - self.first_seq + 1
+            self.first_seq = None
         self.first_seq = seq if self.first_seq is None else self.first_seq
         self.last_seq = seq
 
     @property
     def dropped(self) -> int:
-        """Frames in the seen range that were never processed (overwritten or lost on the way)."""
+        """Frames in the seen ranges that were never processed (overwritten or lost on the way)."""
         if self.first_seq is None:
             return 0
-        return self.last_seq - self.first_seq + 1 - self.processed
+        return self.earlier + self.last_seq - self.first_seq + 1 - self.processed
 
 
 class Bus:
@@ -291,6 +295,7 @@ class Daemon:
         cfg = self.config
         if self.model is None:
             self.model = load_navigation_model(cfg)
+        if hasattr(self.model, "describe"):                 # test stand-ins have none
             self.out(f"model {self.model.describe()}")
         try:
             framework = cfg.framework()         # before arming: a missing fitted file stops us on the ground
@@ -313,6 +318,8 @@ class Daemon:
                                   cfg.logging.jpeg_quality, on_error=self._log_failed,
                                   dependability=cfg.dependability.enabled)
             in_air = self.link.vehicle_in_air()
+            if not in_air:
+                self._wait_for_camera(cfg.link.health_timeout_s)
             self._pet_watchdog()
             self._commanded = True
             if in_air:
@@ -339,6 +346,19 @@ class Daemon:
         self._fly()
         self._end()
         return 0
+
+    def _wait_for_camera(self, timeout_s: float) -> None:
+        """Before arming: a camera frame, without taking it (the pilot's first); DaemonError when none comes, so the
+        vehicle never takes off on a feed that is not there (it armed, climbed and hovered, silent)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.bus.feed.wait(min(1.0, deadline - time.monotonic())):     # in slices: systemd's watchdog
+            self._pet_watchdog()
+            if time.monotonic() >= deadline:
+                c = self.config.camera_feed
+                where = ", ".join(c.connect or c.listen) or "Zenoh's scouting"
+                raise DaemonError(f"no camera frame on {c.key} (via {where}) within {timeout_s:g} s ([link] "
+                                  "health_timeout_s): not arming; is the bridge publishing there ([zenoh] listen, "
+                                  "[camera_feed] connect)?")
 
     def _landing_mode(self) -> str | None:
         """The vehicle's flight mode when it is landing or returning (a failsafe or a mission end), None when it
@@ -431,7 +451,7 @@ class Daemon:
         self.stats.seen(header.seq)
         self._stamp_ns = self._frame_ns = header.stamp_ns
         try:
-            step = self.pilot.frame(image, t, tel.altitude_m, tel.connected, tel.flight_mode)
+            step = self.pilot.frame(image, t, tel.altitude_m, tel.connected, tel.flight_mode, tel.armed)
         except PilotError as e:
             raise DaemonError(str(e)) from None
         self._apply(step)
@@ -562,7 +582,7 @@ class Daemon:
                 return
             (self.link.land if action == "land" else self.link.return_to_launch)()
         except LinkError as e:
-            self.event(f"{action} failed: {e}", "ERROR")
+            self.event(str(e), "ERROR")           # names the step
             return
         self._wait_landed()
 
@@ -577,7 +597,7 @@ class Daemon:
             self.link.stop_offboard()
             self.event("offboard stopped (Hold)")
         except LinkError as e:
-            self.event(f"offboard stop failed: {e}", "ERROR")
+            self.event(str(e), "ERROR")        # names the step
         self.offboard = False
 
     def _beat(self) -> None:
@@ -613,7 +633,7 @@ class Daemon:
             self.link.stop_offboard()
             self._deadline_held = True
         except LinkError as e:
-            self.event(f"offboard stop failed: {e}", "ERROR")
+            self.event(str(e), "ERROR")        # names the step
 
     def _wait_landed(self) -> None:
         """Ack frames (no setpoint) until the vehicle is on the ground, bounded in sim and wall time."""

@@ -17,7 +17,8 @@ Phases:
   (companion/dependability/) the behaviour tree may replace the decision: UNCERTAIN while it hovers or searches,
   and its failsafe ends the mission (reason "safe_stop"); the gating's uncertain rule still applies.
 - HELD: offboard was stopped (the camera was lost and its failsafe is Hold, or the vehicle left offboard during
-  a link loss); the next frame restarts offboard without waiting for the take-off.
+  a link loss); the next frame restarts offboard without waiting for the take-off, unless telemetry says the
+  vehicle is disarmed (it landed, or its autopilot restarted): then the mission ends (reason "disarmed").
 - ENDED: the mission is over; ``Step.end`` said why and what to do (hold, land, return, or "none" when the
   vehicle left OFFBOARD by itself while the link stayed up: a PX4 failsafe or an operator has it, and the
   companion does not take it back).
@@ -95,7 +96,7 @@ class PilotRules:
 @dataclass(frozen=True)
 class End:
     reason: str       # "uncertain" | "safe_stop" | "max_duration" | "max_gates" | "referee" | "camera_lost" |
-    #                   "left_offboard"
+    #                   "left_offboard" | "disarmed"
     action: str       # one of END_ACTIONS, or "none": the vehicle is not ours to command any more
     text: str
 
@@ -175,9 +176,10 @@ class MissionPilot:
 
     # -- a frame ------------------------------------------------------------------------------------
     def frame(self, image: np.ndarray, t: float, altitude_m: float | None, connected: bool = True,
-              flight_mode: str | None = None) -> Step:
+              flight_mode: str | None = None, armed: bool | None = None) -> Step:
         """Decide on one frame stamped ``t`` (sim s); altitude above home from telemetry (None: unknown);
-        ``connected`` / ``flight_mode``: the link to the vehicle, to notice that it left offboard meanwhile."""
+        ``connected`` / ``flight_mode``: the link to the vehicle, to notice that it left offboard meanwhile;
+        ``armed`` (None: unknown): offboard is never restarted on a disarmed vehicle."""
         if self._t_last is not None and t + self._t_shift < self._t_last:
             self._t_shift = self._t_last - t       # a restarted stream counts from 0 again: time goes on from here
         t = self._t_last = t + self._t_shift       # so every timer (uncertain, duration, framework) keeps running
@@ -194,6 +196,12 @@ class MissionPilot:
             self.phase = Phase.ENDED
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (left.text, "ERROR")),
                         left)
+        if self.phase is Phase.HELD and armed is False:
+            self.phase = Phase.ENDED
+            text = ("the vehicle is disarmed (it landed, or its autopilot restarted): not restarting offboard; "
+                    "the mission ends")
+            return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (text, "ERROR")),
+                        End("disarmed", "none", text))
         if self.phase in (Phase.TAKEOFF, Phase.HELD):
             if not self._takeoff_done(t, alt):
                 decision = Decision(HOVER.copy(), "hold", ("take-off phase: no setpoint sent",))

@@ -8,9 +8,11 @@ it arms or takes off. Telemetry arrives by subscription into one snapshot, so re
 from __future__ import annotations
 
 import atexit
+import errno
 import logging
 import math
 import os
+import socket
 import threading
 import time
 import weakref
@@ -32,14 +34,29 @@ _live_links: "weakref.WeakSet[VehicleLink]" = weakref.WeakSet()
 _LOG_LEVELS = {LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
 
 
+REPEAT_S = 60.0                       # a MAVSDK line said again within this long is counted, not printed
+_said: dict[str, tuple[float, int]] = {}  # line -> (when printed, times repeated since)
+
+
 def _mavsdk_log(level: LogLevel, message: str, file: str | None, line: int) -> bool:
     """MAVSDK's log lines through ours: its debug lines (among them the autopilot's status texts, which the
     daemon reports itself) dropped, the rest as this module's log records, shown at the process's logging level
     (the daemon's: warnings and errors): no colour codes, and whole lines (its own writes interleaved with ours
-    mid-line on a shared console)."""
-    if level in _LOG_LEVELS:
-        log.log(_LOG_LEVELS[level], "MAVSDK: %s", message)
-    return True                       # handled: MAVSDK prints nothing itself
+    mid-line on a shared console). A line repeated (MAVSDK says "Sending message failed" at every resend while the
+    autopilot is gone) is printed once per REPEAT_S with how often it came."""
+    if level not in _LOG_LEVELS:
+        return True                   # handled: MAVSDK prints nothing itself
+    now = time.monotonic()
+    printed, repeats = _said.get(message, (-math.inf, 0))
+    if now - printed < REPEAT_S:
+        _said[message] = (printed, repeats + 1)
+        return True
+    if len(_said) > 256:              # lines with changing numbers in them: a bound, not a history
+        _said.clear()
+    _said[message] = (now, 0)
+    again = f" (and {repeats} times more in the last {REPEAT_S:g} s)" if repeats else ""
+    log.log(_LOG_LEVELS[level], "MAVSDK: %s%s", message, again)
+    return True
 
 
 _log_routed = False
@@ -116,6 +133,8 @@ class VehicleLink:
         """Listen on the URL and wait for an autopilot, retrying until timeout_s; LinkError after that."""
         if self._system is not None:
             return
+        if taken := _port_taken(self.url):
+            raise LinkError(taken)
         _route_mavsdk_log()
         self._config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(self._config)
@@ -325,6 +344,24 @@ class VehicleLink:
         if self._system is None:
             raise LinkError("not connected: call connect() first")
         return self
+
+
+def _port_taken(url: str) -> str:
+    """'' unless ``url`` listens on a UDP port a socket here holds already (MAVSDK binds it shared, so a second
+    companion on the port went unnoticed, and the two fought over one vehicle), else why not to connect."""
+    from companion.config import mavlink_url_parts
+
+    scheme, host, port = mavlink_url_parts(url)
+    if scheme != "udpin" or not port.isdigit():
+        return ""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind((host, int(port)))
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE:
+            return (f"cannot listen on {url}: UDP port {port} is in use here (another companion or MAVSDK program "
+                    "on it would take this vehicle's messages: stop it, or give this one another port)")
+    return ""
 
 
 def _replace(s: TelemetrySnapshot, **kw) -> TelemetrySnapshot:

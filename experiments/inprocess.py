@@ -182,7 +182,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
     world_faults = FlightFaults(faults, track) if faults else None
     fault_events: list[dict] = []
     up, down = DelayLine(), DelayLine()     # MAVLink in each direction, as the bridge's endpoint runs it
-    telemetry: tuple[float | None, str | None] = (None, None)    # altitude and flight mode, as the companion has them
+    telemetry: tuple[float | None, str | None, bool | None] = (None, None, None)   # altitude, flight mode, armed,
+    #                                                                                as the companion has them
     last_frame_t = 0.0                      # stamp of the last frame the companion got
     last_setpoint: list[float] | None = None
     if hasattr(pilot.decide, "bind"):
@@ -263,7 +264,8 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             # the renderer's noise and the model's sampling then stay in step with SITL.
             image = renderer.render(s.pos_ned, s.quat_wxyz)
             got = world_faults.camera_frame(t - t_arm, t, image) if world_faults is not None else (t, image)
-            arrived = down.send(t, (-float(s.pos_ned[2]), MAVSDK_MODES.get(ap.mode, ap.mode.name)), *link(t, "down"))
+            arrived = down.send(t, (-float(s.pos_ned[2]), MAVSDK_MODES.get(ap.mode, ap.mode.name), ap.armed),
+                                *link(t, "down"))
             telemetry = arrived[-1] if arrived else telemetry
             deliver(up.due(t))
             if got is None:                     # no frame reaches the companion: its camera timers run
@@ -288,7 +290,7 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
             last_frame_t = stamp
             if frame_filter is not None:
                 image = frame_filter(image, t - t_arm)
-            step = pilot.frame(image, stamp, telemetry[0], flight_mode=telemetry[1])
+            step = pilot.frame(image, stamp, telemetry[0], flight_mode=telemetry[1], armed=telemetry[2])
             react(t, step)
             if on_frame is not None:
                 on_frame(t - t_arm, s, step)

@@ -103,3 +103,14 @@ def test_the_true_pose_is_logged_on_the_frame_it_was_taken_at():
     assert logged[-1] == ([3.0, 0.0, 0.0], (3, 0.3))
     d._log_truth(4, 0.4, 400)              # the same pose again: not logged twice
     assert len(logged) == 2
+
+
+def test_dropped_frames_count_each_stream_of_a_restarted_bridge_on_its_own():
+    """A bridge restarted mid-flight counts its frames from 0 again: 'dropped -357' was printed."""
+    stats = daemon.FrameStats()
+    for seq in (0, 1, 3, 4, 600, 601):                    # the first bridge: 596 frames never seen
+        stats.seen(seq)
+    for seq in (0, 1, 2, 5):                              # the restarted one: 2
+        stats.seen(seq)
+    assert stats.dropped == 596 + 2
+    assert daemon.FrameStats().dropped == 0

@@ -185,3 +185,27 @@ def test_a_flight_that_fails_says_why_in_its_flight_log(tmp_path, monkeypatch):
     assert "error: unexpected RuntimeError: a bug mid-flight" in texts, texts
     assert "Traceback" in "\n".join(out)
     assert [k for k, text in statuses if "a bug mid-flight" in text] == ["error"], statuses
+
+
+class OnTheGround(FakeLink):
+    def vehicle_in_air(self, timeout_s=3.0):
+        return False
+
+    def telemetry(self):
+        return TelemetrySnapshot(flight_mode="HOLD", armed=False, in_air=False, connected=True)
+
+
+def test_no_camera_frame_no_arming(tmp_path):
+    """A camera feed pointed where no bridge publishes: the daemon armed, took off and hovered, silent. Now it
+    waits for a frame ([link] health_timeout_s) and stops on the ground, naming the key and the endpoint."""
+    p = tmp_path / "m.toml"
+    port = free_port()
+    p.write_text(f"[camera_feed]\nconnect = ['tcp/127.0.0.1:{port}']\n[link]\nhealth_timeout_s = 0.5\n"
+                 "[logging]\nrrd = ''\n")
+    link, out = OnTheGround("HOLD"), []
+    d = daemon.Daemon(load_config(p), model=object(), out=out.append, link_factory=link)
+    assert d.run() == 1
+    assert not {"arm", "takeoff"} & set(link.calls), link.calls
+    text = "\n".join(out)
+    assert (f"no camera frame on sim/f450/camera/front (via tcp/127.0.0.1:{port}) within 0.5 s ([link] "
+            "health_timeout_s): not arming" in text) and "landed" not in text, text

@@ -190,3 +190,25 @@ def test_a_vehicle_leaving_offboard_by_itself_ends_the_mission_without_commandin
     assert q.frame(IMAGE, t + 0.13, 2.5, False, "HOLD").end is None      # link down: nothing to conclude
     back = q.frame(IMAGE, t + 0.2, 2.5, True, "HOLD")
     assert back.end is None and back.command is Command.START_OFFBOARD   # link back: offboard again
+
+
+def test_offboard_is_never_restarted_on_a_disarmed_vehicle():
+    """The autopilot restarted while the link was down (a bridge killed and started again): its vehicle is on the
+    ground, disarmed, and took OFFBOARD (PX4 allows the switch disarmed); the companion started offboard and ran
+    the model on it. Now the mission ends, leaving the vehicle be."""
+    for lose in ("link", "camera"):
+        p = MissionPilot(PilotRules(takeoff_altitude_m=2.5, camera_lost_action="hold"), Script())
+        t = airborne(p)
+        p.frame(IMAGE, t + 0.07, 2.5, True, "OFFBOARD", True)
+        if lose == "link":
+            p.frame(IMAGE, t + 0.13, 2.5, False, "OFFBOARD", True)
+        else:
+            assert p.no_frame(2.5).phase is Phase.HELD
+        back = p.frame(IMAGE, t + 3.0, 0.0, True, "HOLD", False)
+        assert back.command is Command.NONE and back.phase is Phase.ENDED, lose
+        assert back.end.reason == "disarmed" and back.end.action == "none"
+        assert any(level == "ERROR" and "disarmed" in text for text, level in back.events)
+    p = MissionPilot(PilotRules(camera_lost_action="hold"), Script())
+    t = airborne(p)
+    p.no_frame(2.5)
+    assert p.frame(IMAGE, t + 3.0, 2.5, True, "HOLD", True).command is Command.START_OFFBOARD, "armed: resumes"

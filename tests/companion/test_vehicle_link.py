@@ -171,6 +171,29 @@ def test_mavsdk_log_lines_become_our_log_records(caplog):
         (logging.ERROR, "MAVSDK: ERROR text")]
 
 
+def test_a_repeated_mavsdk_line_is_printed_once_a_minute_with_its_count(caplog, monkeypatch):
+    """With the autopilot gone MAVSDK says "Sending message failed" at every resend, about once a second."""
+    import logging
+
+    from mavsdk.logging import LogLevel
+
+    from companion import vehicle_link
+
+    now = [1000.0]
+    monkeypatch.setattr(vehicle_link.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(vehicle_link, "_said", {})
+    with caplog.at_level(logging.WARNING, logger=vehicle_link.__name__):
+        for _ in range(30):
+            vehicle_link._mavsdk_log(LogLevel.WARN, "Sending message failed", "x.cpp", 1)
+            now[0] += 1.0
+        vehicle_link._mavsdk_log(LogLevel.WARN, "another line", "x.cpp", 1)
+        now[0] += 31.0
+        vehicle_link._mavsdk_log(LogLevel.WARN, "Sending message failed", "x.cpp", 1)
+    assert [r.getMessage() for r in caplog.records] == [
+        "MAVSDK: Sending message failed", "MAVSDK: another line",
+        "MAVSDK: Sending message failed (and 29 times more in the last 60 s)"]
+
+
 def test_console_lines_are_single_writes_and_a_closed_console_is_no_error(monkeypatch):
     import io
     import sys
@@ -213,3 +236,18 @@ def test_mavsdk_log_is_routed_once_a_process_and_let_go_at_exit_whatever_happens
     with pytest.raises(RuntimeError):
         vehicle_link._close_live_links()
     assert calls == ["subscribe", "unsubscribe"]
+
+
+def test_a_udp_port_another_program_listens_on_is_refused_before_mavsdk_shares_it():
+    """MAVSDK binds its UDP port shared: a second companion started on the service's port (by hand, while the
+    service runs) took its vehicle's messages and the two fought over the vehicle."""
+    import socket
+
+    from experiments.processes import free_port
+
+    port = free_port(socket.SOCK_DGRAM)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", port))
+        with pytest.raises(vehicle_link.LinkError, match=f"UDP port {port} is in use here"):
+            VehicleLink(f"udpin://127.0.0.1:{port}").connect(timeout_s=1.0)
+    assert vehicle_link._port_taken(f"udpin://127.0.0.1:{port}") == ""

@@ -183,8 +183,8 @@ def test_run_without_weights_says_which_files_are_missing(tmp_path):
                                                "link": {"connect_timeout_s": 1.0}})
     r = subprocess.run([sys.executable, "-m", "companion", "run", "--mission", str(path)], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1
-    assert "no weights in" in r.stdout and "cmvae.pt" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 2, "the mission's fault, as check says: systemd does not restart it (exit 1 was retried)"
+    assert "[model.weights]" in r.stderr and "no weights in" in r.stderr and "cmvae.pt" in r.stderr, r.stderr
 
 
 # -- flights ----------------------------------------------------------------------------------------------
