@@ -33,14 +33,13 @@ from companion.config import CompanionConfig
 from companion.deadline import PipelineDeadline
 from companion.dependability import DependabilityError
 from companion.missionfile import MissionError
-from companion.pilot import Command, End, MissionPilot, Phase, PilotError, Step, model_decider
+from companion.pilot import LANDING_MODES, Command, End, MissionPilot, Phase, PilotError, Step, model_decider
 from models.catalog import missing_weights
 
 log = logging.getLogger(__name__)
 
 LANDING_TIMEOUT_S = 20.0      # sim time to wait for "landed" at the end (frames keep being acked)
 NO_FRAME_WALL_S = 30.0        # wall time without any frame at the end before giving up waiting
-LANDING_MODES = ("LAND", "RETURN_TO_LAUNCH")   # MAVSDK flight modes in which a restarted daemon leaves the vehicle be
 
 Out = Callable[[str], None]
 MODE_WAIT_S = 3.0          # a restarted daemon waits this long for the flight mode of a vehicle in the air

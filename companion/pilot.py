@@ -41,6 +41,8 @@ if TYPE_CHECKING:
 
 OFFBOARD_AFTER_S = 6.0        # sim time from the first frame (take-off command) to the offboard switch
 ALTITUDE_TOLERANCE_M = 0.3    # take-off is done within this of the take-off altitude
+LANDING_MODES = ("LAND", "RETURN_TO_LAUNCH")   # MAVSDK flight modes of a vehicle landing or returning (a failsafe
+#                                                or a mission end): never taken back into offboard
 TAKEOFF_TIMEOUT_S = 20.0      # sim time to reach the take-off altitude
 END_ACTIONS = ("hold", "land", "return")     # what ends a mission: stop offboard and hold, land, RTL
 
@@ -185,13 +187,13 @@ class MissionPilot:
         t = self._t_last = t + self._t_shift       # so every timer (uncertain, duration, framework) keeps running
         if self.t_first is None:
             self.t_first = t
-        events = list(self._check_link(connected, flight_mode))
+        events, left = self._check_link(connected, flight_mode)
         alt = altitude_m if altitude_m is not None and math.isfinite(altitude_m) else None
         decision, prediction = self.decide(image, alt)
         self._hover_sent = False
         if self.phase is Phase.ENDED:
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, tuple(events))
-        left = self._left_offboard(connected, flight_mode)
+        left = left or self._left_offboard(connected, flight_mode)
         if left is not None:
             self.phase = Phase.ENDED
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (left.text, "ERROR")),
@@ -284,18 +286,22 @@ class MissionPilot:
             return End("max_gates", r.mission_end_action, f"max_gates {r.max_gates} reached")
         return None
 
-    def _check_link(self, connected: bool, flight_mode: str | None) -> list[tuple[str, str]]:
-        """After a link loss the vehicle may have left offboard (its failsafe): take it back once it is back."""
+    def _check_link(self, connected: bool, flight_mode: str | None) -> tuple[list[tuple[str, str]], End | None]:
+        """After a link loss the vehicle may have left offboard (its failsafe): take it back once it is back, unless
+        it is landing or returning (as a restarted daemon leaves it): then the mission ends."""
         if not connected:
             self._link_was_up = False
-            return []
+            return [], None
         if self._link_was_up:
-            return []
+            return [], None
         self._link_was_up = True
-        if self.offboard and flight_mode is not None and flight_mode != "OFFBOARD":
-            self.phase, self._why_offboard = Phase.HELD, "link back"
-            return [(f"link back with the vehicle in {flight_mode}: restarting offboard", "WARN")]
-        return []
+        if not self.offboard or flight_mode is None or flight_mode == "OFFBOARD":
+            return [], None
+        if flight_mode in LANDING_MODES:
+            return [], End("left_offboard", "none", f"link back with the vehicle in {flight_mode} (its failsafe): "
+                                                    "not taking it back; the mission ends")
+        self.phase, self._why_offboard = Phase.HELD, "link back"
+        return [(f"link back with the vehicle in {flight_mode}: restarting offboard", "WARN")], None
 
     def _left_offboard(self, connected: bool, flight_mode: str | None) -> End | None:
         """The vehicle left OFFBOARD by itself while the link stayed up (a PX4 failsafe, an operator taking

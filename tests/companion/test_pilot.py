@@ -192,6 +192,18 @@ def test_a_vehicle_leaving_offboard_by_itself_ends_the_mission_without_commandin
     assert back.end is None and back.command is Command.START_OFFBOARD   # link back: offboard again
 
 
+def test_a_vehicle_landing_or_returning_when_the_link_comes_back_is_not_taken_back():
+    """PX4's failsafe during the link loss landed or returned it: as a restarted daemon, leave it be."""
+    for mode in ("LAND", "RETURN_TO_LAUNCH"):
+        p = MissionPilot(PilotRules(takeoff_altitude_m=2.5), Script())
+        t = airborne(p)
+        p.frame(IMAGE, t + 0.07, 2.5, True, "OFFBOARD", True)
+        p.frame(IMAGE, t + 0.13, 2.5, False, "OFFBOARD", True)
+        back = p.frame(IMAGE, t + 0.2, 2.0, True, mode, True)
+        assert back.command is Command.NONE and back.phase is Phase.ENDED, mode
+        assert back.end.reason == "left_offboard" and back.end.action == "none" and mode in back.end.text
+
+
 def test_offboard_is_never_restarted_on_a_disarmed_vehicle():
     """The autopilot restarted while the link was down (a bridge killed and started again): its vehicle is on the
     ground, disarmed, and took OFFBOARD (PX4 allows the switch disarmed); the companion started offboard and ran
