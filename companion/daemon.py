@@ -231,7 +231,7 @@ class Daemon:
     def event(self, text: str, level: str = "INFO", kind: str = "event") -> None:
         """Print now; into the flight log from the loop's thread (Rerun's frame time is per thread); a WARN or
         ERROR also on the status topic (as `kind`), where a campaign sees what noticed a fault."""
-        self.out(text)
+        self.out(notify.leveled(text, level))
         with self._plock:
             self._pending.append((text, level))
         if level in ("WARN", "ERROR") and self.bus is not None:

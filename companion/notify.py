@@ -15,11 +15,48 @@ from typing import Callable
 log = logging.getLogger(__name__)
 
 
+SYSLOG_PRIORITY = {"ERROR": 3, "WARN": 4, "WARNING": 4}     # journald's "<N>" line prefixes; other lines: info
+
+
+def to_journal() -> bool:
+    """Whether stdout is the journal's stream (systemd sets $JOURNAL_STREAM to its device:inode)."""
+    dev, _, inode = os.environ.get("JOURNAL_STREAM", "").partition(":")
+    try:
+        st = os.fstat(sys.stdout.fileno())
+        return (st.st_dev, st.st_ino) == (int(dev), int(inode))
+    except (OSError, ValueError, AttributeError):     # not set, not numbers, no stdout
+        return False
+
+
+def leveled(text: str, level: str) -> str:
+    """``text`` as a console line of ``level``: under the journal with its priority prefix (so `journalctl -p
+    warning` shows the WARN and ERROR events), elsewhere as it is."""
+    priority = SYSLOG_PRIORITY.get(level)
+    return f"<{priority}>{text}" if priority is not None and to_journal() else text
+
+
+class _Priority(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.priority = f"<{SYSLOG_PRIORITY.get(record.levelname, 6)}>"
+        return True
+
+
 def console(prefix: str) -> Callable[[str], None]:
     """Print "prefix: text" lines, each in one write (print()'s separate newline let two threads' lines merge),
-    and log records the same way."""
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format=f"{prefix}: %(name)s: %(message)s")
-    return lambda text: print(f"{prefix}: {text}\n", end="", flush=True)
+    and log records the same way; a line of ``leveled`` keeps its priority prefix first, as journald reads it."""
+    journal = to_journal()
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format=("%(priority)s" if journal else "") + f"{prefix}: %(name)s: %(message)s")
+    if journal:
+        for handler in logging.getLogger().handlers:
+            handler.addFilter(_Priority())
+
+    def write(text: str) -> None:
+        priority = ""
+        if text.startswith("<") and text[2:3] == ">" and text[1:2].isdigit():
+            priority, text = text[:3], text[3:]
+        print(f"{priority}{prefix}: {text}\n", end="", flush=True)
+    return write
 
 
 def passenger(out: Callable[[str], None]) -> Callable[[str], None]:

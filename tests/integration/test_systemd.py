@@ -131,6 +131,7 @@ def test_units_are_hardened_and_keep_bad_missions_from_a_restart_loop(name):
         assert svc.get(k) == v, f"{name}: {k} should be {v!r}"
     text = (UNITS / name).read_text()
     assert "SystemCallFilter=@system-service" in text and "SystemCallFilter=~@privileged @resources" in text
+    assert f"Environment=HOME=%S/{svc['StateDirectory']}\n" in text, "a writable home: the state directory"
 
 
 def test_restart_prevent_status_is_the_exit_code_for_a_bad_mission(tmp_path):
@@ -157,3 +158,26 @@ def test_exposure_level_at_most_1_3(name):
         pytest.skip(f"this systemd-analyze cannot analyse unit files offline: {r.stderr.strip()[:200]}")
     assert m, r.stdout + r.stderr
     assert float(m.group(1)) <= 1.3, r.stdout
+
+
+def test_under_the_journal_warn_and_error_lines_carry_their_priority(tmp_path):
+    """journald reads a "<N>" line prefix as the line's priority: `journalctl -p warning` showed nothing, as
+    every line was info. Only when stdout is the journal's stream ($JOURNAL_STREAM): a console stays plain."""
+    import sys
+
+    script = ("import logging; from companion import notify\n"
+              "out = notify.console('companion')\n"
+              "out(notify.leveled('camera lost -> hold', 'ERROR')); out(notify.leveled('camera stale', 'WARN'))\n"
+              "out(notify.leveled('take-off done', 'INFO')); out('vehicle healthy')\n"
+              "logging.getLogger('companion.vehicle_link').warning('MAVSDK: Sending message failed')\n")
+    for journal in (True, False):
+        stdout, stderr = tmp_path / f"out{journal}", tmp_path / f"err{journal}"
+        with open(stdout, "w") as o, open(stderr, "w") as e:
+            st = os.fstat(o.fileno())
+            env = {**os.environ, "JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}" if journal else ""}
+            subprocess.run([sys.executable, "-c", script], stdout=o, stderr=e, env=env, cwd=UNITS.parent,
+                           check=True, timeout=60)
+        want = [("<3>", "camera lost -> hold"), ("<4>", "camera stale"), ("", "take-off done"), ("", "vehicle healthy")]
+        assert stdout.read_text().splitlines() == [f"{pre * journal}companion: {text}" for pre, text in want]
+        logged = "companion: companion.vehicle_link: MAVSDK: Sending message failed\n"
+        assert stderr.read_text() == "<4>" * journal + logged
