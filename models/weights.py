@@ -35,9 +35,21 @@ def sha256(path: str | Path) -> str:
 
 
 def hardware() -> dict:
+    """Where a card's figures were made: the CPU by name, as results here depend on its kernels."""
     return {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-            "python": platform.python_version()}
+            "cpu_model": cpu_model(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__, "python": platform.python_version()}
+
+
+def cpu_model() -> str:
+    """The CPU's name from /proc/cpuinfo ('' where there is none)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return ""
 
 
 def folder_digest(folder: str | Path) -> dict[str, str]:

@@ -3,6 +3,7 @@ import csv
 import json
 import math
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,6 +64,8 @@ def test_control_nll_goes_down_and_cards_are_complete(trained):
     assert card["kind"] == "ensemble" and card["config"]["members"] == 5 and card["seed"] == 1
     for key in ("sha256", "hardware", "training_time_s", "epochs", "validation", "data", "split"):
         assert key in card and key in pcard
+    if Path("/proc/cpuinfo").is_file():             # the CPU by name, not only "x86_64"
+        assert card["hardware"]["cpu_model"] and card["hardware"]["cpu_model"] != card["hardware"]["machine"]
     ck = train._Checkpoint(root / "ck" / "control.ckpt", None)
     import torch
     hist = torch.load(ck.path, weights_only=False)["history"]
