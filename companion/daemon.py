@@ -230,8 +230,11 @@ class Daemon:
     # -- reporting ---------------------------------------------------------------------------------------
     def event(self, text: str, level: str = "INFO", kind: str = "event") -> None:
         """Print now; into the flight log from the loop's thread (Rerun's frame time is per thread); a WARN or
-        ERROR also on the status topic (as `kind`), where a campaign sees what noticed a fault."""
+        ERROR also on the status topic (as `kind`), where a campaign sees what noticed a fault; an ERROR also as the
+        service's status (`systemctl status` shows the last one)."""
         self.out(notify.leveled(text, level))
+        if level == "ERROR":
+            notify.status(text)
         with self._plock:
             self._pending.append((text, level))
         if level in ("WARN", "ERROR") and self.bus is not None:
@@ -625,9 +628,7 @@ class Daemon:
             self.event(f"pipeline deadline: no decision for {late_s:.2f} s; the vehicle is in {mode}: left as is",
                        "ERROR")
             return
-        text = f"pipeline deadline: no decision for {late_s:.2f} s -> Hold"
-        self.event(text, "ERROR")
-        notify.status(text)
+        self.event(f"pipeline deadline: no decision for {late_s:.2f} s -> Hold", "ERROR")
         try:
             self.link.stop_offboard()
             self._deadline_held = True

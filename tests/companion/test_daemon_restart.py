@@ -209,3 +209,13 @@ def test_no_camera_frame_no_arming(tmp_path):
     text = "\n".join(out)
     assert (f"no camera frame on sim/f450/camera/front (via tcp/127.0.0.1:{port}) within 0.5 s ([link] "
             "health_timeout_s): not arming" in text) and "landed" not in text, text
+
+
+def test_an_error_event_is_the_services_status(config, monkeypatch):
+    """systemctl status showed "connected ..., healthy" while the camera was lost and the vehicle held."""
+    said = []
+    monkeypatch.setattr(daemon.notify, "status", said.append)
+    d = daemon.Daemon(config, model=object(), out=lambda text: None)
+    d.event("camera stale: no valid frame for 0.50 s -> hover", "WARN")
+    d.event("camera lost: no valid frame for 2.0 s -> hold", "ERROR")
+    assert said == ["camera lost: no valid frame for 2.0 s -> hold"]
