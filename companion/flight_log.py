@@ -385,7 +385,7 @@ class FlightLog:
                 line = f"{behaviour}, risk {total:.2f}: {text}"
             self._log(ENTITIES["dependability"], rr.TextLog(line, level=level))
 
-    def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool,
+    def log_telemetry(self, position_ned, attitude_deg, mode: str, armed: bool | None,
                       battery: tuple[float, float] | None = None) -> None:
         """Position and attitude as series, mode/armed as text on change, the vehicle's pose, the path so far;
         ``battery`` (volts, remaining %; NaN until the autopilot sent it) as two series of the battery plot."""
@@ -406,7 +406,8 @@ class FlightLog:
         if bat is not None:
             self._column(ENTITIES["battery_v"], "scalars", bat[:1])
             self._column(ENTITIES["battery_pct"], "scalars", bat[1:])
-        status = f"telemetry: mode {mode}, {'armed' if armed else 'disarmed'}"
+        arming = "armed" if armed else "disarmed" if armed is not None else "arming state not known yet"
+        status = f"telemetry: mode {mode}, {arming}"
         if status != self._status:
             self._status = status
             self._log(ENTITIES["status"], rr.TextLog(status, level=rr.TextLogLevel.INFO))

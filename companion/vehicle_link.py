@@ -96,7 +96,7 @@ class TelemetrySnapshot:
     velocity_ned: np.ndarray = field(default_factory=lambda: np.array(NAN3))   # m/s
     attitude_deg: np.ndarray = field(default_factory=lambda: np.array(NAN3))   # roll, pitch, yaw
     flight_mode: str = "UNKNOWN"
-    armed: bool = False
+    armed: bool | None = None       # None until the autopilot has said (a default False read as disarmed)
     in_air: bool = False
     connected: bool = False
     battery_v: float = math.nan     # V, the whole pack (of the battery MAVSDK reported last, with several)

@@ -224,3 +224,5 @@ def test_offboard_is_never_restarted_on_a_disarmed_vehicle():
     t = airborne(p)
     p.no_frame(2.5)
     assert p.frame(IMAGE, t + 3.0, 2.5, True, "HOLD", True).command is Command.START_OFFBOARD, "armed: resumes"
+    resumed = MissionPilot(PilotRules(), Script(), resumed=True)      # a restarted daemon, telemetry not in yet
+    assert resumed.frame(IMAGE, 0.0, 2.5, True, "HOLD", None).command is Command.START_OFFBOARD, "unknown: resumes"
