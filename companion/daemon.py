@@ -297,8 +297,7 @@ class Daemon:
         cfg = self.config
         if self.model is None:
             self.model = load_navigation_model(cfg)
-        if hasattr(self.model, "describe"):                 # test stand-ins have none
-            self.out(f"model {self.model.describe()}")
+        self.out(f"model {self.model.describe()}")
         try:
             framework = cfg.framework()         # before arming: a missing fitted file stops us on the ground
         except DependabilityError as e:
@@ -483,6 +482,7 @@ class Daemon:
         if step.phase is not self._phase:
             self._phase = step.phase
             self.bus.status(self._stamp_ns, "phase", step.phase.value, phase=step.phase.value)
+            notify.status(f"phase {step.phase.value}")           # after an error's status: what it is now
 
     def _start_offboard(self, setpoint: list[float]) -> None:
         from companion.vehicle_link import LinkError

@@ -15,7 +15,7 @@ from typing import Callable
 log = logging.getLogger(__name__)
 
 
-SYSLOG_PRIORITY = {"ERROR": 3, "WARN": 4, "WARNING": 4}     # journald's "<N>" line prefixes; other lines: info
+SYSLOG_PRIORITY = {"CRITICAL": 2, "ERROR": 3, "WARN": 4, "WARNING": 4}   # journald's "<N>" prefixes; others: info
 
 
 def to_journal() -> bool:

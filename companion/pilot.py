@@ -17,8 +17,9 @@ Phases:
   (companion/dependability/) the behaviour tree may replace the decision: UNCERTAIN while it hovers or searches,
   and its failsafe ends the mission (reason "safe_stop"); the gating's uncertain rule still applies.
 - HELD: offboard was stopped (the camera was lost and its failsafe is Hold, or the vehicle left offboard during
-  a link loss); the next frame restarts offboard without waiting for the take-off, unless telemetry says the
-  vehicle is disarmed (it landed, or its autopilot restarted): then the mission ends (reason "disarmed").
+  a link loss); the next frame with the link up and the vehicle armed restarts offboard without waiting for the
+  take-off (nothing is sent while either is unknown); a vehicle disarmed (it landed, or its autopilot restarted)
+  or landing or returning is not ours any more: the mission ends (reason "disarmed" or "left_offboard").
 - ENDED: the mission is over; ``Step.end`` said why and what to do (hold, land, return, or "none" when the
   vehicle left OFFBOARD by itself while the link stayed up: a PX4 failsafe or an operator has it, and the
   companion does not take it back).
@@ -187,23 +188,20 @@ class MissionPilot:
         t = self._t_last = t + self._t_shift       # so every timer (uncertain, duration, framework) keeps running
         if self.t_first is None:
             self.t_first = t
-        events, left = self._check_link(connected, flight_mode)
+        events = self._check_link(connected, flight_mode)
         alt = altitude_m if altitude_m is not None and math.isfinite(altitude_m) else None
         decision, prediction = self.decide(image, alt)
         self._hover_sent = False
         if self.phase is Phase.ENDED:
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, tuple(events))
-        left = left or self._left_offboard(connected, flight_mode)
+        left = self._left_offboard(connected, flight_mode) or self._not_ours(armed, flight_mode)
         if left is not None:
             self.phase = Phase.ENDED
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (left.text, "ERROR")),
                         left)
-        if self.phase is Phase.HELD and armed is False:
-            self.phase = Phase.ENDED
-            text = ("the vehicle is disarmed (it landed, or its autopilot restarted): not restarting offboard; "
-                    "the mission ends")
-            return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (text, "ERROR")),
-                        End("disarmed", "none", text))
+        if self.phase is Phase.HELD and not (connected and armed):     # None: not known yet (a resumed daemon, a
+            held = Decision(HOVER.copy(), "hold", ("held: waiting for the link and the vehicle's arming state",))
+            return Step(self.phase, held, Command.NONE, None, prediction, tuple(events))   # link just back)
         if self.phase in (Phase.TAKEOFF, Phase.HELD):
             if not self._takeoff_done(t, alt):
                 decision = Decision(HOVER.copy(), "hold", ("take-off phase: no setpoint sent",))
@@ -286,22 +284,33 @@ class MissionPilot:
             return End("max_gates", r.mission_end_action, f"max_gates {r.max_gates} reached")
         return None
 
-    def _check_link(self, connected: bool, flight_mode: str | None) -> tuple[list[tuple[str, str]], End | None]:
-        """After a link loss the vehicle may have left offboard (its failsafe): take it back once it is back, unless
-        it is landing or returning (as a restarted daemon leaves it): then the mission ends."""
+    def _check_link(self, connected: bool, flight_mode: str | None) -> list[tuple[str, str]]:
+        """After a link loss the vehicle may have left offboard (its failsafe): held, to be taken back once it is
+        back (``_not_ours`` says when not)."""
         if not connected:
             self._link_was_up = False
-            return [], None
+            return []
         if self._link_was_up:
-            return [], None
+            return []
         self._link_was_up = True
-        if not self.offboard or flight_mode is None or flight_mode == "OFFBOARD":
-            return [], None
+        if self.offboard and flight_mode is not None and flight_mode != "OFFBOARD":
+            self.phase, self._why_offboard = Phase.HELD, "link back"
+            return [(f"link back with the vehicle in {flight_mode}", "WARN")]
+        return []
+
+    def _not_ours(self, armed: bool | None, flight_mode: str | None) -> End | None:
+        """A held vehicle that is not ours to take back into offboard: disarmed (it landed, or its autopilot
+        restarted while the link was down) or landing or returning (a failsafe, an operator), as a restarted daemon
+        leaves one; the mission ends."""
+        if self.phase is not Phase.HELD:
+            return None
+        if armed is False:
+            return End("disarmed", "none", "the vehicle is disarmed (it landed, or its autopilot restarted): not "
+                                           "restarting offboard; the mission ends")
         if flight_mode in LANDING_MODES:
-            return [], End("left_offboard", "none", f"link back with the vehicle in {flight_mode} (its failsafe): "
-                                                    "not taking it back; the mission ends")
-        self.phase, self._why_offboard = Phase.HELD, "link back"
-        return [(f"link back with the vehicle in {flight_mode}: restarting offboard", "WARN")], None
+            return End("left_offboard", "none", f"the vehicle is in {flight_mode} (a failsafe or an operator): not "
+                                                "taking it back; the mission ends")
+        return None
 
     def _left_offboard(self, connected: bool, flight_mode: str | None) -> End | None:
         """The vehicle left OFFBOARD by itself while the link stayed up (a PX4 failsafe, an operator taking

@@ -54,7 +54,7 @@ def _mavsdk_log(level: LogLevel, message: str, file: str | None, line: int) -> b
     if len(_said) > 256:              # lines with changing numbers in them: a bound, not a history
         _said.clear()
     _said[message] = (now, 0)
-    again = f" (and {repeats} times more in the last {REPEAT_S:g} s)" if repeats else ""
+    again = f" (and {repeats} times more since it was last printed)" if repeats else ""
     log.log(_LOG_LEVELS[level], "MAVSDK: %s%s", message, again)
     return True
 
@@ -205,7 +205,8 @@ class VehicleLink:
     def _on_connected(self, ok: bool) -> None:
         with self._lock:
             was = self._snap.connected
-            self._snap = _replace(self._snap, connected=bool(ok))
+            armed = self._snap.armed if ok else None      # not known while the link is down, nor once back until said
+            self._snap = _replace(self._snap, connected=bool(ok), armed=armed)
         if was and not ok:
             self.link_losses += 1
             self._on_event("link lost: no heartbeat from the autopilot")

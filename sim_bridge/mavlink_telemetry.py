@@ -41,20 +41,23 @@ class Telemetry:
 
     def sys_status(self, _state) -> mavlink.MAVLink_message:
         health = SENSORS | (0 if self.autopilot.prearm_failures else PREARM)
-        b = self.autopilot.battery
+        mv, pct = self._battery()
         # voltage mV, current cA (-1: not measured), remaining %
-        return self._mav.sys_status_encode(SENSORS | PREARM, SENSORS | PREARM, health, 0,
-                                           _clip_int(b.voltage_v * 1000.0, 0, 65534), -1,
-                                           _clip_int(b.remaining * 100.0, 0, 100), 0, 0, 0, 0, 0, 0)
+        return self._mav.sys_status_encode(SENSORS | PREARM, SENSORS | PREARM, health, 0, mv, -1, pct,
+                                           0, 0, 0, 0, 0, 0)
 
     def battery_status(self, _state) -> mavlink.MAVLink_message:
         """BATTERY_STATUS of battery 0 as PX4 sends it: the cells' voltage in the first of ten cell fields (the rest
         UINT16_MAX), current and consumption not measured."""
-        b = self.autopilot.battery
-        volts = [_clip_int(b.voltage_v * 1000.0, 0, 65534)] + [65535] * 9
+        mv, pct = self._battery()
         return self._mav.battery_status_encode(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO,
-                                               32767, volts, -1, -1, -1, _clip_int(b.remaining * 100.0, 0, 100),
+                                               32767, [mv] + [65535] * 9, -1, -1, -1, pct,
                                                0, mavlink.MAV_BATTERY_CHARGE_STATE_OK)
+
+    def _battery(self) -> tuple[int, int]:
+        """(pack voltage in mV, below UINT16_MAX which means "not sent"; remaining in whole percent)."""
+        b = self.autopilot.battery
+        return _clip_int(b.voltage_v * 1000.0, 0, 65534), _clip_int(b.remaining * 100.0, 0, 100)
 
     @staticmethod
     def boot_ms(state) -> int:

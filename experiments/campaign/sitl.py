@@ -35,8 +35,8 @@ SITL_LOCKSTEP_TIMEOUT_S = 10.0    # wall s per ack: generous, since a timeout st
 SITL_START_TIMEOUT_S = 60.0       # wall s for the bridge to be ready and the companion to take off
 SETTLE_S = 0.3                    # wall s for the last pose and ack to reach the recorder once decided
 REFEREE_ENDS = ("referee", "max_gates")   # companion mission ends that the referee's summary decides
-PILOT_ENDS = ("uncertain", "safe_stop", "camera_lost", "left_offboard")   # companion.pilot End reasons that
-#                                                                            end a trial early
+# companion.pilot End reasons that end a trial early
+PILOT_ENDS = ("uncertain", "safe_stop", "camera_lost", "left_offboard", "disarmed")
 
 
 def sitl_workdir(cfg: CampaignConfig, model: str, level: int, seed: int, trial: int) -> Path:

@@ -11,6 +11,11 @@ from companion.vehicle_link import TelemetrySnapshot
 from experiments.processes import free_port
 
 
+class Model:
+    def describe(self) -> str:                         # no predictions here: these flights never get a frame
+        return "a stand-in"
+
+
 class FakeLink:
     """In the air in `mode`; on the ground after `landed_after` telemetry reads."""
 
@@ -57,7 +62,7 @@ def config(tmp_path):
 @pytest.mark.parametrize("mode", ["LAND", "RETURN_TO_LAUNCH"])
 def test_restart_while_landing_does_not_resume_offboard(config, mode):
     link, out = FakeLink(mode), []
-    d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
+    d = daemon.Daemon(config, model=Model(), out=out.append, link_factory=link)
     assert d.run() == 0, out
     assert not {"arm", "takeoff", "start_offboard", "send_setpoint", "land", "return_to_launch"} & set(link.calls), \
         link.calls
@@ -68,7 +73,7 @@ def test_restart_while_landing_does_not_resume_offboard(config, mode):
 def test_restart_in_the_air_otherwise_still_resumes(config):
     """Not landing (e.g. HOLD after the offboard failsafe): the resumed pilot is built as before."""
     link, out = FakeLink("HOLD"), []
-    d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
+    d = daemon.Daemon(config, model=Model(), out=out.append, link_factory=link)
     d._fly = lambda: setattr(d, "end_reason", "signal")       # no frames here: stop at once
     assert d.run() == 0, out
     assert "vehicle already in the air: not arming, not taking off" in "\n".join(out)
@@ -91,7 +96,7 @@ def test_a_console_that_fails_mid_flight_does_not_skip_the_safe_end(config):
     import signal
 
     handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    d = daemon.Daemon(config, model=object(), out=out, link_factory=link)
+    d = daemon.Daemon(config, model=Model(), out=out, link_factory=link)
     d._fly = fly
     try:
         assert d.run() == 1
@@ -116,10 +121,10 @@ import dataclasses, sys
 sys.path[:0] = [{str(Path(__file__).resolve().parents[2])!r}, {str(Path(__file__).resolve().parent)!r}]
 from companion import daemon
 from companion.config import load_config
-from test_daemon_restart import FakeLink
+from test_daemon_restart import FakeLink, Model
 cfg = load_config({str(config.path)!r})
 cfg = dataclasses.replace(cfg, lockstep=dataclasses.replace(cfg.lockstep, enabled=True, ack_key="bad/"))
-d = daemon.Daemon(cfg, model=object(), out=print, link_factory=FakeLink("HOLD"))
+d = daemon.Daemon(cfg, model=Model(), out=print, link_factory=FakeLink("HOLD"))
 print("rc", d.run())
 """)
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
@@ -132,7 +137,7 @@ def test_restart_in_the_air_with_the_flight_mode_unknown_leaves_the_vehicle_be(c
     landing, did before) nor commands anything; exit 1 (systemd retries)."""
     link, out = FakeLink("UNKNOWN"), []
     link.wait_for = lambda what, timeout_s: arrived
-    d = daemon.Daemon(config, model=object(), out=out.append, link_factory=link)
+    d = daemon.Daemon(config, model=Model(), out=out.append, link_factory=link)
     assert d.run() == 1
     assert link.calls == ["connect", "wait_healthy", "close"], link.calls
     assert "flight mode unknown" in "\n".join(out)
@@ -155,7 +160,7 @@ def test_a_start_that_fails_before_the_vehicle_is_up_leaves_no_flight_log(tmp_pa
     def connect(timeout_s):
         raise LinkError("no heartbeat from udpin://127.0.0.1:14540 within 1 s")
     link.connect = connect
-    d = daemon.Daemon(_logged(tmp_path), model=object(), out=out.append, link_factory=link)
+    d = daemon.Daemon(_logged(tmp_path), model=Model(), out=out.append, link_factory=link)
     assert d.run() == 1
     assert "error: no heartbeat" in "\n".join(out)
     assert not (tmp_path / "logs").exists()
@@ -174,7 +179,7 @@ def test_a_flight_that_fails_says_why_in_its_flight_log(tmp_path, monkeypatch):
             super().status(stamp_ns, kind, text, **fields)
     monkeypatch.setattr(daemon, "Bus", Bus)
     link, out = FakeLink("HOLD"), []
-    d = daemon.Daemon(_logged(tmp_path), model=object(), out=out.append, link_factory=link)
+    d = daemon.Daemon(_logged(tmp_path), model=Model(), out=out.append, link_factory=link)
 
     def fly():
         raise RuntimeError("a bug mid-flight")
@@ -203,7 +208,7 @@ def test_no_camera_frame_no_arming(tmp_path):
     p.write_text(f"[camera_feed]\nconnect = ['tcp/127.0.0.1:{port}']\n[link]\nhealth_timeout_s = 0.5\n"
                  "[logging]\nrrd = ''\n")
     link, out = OnTheGround("HOLD"), []
-    d = daemon.Daemon(load_config(p), model=object(), out=out.append, link_factory=link)
+    d = daemon.Daemon(load_config(p), model=Model(), out=out.append, link_factory=link)
     assert d.run() == 1
     assert not {"arm", "takeoff"} & set(link.calls), link.calls
     text = "\n".join(out)
@@ -215,7 +220,7 @@ def test_an_error_event_is_the_services_status(config, monkeypatch):
     """systemctl status showed "connected ..., healthy" while the camera was lost and the vehicle held."""
     said = []
     monkeypatch.setattr(daemon.notify, "status", said.append)
-    d = daemon.Daemon(config, model=object(), out=lambda text: None)
+    d = daemon.Daemon(config, model=Model(), out=lambda text: None)
     d.event("camera stale: no valid frame for 0.50 s -> hover", "WARN")
     d.event("camera lost: no valid frame for 2.0 s -> hold", "ERROR")
     assert said == ["camera lost: no valid frame for 2.0 s -> hold"]

@@ -125,7 +125,7 @@ def test_camera_stale_hovers_once_then_lost_holds_and_the_next_frame_resumes():
     lost = p.no_frame(2.1)
     assert lost.command is Command.STOP_OFFBOARD and lost.phase is Phase.HELD and lost.end is None
     assert p.no_frame(5.0) is None
-    back = p.frame(IMAGE, t + 3.0, 2.5)
+    back = p.frame(IMAGE, t + 3.0, 2.5, armed=True)
     assert back.command is Command.START_OFFBOARD and back.events[0][0] == "camera back: offboard"
     # with "land" as the camera-lost failsafe the mission ends instead
     p = MissionPilot(PilotRules(camera_lost_action="land"), Script())
@@ -151,13 +151,13 @@ def test_limits_referee_and_link_loss():
     p = MissionPilot(PilotRules(), Script())
     t = airborne(p)
     p.frame(IMAGE, t + 0.1, 2.5, connected=False)
-    back = p.frame(IMAGE, t + 0.2, 2.5, connected=True, flight_mode="HOLD")
+    back = p.frame(IMAGE, t + 0.2, 2.5, connected=True, flight_mode="HOLD", armed=True)
     assert back.command is Command.START_OFFBOARD and back.events[0][1] == "WARN"
 
 
 def test_resumed_in_the_air_goes_straight_to_offboard_and_setpoints_are_finite_float32():
     p = MissionPilot(PilotRules(), Script(Decision(np.array([1e39, 0.1, math.nan, 0.0]), "pass")), resumed=True)
-    s = p.frame(IMAGE, 50.0, math.nan)
+    s = p.frame(IMAGE, 50.0, math.nan, armed=True)
     assert s.command is Command.START_OFFBOARD and s.events[0][0] == "resumed in the air: offboard"
     assert s.setpoint == [0.0] * 4                                   # never a non-finite number to the vehicle
     assert quantise([0.1, 0.2, 0.3, 0.4]) == [float(np.float32(x)) for x in (0.1, 0.2, 0.3, 0.4)]
@@ -188,12 +188,13 @@ def test_a_vehicle_leaving_offboard_by_itself_ends_the_mission_without_commandin
     t = airborne(q)
     q.frame(IMAGE, t + 0.07, 2.5, True, "OFFBOARD")
     assert q.frame(IMAGE, t + 0.13, 2.5, False, "HOLD").end is None      # link down: nothing to conclude
-    back = q.frame(IMAGE, t + 0.2, 2.5, True, "HOLD")
+    back = q.frame(IMAGE, t + 0.2, 2.5, True, "HOLD", True)
     assert back.end is None and back.command is Command.START_OFFBOARD   # link back: offboard again
 
 
-def test_a_vehicle_landing_or_returning_when_the_link_comes_back_is_not_taken_back():
-    """PX4's failsafe during the link loss landed or returned it: as a restarted daemon, leave it be."""
+def test_a_held_vehicle_landing_or_returning_is_not_taken_back():
+    """PX4's failsafe (or an operator) landed or returned it while it was held, after a link or a camera loss: as
+    a restarted daemon, leave it be."""
     for mode in ("LAND", "RETURN_TO_LAUNCH"):
         p = MissionPilot(PilotRules(takeoff_altitude_m=2.5), Script())
         t = airborne(p)
@@ -202,6 +203,10 @@ def test_a_vehicle_landing_or_returning_when_the_link_comes_back_is_not_taken_ba
         back = p.frame(IMAGE, t + 0.2, 2.0, True, mode, True)
         assert back.command is Command.NONE and back.phase is Phase.ENDED, mode
         assert back.end.reason == "left_offboard" and back.end.action == "none" and mode in back.end.text
+        held = MissionPilot(PilotRules(camera_lost_action="hold"), Script())    # held after a camera loss
+        t = airborne(held)
+        held.no_frame(2.5)
+        assert held.frame(IMAGE, t + 3.0, 2.0, True, mode, True).end.reason == "left_offboard", mode
 
 
 def test_offboard_is_never_restarted_on_a_disarmed_vehicle():
@@ -224,5 +229,9 @@ def test_offboard_is_never_restarted_on_a_disarmed_vehicle():
     t = airborne(p)
     p.no_frame(2.5)
     assert p.frame(IMAGE, t + 3.0, 2.5, True, "HOLD", True).command is Command.START_OFFBOARD, "armed: resumes"
-    resumed = MissionPilot(PilotRules(), Script(), resumed=True)      # a restarted daemon, telemetry not in yet
-    assert resumed.frame(IMAGE, 0.0, 2.5, True, "HOLD", None).command is Command.START_OFFBOARD, "unknown: resumes"
+    # not known (a restarted daemon before the autopilot said, a link just back) or the link down: held, nothing sent
+    resumed = MissionPilot(PilotRules(), Script(), resumed=True)
+    waiting = resumed.frame(IMAGE, 0.0, 2.5, True, "HOLD", None)
+    assert waiting.command is Command.NONE and waiting.phase is Phase.HELD and waiting.end is None
+    assert resumed.frame(IMAGE, 0.1, 2.5, False, "HOLD", True).command is Command.NONE, "link down: stale telemetry"
+    assert resumed.frame(IMAGE, 0.2, 2.5, True, "HOLD", True).command is Command.START_OFFBOARD

@@ -191,7 +191,7 @@ def test_a_repeated_mavsdk_line_is_printed_once_a_minute_with_its_count(caplog, 
         vehicle_link._mavsdk_log(LogLevel.WARN, "Sending message failed", "x.cpp", 1)
     assert [r.getMessage() for r in caplog.records] == [
         "MAVSDK: Sending message failed", "MAVSDK: another line",
-        "MAVSDK: Sending message failed (and 29 times more in the last 60 s)"]
+        "MAVSDK: Sending message failed (and 29 times more since it was last printed)"]
 
 
 def test_console_lines_are_single_writes_and_a_closed_console_is_no_error(monkeypatch):

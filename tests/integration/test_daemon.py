@@ -325,6 +325,9 @@ class StallingModel:
             time.sleep(self.stall_s)
         return self.model.predict(image)
 
+    def describe(self) -> str:
+        return f"{self.model.describe()}, stalling {self.stall_s:g} s at call {self.stall_at}"
+
 
 @pytest.mark.timeout(240)
 def test_a_hung_pipeline_hovers_within_the_deadline_then_holds_and_resumes(tmp_path, start_bridge):
