@@ -182,7 +182,7 @@ class MissionPilot:
               flight_mode: str | None = None, armed: bool | None = None) -> Step:
         """Decide on one frame stamped ``t`` (sim s); altitude above home from telemetry (None: unknown);
         ``connected`` / ``flight_mode``: the link to the vehicle, to notice that it left offboard meanwhile;
-        ``armed`` (None: unknown): offboard is never restarted on a disarmed vehicle."""
+        ``armed`` (None: unknown): a held vehicle gets offboard back only when it is known to be armed."""
         if self._t_last is not None and t + self._t_shift < self._t_last:
             self._t_shift = self._t_last - t       # a restarted stream counts from 0 again: time goes on from here
         t = self._t_last = t + self._t_shift       # so every timer (uncertain, duration, framework) keeps running
@@ -199,9 +199,10 @@ class MissionPilot:
             self.phase = Phase.ENDED
             return Step(Phase.ENDED, decision, Command.NONE, None, prediction, (*events, (left.text, "ERROR")),
                         left)
-        if self.phase is Phase.HELD and not (connected and armed):     # None: not known yet (a resumed daemon, a
+        if self.phase is Phase.HELD and not (connected and armed):
+            # the link down, or the arming state not known yet (a resumed daemon, a link just back): nothing sent
             held = Decision(HOVER.copy(), "hold", ("held: waiting for the link and the vehicle's arming state",))
-            return Step(self.phase, held, Command.NONE, None, prediction, tuple(events))   # link just back)
+            return Step(self.phase, held, Command.NONE, None, prediction, tuple(events))
         if self.phase in (Phase.TAKEOFF, Phase.HELD):
             if not self._takeoff_done(t, alt):
                 decision = Decision(HOVER.copy(), "hold", ("take-off phase: no setpoint sent",))
