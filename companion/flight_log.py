@@ -84,8 +84,8 @@ class FlightLog:
 
     Per frame call set_time(frame, sim_time_s) first, then those that apply in this order: log_image,
     log_prediction, log_decision (its plots use the prediction logged for this frame), log_dependability (when
-    the mission runs the dependability framework), log_telemetry (or log_link_telemetry), log_truth. log_track, log_event and log_text
-    whenever they come (after a set_time; log_news all three at once).
+    the mission runs the dependability framework), log_telemetry (or log_link_telemetry), log_truth. log_track,
+    log_event and log_text whenever they come (after a set_time; log_news all three at once).
     """
 
     def __init__(self, path: str | Path | None, app_id: str, live_url: str | None = None,

@@ -276,7 +276,8 @@ def _cmvae_training_data(data_dir: Path, card: dict) -> tuple[dict | None, str]:
         if not (folder / "meta.json").is_file():
             return None, f"no {folder} (the D_p the cmvae was trained on; `python -m models train perception` makes it)"
         if _data_info(folder) != made_with:
-            return None, f"{folder} is not the D_p the cmvae was trained on (its meta.json differs from the card's data)"
+            return None, (f"{folder} is not the D_p the cmvae was trained on (its meta.json differs from the "
+                          "card's data)")
     loaded = [datasets.load_chunks(folder) for folder, _ in parts]
     d = {k: np.concatenate([x[k] for x in loaded]) for k in ("images", "gate")}
     split = card.get("split", {})
