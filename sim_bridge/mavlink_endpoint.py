@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.faults import DelayLine
 from sim_bridge.mavlink_telemetry import Telemetry
+from sim_bridge.offboard import as_received
 from sim_bridge.setpoints import Frame, OffboardSetpoint, PositionNed, TrajectorySetpoint, VelocityBody, VelocityNed
 
 Log = Callable[[str], None]
@@ -219,6 +220,7 @@ class MavlinkEndpoint:
         # [faults.link]: direction -> (sim s, drop, delay_s), set by the bridge; None: a perfect link
         self.link_faults: Callable[[str], tuple[float, bool, float]] | None = None
         self._up, self._down = DelayLine(), DelayLine()
+        self._heard: tuple | None = None     # under link faults: the last setpoint off the socket (see _hear)
         self._sock = bind_udp((str(bind[0]), int(bind[1])), {int(target[1]), *avoid_ports})
         self.local_port: int = self._sock.getsockname()[1]
         self._writer = _UdpWriter(self)
@@ -300,6 +302,7 @@ class MavlinkEndpoint:
                 handled += self._receive(data, addr)
             else:
                 t, drop, delay = self.link_faults("up")
+                self._hear(data)
                 for d in self._up.send(t, (data, addr), drop, delay):
                     handled += self._receive(*d)
         if self.link_faults is not None:
@@ -311,12 +314,19 @@ class MavlinkEndpoint:
             self._warn("internal", f"mavlink: error sending heartbeat: {type(e).__name__}: {e}")
         return handled
 
-    def link_busy(self) -> bool:
-        """Datagrams to the vehicle are being dropped or held now (a [faults.link] window, or its backlog)."""
-        if self.link_faults is None:
-            return False
-        _, drop, delay = self.link_faults("up")
-        return drop or delay > 0 or len(self._up) > 0
+    def last_setpoint(self) -> tuple[float, float, float, float] | None:
+        """The newest setpoint sent to the vehicle, as ``Autopilot.last_setpoint_body`` gives it; under link
+        faults, as it came off the socket, before the fault dropped or held it."""
+        return self._heard if self.link_faults is not None else self.autopilot.last_setpoint_body()
+
+    def _hear(self, data: bytes) -> None:
+        """Under link faults, note the setpoint a datagram carries (MAVSDK sends each in one of its own) as it
+        comes in: a lockstep frame waits for it, so the fault takes it at the frame's sim time, not at whichever
+        tick the datagram happened to be read (then the flight would depend on the machine's timing)."""
+        msg = one_setpoint(data)
+        setpoint = None if msg is None else setpoint_from_mavlink(msg)[0]
+        if setpoint is not None:
+            self._heard = as_received(setpoint)
 
     def _receive(self, data: bytes, addr) -> int:
         try:

@@ -44,6 +44,16 @@ def _fields(sp) -> tuple | None:
     return None
 
 
+def as_received(sp) -> tuple[float, float, float, float] | None:
+    """(vx, vy, vz, yaw_rate) of a setpoint in its own frame (yaw_rate NaN when unused); None when it carries
+    no velocity: what ``Offboard.last_body`` keeps, and what a lockstep frame compares with its ack's."""
+    fields = _fields(sp)
+    if fields is None or fields[1] is None:
+        return None
+    (vx, vy, vz), rate = fields[1], fields[4]
+    return float(vx), float(vy), float(vz), NAN if rate is None else float(rate)
+
+
 def _vec3(v) -> tuple[float, float, float] | None:
     """Three finite floats, or None."""
     try:
@@ -158,8 +168,7 @@ class Offboard:
         yaw = control.wrap_pi(scalars["yaw"]) if "yaw" in scalars else NAN
         self._sp = ControlSetpoint(pos, vel, acc, yaw, rate)
         self._body = body
-        v_in = vecs.get("velocity")
-        self._raw = None if v_in is None else (v_in[0], v_in[1], v_in[2], scalars.get("yaw_rate", NAN))
+        self._raw = as_received(setpoint)
         self.t_last = t
         return True, "accepted" + (f" ({', '.join(notes)})" if notes else "")
 

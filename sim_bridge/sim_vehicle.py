@@ -324,15 +324,14 @@ class SimVehicle:
                 self._early_step = None
 
     def ack_done(self) -> bool:
-        """Frame acked, and the setpoint the ack names has arrived over MAVLink (unless a link fault drops or
-        holds it: then the ack alone, and the setpoint lands when the fault lets it). In offboard, a new
+        """Frame acked, and the setpoint the ack names has arrived over MAVLink (under a link fault, come off the
+        socket: the fault then drops it or holds it as from this frame's sim time). In offboard, a new
         setpoint over MAVLink (not the one in force at the frame: MAVSDK resends that) is this frame's decision
         and is enough: its ack comes over Zenoh, mostly a little later, and is checked when it does."""
         if self._free_at is not None:
             self._done = time.monotonic() >= self._free_at
         elif self._acked:
-            self._done = (self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
-                          or self.endpoint.link_busy())
+            self._done = self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
         elif self._early and self._early_trusted:
             got = self.autopilot.last_setpoint_body()
             self._done = got is not None and (self._in_force is None or not _same_setpoint(got, self._in_force))
@@ -345,10 +344,10 @@ class SimVehicle:
         if not self._acked:
             return f"{self.tag}no ack"
         return (f"{self.tag}setpoint {self._want_setpoint} not arrived "
-                f"(last {self.autopilot.last_setpoint_body()})")
+                f"(last {self.endpoint.last_setpoint()})")
 
     def _setpoint_arrived(self, want: list) -> bool:
-        got = self.autopilot.last_setpoint_body()
+        got = self.endpoint.last_setpoint()
         return got is not None and _same_setpoint(want, got)
 
     def close(self) -> None:

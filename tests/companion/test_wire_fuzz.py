@@ -273,7 +273,7 @@ def fake_bridge(samples) -> Bridge:
     v.companions, v.companion_seen = 1, True
     v.ack_rejects = wire.Rejects("lockstep: ack", b.log)
     v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0], mode=None, landed=True)
-    v.endpoint = SimpleNamespace(link_busy=lambda: False, link_faults=None)
+    v.endpoint = SimpleNamespace(last_setpoint=lambda: [0.0, 0.0, 0.0, 0.0], link_faults=None)
     v._published, v._frame_period = True, 1 / 15
     v._done, v._early_step, v._early_trusted = False, None, True
     b.vehicles, b.ack_rejects, b._acks = [v], v.ack_rejects, v.acks
