@@ -576,6 +576,9 @@ class Daemon:
             if self.deadline is not None:
                 self.deadline.disarm()
             self.offboard = False
+            tel = self.link.telemetry()
+            if tel.in_air and tel.flight_mode in LANDING_MODES:     # as a restarted daemon: ack frames (the
+                self._wait_landed()                                  # lockstep clock) and log until landed
             return
         try:
             if self.offboard:

@@ -80,6 +80,26 @@ def test_restart_in_the_air_otherwise_still_resumes(config):
     assert d.pilot is not None and "arm" not in link.calls and "takeoff" not in link.calls
 
 
+@pytest.mark.parametrize("mode", ["HOLD", "RETURN_TO_LAUNCH"])
+def test_a_vehicle_that_left_offboard_is_left_be_and_watched_down_when_it_lands(config, mode):
+    """The vehicle left offboard by itself mid-flight (a failsafe, an operator): nothing is commanded; while it
+    lands or returns the daemon acks frames and logs until it is down (a lockstep clock stood still when the
+    daemon left at once: nobody acked the descent), in HOLD it leaves at once."""
+    from companion.pilot import End
+
+    link, out = FakeLink("HOLD", landed_after=8), []
+
+    def fly():
+        d.offboard, link.mode = True, mode
+        d._ending(End("left_offboard", "none", f"vehicle left offboard by itself (now {mode})"))
+
+    d = daemon.Daemon(config, model=Model(), out=out.append, link_factory=link)
+    d._fly = fly
+    assert d.run() == 0, out
+    assert not {"stop_offboard", "land", "return_to_launch"} & set(link.calls), link.calls
+    assert ("landed" in out) == (mode == "RETURN_TO_LAUNCH"), out
+
+
 def test_a_console_that_fails_mid_flight_does_not_skip_the_safe_end(config):
     """stdout gone (a journal stopped, a pipe closed) while offboard: the error is still handled, offboard
     stopped and the links closed (a raising print left the vehicle in offboard and the process hung)."""
