@@ -135,8 +135,8 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     console = notify.passenger(out or notify.console("companion demo"))
     flight_log: DemoLog | None = None
 
-    def say(line: str) -> None:
-        console(line)
+    def say(line: str, level: str = "INFO") -> None:
+        console(notify.leveled(line, level))
         if flight_log is not None:
             flight_log.text(line)
 

@@ -26,6 +26,7 @@ from mavsdk.plugins.action import Action, ActionError
 from mavsdk.plugins.offboard import Offboard, OffboardError, OffboardResult, VelocityBodyYawspeed
 from mavsdk.plugins.telemetry import Telemetry, TelemetryError
 
+_EVENT_LEVELS = {"INFO": logging.INFO, "WARN": logging.WARNING}
 log = logging.getLogger(__name__)
 NAN3 = (math.nan, math.nan, math.nan)
 _live_links: "weakref.WeakSet[VehicleLink]" = weakref.WeakSet()
@@ -112,11 +113,12 @@ class VehicleLink:
     """Call connect() first; every other call needs the autopilot found. telemetry_hz: the position and attitude
     rate asked of the autopilot on connecting (0: its own rates)."""
 
-    def __init__(self, url: str, on_event: Callable[[str], None] | None = None,
+    def __init__(self, url: str, on_event: Callable[[str, str], None] | None = None,
                  telemetry_hz: float = 0.0):
         self.url = url
         self.telemetry_hz = telemetry_hz
-        self._on_event = on_event or (lambda text: log.info("%s", text))
+        # (text, level): "INFO", or "WARN" for what an operator must see (the link lost, a rate refused)
+        self._on_event = on_event or (lambda text, level: log.log(_EVENT_LEVELS[level], "%s", text))
         self._lock = threading.Lock()
         self._snap = TelemetrySnapshot()
         self._seen: set[str] = set()
@@ -156,7 +158,7 @@ class VehicleLink:
                 raise LinkError(f"no autopilot on {self.url} after {timeout_s:.1f} s "
                                 "(is the bridge running and sending to this port?)")
             if tries % 5 == 1:
-                self._on_event(f"waiting for an autopilot on {self.url}")
+                self._on_event(f"waiting for an autopilot on {self.url}", "INFO")
         self._system = system
         self.action = Action(system)
         self.offboard = Offboard(system)
@@ -165,7 +167,7 @@ class VehicleLink:
         self._set_rates()
         with self._lock:
             self._snap = _replace(self._snap, connected=True)
-        self._on_event(f"autopilot found on {self.url} (system {system.get_system_id()})")
+        self._on_event(f"autopilot found on {self.url} (system {system.get_system_id()})", "INFO")
 
     def _subscribe(self) -> None:
         t = self.telemetry_plugin
@@ -192,7 +194,7 @@ class VehicleLink:
                 getattr(self.telemetry_plugin, f"set_rate_{name}")(self.telemetry_hz)
             except TelemetryError as e:
                 self._on_event(f"telemetry: {name} at {self.telemetry_hz:g} Hz refused ({e}); "
-                               "keeping the autopilot's rate")
+                               "keeping the autopilot's rate", "WARN")
 
     def _update(self, what: str, **values) -> None:
         with self._lock:
@@ -200,7 +202,7 @@ class VehicleLink:
             self._snap = _replace(old, updated_s=time.monotonic(), **values)
             self._seen.add(what)
         if what == "flight_mode" and values["flight_mode"] != old.flight_mode:
-            self._on_event(f"flight mode {values['flight_mode']}")
+            self._on_event(f"flight mode {values['flight_mode']}", "INFO")
 
     def _on_connected(self, ok: bool) -> None:
         with self._lock:
@@ -209,9 +211,9 @@ class VehicleLink:
             self._snap = _replace(self._snap, connected=bool(ok), armed=armed)
         if was and not ok:
             self.link_losses += 1
-            self._on_event("link lost: no heartbeat from the autopilot")
+            self._on_event("link lost: no heartbeat from the autopilot", "WARN")
         elif ok and not was:
-            self._on_event("link back")
+            self._on_event("link back", "INFO")
 
     def close(self) -> None:
         """Release MAVSDK. The autopilot's own offboard-loss failsafe takes over if it was flying.
@@ -317,13 +319,13 @@ class VehicleLink:
             self.send_setpoint(setpoint)
             try:
                 self._need().offboard.start()
-                self._on_event("offboard started" + (f" after {i + 1} attempts" if i else ""))
+                self._on_event("offboard started" + (f" after {i + 1} attempts" if i else ""), "INFO")
                 return
             except OffboardError as e:
                 last = e.result
                 if e.result not in (OffboardResult.NO_SETPOINT_SET, OffboardResult.TIMEOUT, OffboardResult.BUSY):
                     break
-                self._on_event(f"offboard start: {e.result.name}, retrying")
+                self._on_event(f"offboard start: {e.result.name}, retrying", "INFO")
                 time.sleep(0.1)
         raise LinkError(f"offboard start failed: {last.name if last is not None else 'unknown'}")
 
@@ -339,7 +341,7 @@ class VehicleLink:
             call(self._need().action)
         except ActionError as e:
             raise LinkError(f"{what} failed: {e.result.name}") from None
-        self._on_event(what)
+        self._on_event(what, "INFO")
 
     def _need(self) -> "VehicleLink":
         if self._system is None:

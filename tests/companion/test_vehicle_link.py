@@ -25,7 +25,7 @@ def bridge(start_bridge):
 
 def test_flight_restart_and_link_loss(bridge):
     events = []
-    link = VehicleLink(bridge.mavsdk_url, on_event=events.append)
+    link = VehicleLink(bridge.mavsdk_url, on_event=lambda text, level: events.append((text, level)))
     link.connect(timeout_s=20)
     link.wait_healthy(timeout_s=20)
     assert link.vehicle_in_air() is False
@@ -48,7 +48,7 @@ def test_flight_restart_and_link_loss(bridge):
 
     # The daemon dies mid-flight; a restarted one must see a flying vehicle (and so not arm or take off).
     link.close()
-    again = VehicleLink(bridge.mavsdk_url, on_event=events.append)
+    again = VehicleLink(bridge.mavsdk_url, on_event=lambda text, level: events.append((text, level)))
     again.connect(timeout_s=20)
     assert again.vehicle_in_air() is True
     assert again.wait_for("armed", 3) and again.telemetry().armed
@@ -61,7 +61,7 @@ def test_flight_restart_and_link_loss(bridge):
 
     assert bridge.stop() == 0                             # the autopilot goes away
     assert wait_until(lambda: not again.telemetry().connected, 8), "link loss not noticed"
-    assert again.link_losses == 1 and "link lost: no heartbeat from the autopilot" in events
+    assert again.link_losses == 1 and ("link lost: no heartbeat from the autopilot", "WARN") in events
     again.close()
 
 
