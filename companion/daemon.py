@@ -120,7 +120,10 @@ class Bus:
         self._events: list[dict] = []
         self.pose: dict | None = None
         self.track: wire.TrackInfo | None = None
-        self.rejects = {k: wire.Rejects(f"{k} message", log.warning) for k in ("referee", "pose", "track")}
+        self.rejects = {k: wire.Rejects(f"{k} message", log.warning)
+                        for k in ("referee", "pose", "track", "no_frame")}
+        # lockstep: called on Zenoh's thread with (seq, stamp_ns) of a frame slot with no frame; None: acked as is
+        self.on_no_frame: Callable[[int, int], None] | None = None
         try:        # a session left open keeps the process from exiting: closed if any declaration fails
             # The companion's config has no camera size: the first frame's size is the flight's, a change a reject.
             self.feed = CameraFeed(self.session, c.key, lock_size=True)
@@ -129,6 +132,9 @@ class Bus:
                           self.session.declare_subscriber(wire.track_key(config.vehicle), self._on_track)]
             self._acks = (self.session.declare_publisher(config.lockstep.ack_key) if config.lockstep.enabled
                           else None)
+            if config.lockstep.enabled:
+                self._subs.append(self.session.declare_subscriber(wire.no_frame_key(config.vehicle),
+                                                                  self._on_no_frame))
             # held from before arming: a lockstep bridge then keeps its clock waiting for our acks
             self._token = (self.session.liveliness().declare_token(wire.lockstep_token_key(config.vehicle))
                            if config.lockstep.enabled else None)
@@ -161,14 +167,29 @@ class Bus:
             except wire.WireError as e:
                 self.rejects["track"].error(e)
 
+    def _on_no_frame(self, sample) -> None:
+        try:
+            seq, stamp_ns = wire.decode_no_frame(sample.payload.to_bytes())
+        except wire.WireError as e:
+            self.rejects["no_frame"].error(e)
+            return
+        handler = self.on_no_frame
+        if handler is not None:
+            handler(seq, stamp_ns)
+        else:
+            self.ack_slot(seq, stamp_ns, None)
+
     def events(self) -> list[dict]:
         with self._lock:
             out, self._events = self._events, []
         return out
 
     def ack(self, header: wire.FrameHeader, setpoint: list[float] | None) -> None:
+        self.ack_slot(header.seq, header.stamp_ns, setpoint)
+
+    def ack_slot(self, seq: int, stamp_ns: int, setpoint: list[float] | None) -> None:
         if self._acks is not None:
-            self._acks.put(wire.encode_ack(header.seq, header.stamp_ns, setpoint))
+            self._acks.put(wire.encode_ack(seq, stamp_ns, setpoint))
 
     def status(self, stamp_ns: int, kind: str, text: str = "", **fields) -> None:
         self._status.put(wire.encode_status(stamp_ns, kind, text, **fields))
@@ -213,6 +234,7 @@ class Daemon:
         self._end_by: End | None = None
         self._stamp_ns = 0                  # sim time of what the companion reports now
         self._frame_ns = 0                  # the last frame's stamp
+        self._last_sent: list[float] | None = None      # the setpoint in force (MAVSDK's offboard stream)
         self._next_watchdog = 0.0
         self._watchdog_s = notify.watchdog_interval_s()
         self._referee_pending: list[dict] = []
@@ -389,7 +411,7 @@ class Daemon:
         period, frames are left to this loop (which takes only the newest) until a turn is quick again; in
         lockstep none can queue, since the bridge's clock waits for each ack."""
         feed = self.bus.feed
-        feed.on_frame = self._on_frame
+        feed.on_frame, self.bus.on_no_frame = self._on_frame, self._on_no_frame
         try:
             while True:
                 feed.wait(0.05)
@@ -397,7 +419,7 @@ class Daemon:
                     if not self._next_turn(from_loop=True):
                         break
         finally:
-            feed.on_frame = None
+            feed.on_frame = self.bus.on_no_frame = None
             with self._turn:               # a frame on Zenoh's thread finishes first
                 pass
         if self.stop_requested:
@@ -416,6 +438,26 @@ class Daemon:
             self._failed = e
         finally:
             self._turn.release()
+
+    def _on_no_frame(self, seq: int, stamp_ns: int) -> None:
+        """Zenoh's thread, lockstep: frame slot ``seq`` had no frame (a dropped-frames fault). The camera timers
+        count the gap on sim time, as the in-process loop does (on wall time the hover fell on one frame or the
+        next by this machine's timing), and the slot is acked with the setpoint that went out, if one did: the
+        pilot's hover, or else the setpoint in force again, as MAVSDK's stream resends it (at 20 Hz of wall time,
+        which in lockstep may not fall in the slot: the autopilot's offboard-loss failsafe would see a gap)."""
+        with self._turn:
+            sent = None
+            try:
+                if self._failed is None and self.pilot is not None and not (self.stop_requested or self.end_reason):
+                    step = self.pilot.no_frame((stamp_ns - self._frame_ns) / 1e9)
+                    if step is not None:
+                        self._stamp_ns = stamp_ns
+                        sent = self._apply(step)
+                    elif self.offboard and self._last_sent is not None and self._send(self._last_sent):
+                        sent = self._last_sent          # MAVSDK resends it at 20 Hz of wall time: here once a slot
+            except Exception as e:             # noqa: BLE001 - the loop raises it
+                self._failed = e
+            self.bus.ack_slot(seq, stamp_ns, sent)
 
     def _next_turn(self, from_loop: bool) -> bool:
         """One turn of the frame loop (the caller holds ``_turn``): the waiting frame, or from the loop its
@@ -439,8 +481,8 @@ class Daemon:
             age = self.bus.feed.seconds_since_frame()
             step = self.pilot.no_frame(age)
             if step is not None:
-                # stamped when it happens: the last frame's sim time plus the gap (wall s; the lockstep
-                # bridge runs a gap in the frames at real time)
+                # stamped when it happens: the last frame's sim time plus the gap (wall s; in lockstep a gap
+                # comes as frame slots without a frame, _on_no_frame, and this only sees a bridge gone)
                 self._stamp_ns = self._frame_ns + int(age * 1e9)
                 self._apply(step)
         self._beat()
@@ -455,8 +497,7 @@ class Daemon:
             step = self.pilot.frame(image, t, tel.altitude_m, tel.connected, tel.flight_mode, tel.armed)
         except PilotError as e:
             raise DaemonError(str(e)) from None
-        self._apply(step)
-        self.bus.ack(header, step.setpoint)
+        self.bus.ack(header, self._apply(step))     # what went out: a lockstep bridge waits for it to come in
         self._draw_ahead()
         self._log_frame(header, image, t, step, tel)
         self._slow_turns = time.monotonic() - start > self._quick_turn_s
@@ -467,14 +508,18 @@ class Daemon:
         if draw is not None:
             draw()
 
-    def _apply(self, step: Step) -> None:
-        """Tell the vehicle what the pilot decided, then report it (the phase on the status topic when it changes)."""
+    def _apply(self, step: Step) -> list[float] | None:
+        """Tell the vehicle what the pilot decided, then report it (the phase on the status topic when it changes);
+        the setpoint that went out, if one did."""
+        sent = None
         if step.command is Command.START_OFFBOARD:
             self._start_offboard(step.setpoint)
-        elif step.command is Command.SETPOINT and self.offboard:
-            self._send(step.setpoint)
+            sent = step.setpoint
+        elif step.command is Command.SETPOINT and self.offboard and self._send(step.setpoint):
+            sent = step.setpoint
         elif step.command is Command.STOP_OFFBOARD:
             self._stop_offboard()
+        self._last_sent = (sent or self._last_sent) if self.offboard else None
         for text, level in step.events:
             self.event(text, level)
         if step.end is not None:
@@ -483,6 +528,7 @@ class Daemon:
             self._phase = step.phase
             self.bus.status(self._stamp_ns, "phase", step.phase.value, phase=step.phase.value)
             notify.status(f"phase {step.phase.value}")           # after an error's status: what it is now
+        return sent
 
     def _start_offboard(self, setpoint: list[float]) -> None:
         from companion.vehicle_link import LinkError
@@ -495,13 +541,15 @@ class Daemon:
         if self.deadline is not None:
             self.deadline.arm()
 
-    def _send(self, setpoint: list[float]) -> None:
+    def _send(self, setpoint: list[float]) -> bool:
         from companion.vehicle_link import LinkError
 
         try:
             self.link.send_setpoint(setpoint)
         except LinkError as e:
             self.event(f"setpoint not sent: {e}", "WARN")
+            return False
+        return True
 
     def _referee(self) -> None:
         for ev in self.bus.events():

@@ -81,20 +81,20 @@ class DemoLog:
         self.flog = FlightLog(config.rrd_path(), config.logging.app_id, config.logging.live_url or None,
                               config.logging.jpeg_quality, on_error=say, dependability=False, model=False)
         self._lock = threading.Lock()
-        self._texts: list[str] = []
+        self._texts: list[tuple[str, str]] = []
         self._time = (0, 0.0)
         self.phase = Phase.TAKEOFF      # the phase lane: take-off, offboard, ended (the landing)
 
-    def text(self, line: str) -> None:
+    def text(self, line: str, level: str = "INFO") -> None:
         with self._lock:
-            self._texts.append(line)
+            self._texts.append((line, level))
 
     def _set_time(self, seq: int, t: float) -> None:
         self._time = (seq, t)
         self.flog.set_time(seq, t)
         with self._lock:
             texts, self._texts = self._texts, []
-        self.flog.log_news(self.bus.track, [(line, "INFO") for line in texts], self.bus.events(), self.bus.pose)
+        self.flog.log_news(self.bus.track, texts, self.bus.events(), self.bus.pose)
 
     def frame(self, header, image: np.ndarray, setpoint: list[float] | None) -> None:
         self._set_time(header.seq, header.stamp_ns / 1e9)
@@ -138,7 +138,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     def say(line: str, level: str = "INFO") -> None:
         console(notify.leveled(line, level))
         if flight_log is not None:
-            flight_log.text(line)
+            flight_log.text(line, level)
 
     bus = Bus(config)
     clock = FrameClock(bus, config.lockstep.enabled)

@@ -26,7 +26,7 @@ from mavsdk.plugins.action import Action, ActionError
 from mavsdk.plugins.offboard import Offboard, OffboardError, OffboardResult, VelocityBodyYawspeed
 from mavsdk.plugins.telemetry import Telemetry, TelemetryError
 
-_EVENT_LEVELS = {"INFO": logging.INFO, "WARN": logging.WARNING}
+_EVENT_LEVELS = {"INFO": logging.INFO, "WARN": logging.WARNING, "ERROR": logging.ERROR}
 log = logging.getLogger(__name__)
 NAN3 = (math.nan, math.nan, math.nan)
 _live_links: "weakref.WeakSet[VehicleLink]" = weakref.WeakSet()

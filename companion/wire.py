@@ -20,6 +20,8 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
 - ``companion/<vehicle>/ack``: JSON ``{"seq", "stamp_ns", "setpoint"}``, sent in lockstep after the setpoint
   for frame seq went out over MAVLink; ``setpoint`` is that body-velocity command [vx, vy, vz, yaw_rate] or null,
   so the bridge can wait until it has arrived.
+- ``sim/<vehicle>/no_frame``: JSON ``{"seq", "stamp_ns"}``, in lockstep for a frame slot with no frame (a
+  dropped-frames fault): the companion's camera timers count the gap on sim time, and it acks seq as a frame.
 
 Every decoder is total: any payload gives a value within the bounds below or a WireError whose ``reason``
 ("size", "json", "depth", "type", "range", "field", "encoding") the receivers count in a ``Rejects``, which logs
@@ -80,6 +82,10 @@ def track_key(vehicle: str) -> str:
 
 def ack_key(vehicle: str) -> str:
     return f"companion/{vehicle}/ack"
+
+
+def no_frame_key(vehicle: str) -> str:
+    return f"sim/{vehicle}/no_frame"
 
 
 def lockstep_token_key(vehicle: str) -> str:
@@ -394,6 +400,16 @@ def decode_ack(payload: bytes) -> tuple[int, list[float] | None]:
     """(seq, setpoint or None) of a lockstep ack (see decode_ack_message)."""
     a = decode_ack_message(payload)
     return a.seq, a.setpoint
+
+
+def encode_no_frame(seq: int, stamp_ns: int) -> bytes:
+    return encode_json({"seq": int(seq), "stamp_ns": int(stamp_ns)})
+
+
+def decode_no_frame(payload: bytes) -> tuple[int, int]:
+    """(seq, stamp_ns) of a lockstep frame slot with no frame, each in [0, 2**63)."""
+    d = decode_json(payload)
+    return _int(d, "seq", "no_frame"), _int(d, "stamp_ns", "no_frame")
 
 
 def decode_status(payload: bytes) -> dict:

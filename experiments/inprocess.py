@@ -98,7 +98,7 @@ class TrialResult:
     reason: str              # "miss", "crash", "max_gates", "time_limit", or the pilot's end ("uncertain", ...)
     detail: str
     sim_time_s: float        # sim time at the end, from arming
-    frames: int              # frames flown in offboard
+    frames: int              # frame slots a setpoint went out at (a gap in the frames: MAVSDK's stream)
     gate_times_s: list[float]
     trajectory: np.ndarray   # [K, 9] every frame from arming, columns TRAJECTORY_COLUMNS (setpoint NaN before
     #                          the OFFBOARD switch)
@@ -274,8 +274,9 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
                     react(t, step)
                     if on_frame is not None:
                         on_frame(t - t_arm, s, step)
+                sent = None
                 if step is None or step.command is Command.SETPOINT:       # MAVSDK streams the last setpoint
-                    last_setpoint = step.setpoint if step is not None else last_setpoint
+                    last_setpoint = sent = step.setpoint if step is not None else last_setpoint
                     if last_setpoint is not None:
                         deliver(up.send(t, (last_setpoint, False), *link(t, "up")))
                 elif step.command is Command.STOP_OFFBOARD:
@@ -284,7 +285,9 @@ def fly_trial(track: Track, pilot: MissionPilot, config: FlightConfig = FlightCo
                 if step is not None and step.end is not None:
                     referee.finish(t, step.end.reason)
                     break
-                rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2], *(math.nan,) * 4))
+                frames += sent is not None                      # the slot's setpoint, as SITL acks it
+                rows.append((t, s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.euler_rpy[2],
+                             *(sent if sent is not None else (math.nan,) * 4)))
                 continue
             stamp, image = got
             last_frame_t = stamp

@@ -17,6 +17,7 @@ import math
 import socket
 import struct
 import time
+from functools import partial
 from typing import Callable, Collection
 
 import numpy as np
@@ -25,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim_bridge.autopilot import Autopilot
 from sim_bridge.faults import DelayLine
 from sim_bridge.mavlink_telemetry import Telemetry
-from sim_bridge.offboard import as_received
+from sim_bridge.offboard import setpoint_body
 from sim_bridge.setpoints import Frame, OffboardSetpoint, PositionNed, TrajectorySetpoint, VelocityBody, VelocityNed
 
 Log = Callable[[str], None]
@@ -220,7 +221,8 @@ class MavlinkEndpoint:
         # [faults.link]: direction -> (sim s, drop, delay_s), set by the bridge; None: a perfect link
         self.link_faults: Callable[[str], tuple[float, bool, float]] | None = None
         self._up, self._down = DelayLine(), DelayLine()
-        self._heard: tuple | None = None     # under link faults: the last setpoint off the socket (see _hear)
+        self._heard: tuple | None = None     # the newest setpoint come in (last_setpoint)
+        self.setpoints_heard = 0               # setpoints come in and checked, all told
         self._sock = bind_udp((str(bind[0]), int(bind[1])), {int(target[1]), *avoid_ports})
         self.local_port: int = self._sock.getsockname()[1]
         self._writer = _UdpWriter(self)
@@ -274,7 +276,6 @@ class MavlinkEndpoint:
         self._handlers = {
             "COMMAND_LONG": self._on_command_long,
             "COMMAND_INT": self._on_command_int,
-            "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
             "SET_ATTITUDE_TARGET": self._on_attitude_target,
             "PARAM_REQUEST_LIST": self._on_param_list,
             "PARAM_REQUEST_READ": self._on_param_read,
@@ -298,16 +299,16 @@ class MavlinkEndpoint:
             except OSError as e:
                 self._warn("recv", f"mavlink: receive failed: {e}")
                 break
+            calls = self._receive(data, addr)
             if self.link_faults is None:
-                handled += self._receive(data, addr)
+                handled += self._run(calls, addr)
             else:
                 t, drop, delay = self.link_faults("up")
-                self._hear(data)
-                for d in self._up.send(t, (data, addr), drop, delay):
-                    handled += self._receive(*d)
+                for d in self._up.send(t, (calls, addr), drop, delay):
+                    handled += self._run(*d)
         if self.link_faults is not None:
             for d in self._up.due(self.link_faults("up")[0]):
-                handled += self._receive(*d)
+                handled += self._run(*d)
         try:
             self._announce_changes()
         except Exception as e:
@@ -315,26 +316,29 @@ class MavlinkEndpoint:
         return handled
 
     def last_setpoint(self) -> tuple[float, float, float, float] | None:
-        """The newest setpoint sent to the vehicle, as ``Autopilot.last_setpoint_body`` gives it; under link
-        faults, as it came off the socket, before the fault dropped or held it."""
-        return self._heard if self.link_faults is not None else self.autopilot.last_setpoint_body()
+        """(vx, vy, vz, yaw_rate) of the newest setpoint come in and checked (``setpoint_body``), in a mission with
+        link faults before the fault dropped or held it: a lockstep frame waits for its setpoint to be here, so
+        the fault takes it at the frame's sim time, not at whichever tick the datagram happened to be read (the
+        flight would then depend on the machine's timing)."""
+        return self._heard
 
-    def _hear(self, data: bytes) -> None:
-        """Under link faults, note the setpoint a datagram carries (MAVSDK sends each in one of its own) as it
-        comes in: a lockstep frame waits for it, so the fault takes it at the frame's sim time, not at whichever
-        tick the datagram happened to be read (then the flight would depend on the machine's timing)."""
-        msg = one_setpoint(data)
-        setpoint = None if msg is None else setpoint_from_mavlink(msg)[0]
-        if setpoint is not None:
-            self._heard = as_received(setpoint)
-
-    def _receive(self, data: bytes, addr) -> int:
+    def _receive(self, data: bytes, addr) -> list[Callable[[], None]]:
         try:
             return self._datagram(data)
         except Exception as e:      # a bug on one message must not take the vehicle down
-            self._warn("internal", f"mavlink: error handling datagram from {addr[0]}:{addr[1]}: "
-                                   f"{type(e).__name__}: {e}")
-            return 0
+            self._internal_error(addr, e)
+            return []
+
+    def _run(self, calls: list[Callable[[], None]], addr) -> int:
+        try:
+            for call in calls:
+                call()
+        except Exception as e:
+            self._internal_error(addr, e)
+        return len(calls)
+
+    def _internal_error(self, addr, e: Exception) -> None:
+        self._warn("internal", f"mavlink: error handling datagram from {addr[0]}:{addr[1]}: {type(e).__name__}: {e}")
 
     def _sendto(self, buf: bytes) -> None:
         try:
@@ -466,10 +470,11 @@ class MavlinkEndpoint:
         return self._mav.param_value_encode(name.encode("ascii"), encoded, ptype, len(self._param_names), index)
 
     # --- messages in -----------------------------------------------------------------------------
-    def _datagram(self, data: bytes) -> int:
+    def _datagram(self, data: bytes) -> list[Callable[[], None]]:
+        """The handler calls of a datagram's messages, to make now or (a link fault) when the fault lets them."""
         setpoint = one_setpoint(data)
         msgs = [setpoint] if setpoint is not None else self._parse(data)
-        handled = 0
+        calls = []
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
@@ -485,11 +490,17 @@ class MavlinkEndpoint:
             if src not in self._peers:           # at its first message: MAVSDK's commands come before its heartbeat
                 self._peers.add(src)
                 self.log(f"mavlink: peer system {src[0]} component {src[1]} connected (first message {kind})")
+            if kind == "SET_POSITION_TARGET_LOCAL_NED":
+                checked = self._checked_setpoint(msg, src)
+                if checked is not None:
+                    self._heard = setpoint_body(checked)
+                    self.setpoints_heard += 1
+                    calls.append(partial(self._accept_setpoint, checked))
+                continue
             handler = self._handlers.get(kind)
             if handler is not None:
-                handler(msg, src)
-            handled += 1
-        return handled
+                calls.append(partial(handler, msg, src))
+        return calls
 
     def _parse(self, data: bytes) -> list:
         msgs = self._parser.parse_buffer(data) or []
@@ -610,17 +621,23 @@ class MavlinkEndpoint:
         return True, "ok"
 
     # offboard
-    def _on_setpoint(self, msg, src) -> None:
+    def _checked_setpoint(self, msg, src) -> OffboardSetpoint | None:
+        """SET_POSITION_TARGET_LOCAL_NED for us, finite where used, in a frame and mask we fly; None (said why)."""
         if not self._for_us(msg, "SET_POSITION_TARGET_LOCAL_NED"):
-            return
+            return None
         mask = msg.type_mask
         for name, bit in _TYPE_MASK_FIELDS:
             if not mask & bit and not math.isfinite(getattr(msg, name)):
                 self._warn(f"setpoint_nonfinite_{name}", f"mavlink: dropped SET_POSITION_TARGET_LOCAL_NED from "
                                                          f"{src[0]}/{src[1]}: {name} is {getattr(msg, name)}")
-                return
+                return None
         setpoint, reason = setpoint_from_mavlink(msg)
-        ok, reason = (False, reason) if setpoint is None else self.autopilot.set_offboard_setpoint(setpoint)
+        if setpoint is None:
+            self._warn("setpoint_refused", f"mavlink: setpoint refused: {reason}")
+        return setpoint
+
+    def _accept_setpoint(self, setpoint: OffboardSetpoint) -> None:
+        ok, reason = self.autopilot.set_offboard_setpoint(setpoint)
         if ok:
             self.setpoints_received += 1
         else:

@@ -44,7 +44,7 @@ def _fields(sp) -> tuple | None:
     return None
 
 
-def as_received(sp) -> tuple[float, float, float, float] | None:
+def setpoint_body(sp) -> tuple[float, float, float, float] | None:
     """(vx, vy, vz, yaw_rate) of a setpoint in its own frame (yaw_rate NaN when unused); None when it carries
     no velocity: what ``Offboard.last_body`` keeps, and what a lockstep frame compares with its ack's."""
     fields = _fields(sp)
@@ -168,7 +168,7 @@ class Offboard:
         yaw = control.wrap_pi(scalars["yaw"]) if "yaw" in scalars else NAN
         self._sp = ControlSetpoint(pos, vel, acc, yaw, rate)
         self._body = body
-        self._raw = as_received(setpoint)
+        self._raw = setpoint_body(setpoint)
         self.t_last = t
         return True, "accepted" + (f" ({', '.join(notes)})" if notes else "")
 

@@ -122,6 +122,7 @@ class SimVehicle:
         self.companion_seen = False         # one has been present
         self._acked = False
         self._want_setpoint: list | None = None
+        self._heard_before = 0
         # Stepping on the setpoint alone (see ack_done): allowed for this frame; the setpoint in force when it
         # was published; the frame before was done in time; the last frame stepped so, and on what.
         self._seq = -1
@@ -131,14 +132,12 @@ class SimVehicle:
         self._early_step: tuple[int, tuple] | None = None
         self._early_trusted = True
         self.last_frame: tuple | None = None
-        self._published = False
-        self._free_at: float | None = None
-        self._frame_period = 1.0 / mission.camera.rate_hz
         self.zenoh = zenoh
         if zenoh is None:
             return
         v = self.name
         self._pub_camera = zenoh.declare_publisher(wire.camera_key(v))
+        self._pub_no_frame = zenoh.declare_publisher(wire.no_frame_key(v))
         self._pub_pose = zenoh.declare_publisher(wire.pose_key(v))
         self._pub_referee = zenoh.declare_publisher(wire.referee_key(v))
         self._pub_status = zenoh.declare_publisher(wire.bridge_status_key(v))
@@ -256,8 +255,9 @@ class SimVehicle:
         self._unscored.clear()
 
     def publish_frame(self, seq: int) -> None:
-        """The camera frame at this tick (as the mission's camera faults deliver it), then the true pose."""
-        self._published = False
+        """The camera frame at this tick (as the mission's camera faults deliver it), then the true pose. In
+        lockstep a frame the faults drop is a no_frame message: the companion counts the gap on sim time and acks
+        it, so its camera timers do not depend on this machine's timing."""
         if self.zenoh is None:
             return
         state = self.autopilot.state()
@@ -265,11 +265,12 @@ class SimVehicle:
         got = (stamp, image)
         if self._faulty and self._t_arm is not None:
             got = self.faults.camera_frame(state.time_s - self._t_arm, stamp, image)
-        if got is not None:                 # None: dropped, nothing to ack; the clock paces the gap in real time
+        if got is not None:
             payload, attachment = wire.encode_frame(seq, int(round(got[0] * 1e9)), got[1])
             self._pub_camera.put(payload, attachment=attachment)
             self.last_frame = (payload, attachment)
-            self._published = True
+        elif self.acks is not None:
+            self._pub_no_frame.put(wire.encode_no_frame(seq, int(round(stamp * 1e9))))
         self._pub_pose.put(wire.encode_json({
             "stamp_ns": int(round(stamp * 1e9)), "pos_ned": [float(x) for x in state.pos_ned],
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
@@ -297,9 +298,7 @@ class SimVehicle:
     # --- lockstep: this vehicle's ack of the frame just published -----------------------------------
     def expect_ack(self, seq: int) -> None:
         self._acked, self._want_setpoint = False, None
-        # A frame that was not published (a dropped-frames fault) is "acked" one frame period of wall time later:
-        # the companion's camera timers, on wall time, then see the gap as long as it is.
-        self._free_at = None if self._published else time.monotonic() + self._frame_period
+        self._heard_before = self.endpoint.setpoints_heard
         self._seq, self._in_force = seq, self.autopilot.last_setpoint_body()
         self._early = self._done and self.endpoint.link_faults is None and self.autopilot.mode is Mode.OFFBOARD
         self._done = False
@@ -324,13 +323,11 @@ class SimVehicle:
                 self._early_step = None
 
     def ack_done(self) -> bool:
-        """Frame acked, and the setpoint the ack names has arrived over MAVLink (under a link fault, come off the
-        socket: the fault then drops it or holds it as from this frame's sim time). In offboard, a new
-        setpoint over MAVLink (not the one in force at the frame: MAVSDK resends that) is this frame's decision
-        and is enough: its ack comes over Zenoh, mostly a little later, and is checked when it does."""
-        if self._free_at is not None:
-            self._done = time.monotonic() >= self._free_at
-        elif self._acked:
+        """Frame acked, and the setpoint the ack names has come in over MAVLink (in a mission with link faults,
+        before the fault drops or holds it: from this frame's sim time; ``MavlinkEndpoint.last_setpoint``). In
+        offboard, a new setpoint over MAVLink (not the one in force at the frame: MAVSDK resends that) is this
+        frame's decision and is enough: its ack comes over Zenoh, mostly a little later, and is checked then."""
+        if self._acked:
             self._done = self._want_setpoint is None or self._setpoint_arrived(self._want_setpoint)
         elif self._early and self._early_trusted:
             got = self.autopilot.last_setpoint_body()
@@ -347,8 +344,10 @@ class SimVehicle:
                 f"(last {self.endpoint.last_setpoint()})")
 
     def _setpoint_arrived(self, want: list) -> bool:
+        """Come in since the frame went out (the same values in force before are not this frame's datagram)."""
         got = self.endpoint.last_setpoint()
-        return got is not None and _same_setpoint(want, got)
+        return (self.endpoint.setpoints_heard > self._heard_before and got is not None
+                and _same_setpoint(want, got))
 
     def close(self) -> None:
         if self.ack_rejects.counts:

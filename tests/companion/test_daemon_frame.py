@@ -47,6 +47,57 @@ def test_setpoint_first_then_ack_then_the_next_noise_then_the_log():
     assert frame_calls[4:] and all(c.startswith("log.") for c in frame_calls[4:]), calls
 
 
+def test_a_setpoint_that_did_not_go_out_is_not_named_in_the_ack():
+    """MAVSDK refused the setpoint: the ack names none, so a lockstep bridge does not wait for one that will never
+    come (its timeout, frame after frame)."""
+    from companion.vehicle_link import LinkError
+
+    calls: list[str] = []
+    acks = []
+
+    class Link(Recorder):
+        def send_setpoint(self, setpoint):
+            raise LinkError("setpoint refused: CONNECTION_ERROR")
+
+    step = Step(Phase.OFFBOARD, Decision(np.zeros(4), "pass"), Command.SETPOINT, [1.0, 0.0, 0.0, 0.0])
+    d = daemon.Daemon(CompanionConfig(Path("m.toml")), model=Recorder(calls, "model"), out=calls.append)
+    d.link = Link(calls, "link", telemetry=TelemetrySnapshot(connected=True))
+    d.pilot = Recorder(calls, "pilot", frame=step)
+    d.bus = Recorder(calls, "bus")
+    d.bus.pose, d.bus.ack = None, lambda header, setpoint: acks.append((header.seq, setpoint))
+    d.flog = Recorder(calls, "log")
+    d.offboard, d._phase = True, Phase.OFFBOARD
+    header = wire.FrameHeader(seq=7, stamp_ns=10**9, width=64, height=64)
+    d._frame(header, np.zeros((64, 64, 3), np.uint8), 1.0)
+    assert acks == [(7, None)] and any("setpoint not sent" in str(c) for c in calls), (acks, calls)
+
+
+def test_a_lockstep_slot_without_a_frame_counts_on_sim_time_and_is_acked_with_what_went_out():
+    """A dropped-frames fault in lockstep: the camera timers see the gap in sim time from the last frame (on wall
+    time the hover fell on one slot or the next by the machine's timing), and the slot's ack names the hover, or
+    the setpoint in force sent again (MAVSDK's stream: in lockstep its wall-time resends may miss the slot)."""
+    calls: list[str] = []
+    ages, acks = [], []
+
+    class Pilot:
+        def no_frame(self, age_s):
+            ages.append(age_s)
+            return Step(Phase.OFFBOARD, Decision(np.zeros(4), "hold"), Command.SETPOINT, [0.0, 0.0, 0.0, 0.0])
+
+    d = daemon.Daemon(CompanionConfig(Path("m.toml")), model=Recorder(calls, "model"), out=calls.append)
+    d.link, d.pilot, d.bus = Recorder(calls, "link"), Pilot(), Recorder(calls, "bus")
+    d.bus.ack_slot = lambda seq, stamp_ns, setpoint: acks.append((seq, stamp_ns, setpoint))
+    d.offboard, d._phase, d._frame_ns = True, Phase.OFFBOARD, 10**9
+    d._last_sent = [1.0, 0.0, 0.0, 0.0]
+    d._on_no_frame(12, 10**9 + 600_000_000)
+    assert ages == [pytest.approx(0.6)] and acks == [(12, 1_600_000_000, [0.0, 0.0, 0.0, 0.0])], (ages, acks)
+    assert calls.count("link.send_setpoint") == 1 and d._failed is None
+    Pilot.no_frame = lambda self, age_s: ages.append(age_s)            # before the hover: nothing decided
+    d._on_no_frame(13, 10**9 + 666_000_000)
+    assert acks[-1] == (13, 1_666_000_000, [0.0, 0.0, 0.0, 0.0]) and calls.count("link.send_setpoint") == 2, \
+        "the setpoint in force again, as MAVSDK's stream resends it"
+
+
 @pytest.mark.parametrize("lockstep", [False, True])
 def test_after_a_slow_turn_real_time_frames_wait_for_the_loop(lockstep):
     """Zenoh queues the frames that come while its thread is busy: in real time, after a turn longer than half a

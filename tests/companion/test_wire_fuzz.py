@@ -273,8 +273,7 @@ def fake_bridge(samples) -> Bridge:
     v.companions, v.companion_seen = 1, True
     v.ack_rejects = wire.Rejects("lockstep: ack", b.log)
     v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0], mode=None, landed=True)
-    v.endpoint = SimpleNamespace(last_setpoint=lambda: [0.0, 0.0, 0.0, 0.0], link_faults=None)
-    v._published, v._frame_period = True, 1 / 15
+    v.endpoint = SimpleNamespace(setpoints_heard=0, link_faults=None)
     v._done, v._early_step, v._early_trusted = False, None, True
     b.vehicles, b.ack_rejects, b._acks = [v], v.ack_rejects, v.acks
     b._acked_once, b._left = True, set()
@@ -286,7 +285,7 @@ def fake_bridge(samples) -> Bridge:
 @FUZZ
 @given(bad=st.lists(payloads, min_size=1, max_size=5))
 def test_bridge_ack_handling_never_raises(bad):
-    b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(4, 0, [0, 0, 0, 0]))])
+    b = fake_bridge([sample(p) for p in bad] + [sample(wire.encode_ack(4, 0))])
     calls = iter(range(10**6))
     t0 = time.monotonic()
     b._wait_for_acks(4, lambda: next(calls) > 3)

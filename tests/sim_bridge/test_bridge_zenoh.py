@@ -285,44 +285,59 @@ def test_a_mission_link_loss_silences_the_link_both_ways_in_its_window(start_bri
 @pytest.mark.timeout(60)
 def test_dropped_and_delayed_frames_in_lockstep(start_bridge):
     """[[faults.camera]] dropped (2.0-2.5 s after arming) and delayed by 0.2 s (3.0-3.6 s), lockstep with a
-    scripted acker: no frame of the dropped window arrives, the clock paces that gap in wall time (so the
-    companion's camera timers see it), and delayed frames carry stamps 0.2 s behind their sequence's time."""
+    scripted acker: no frame of the dropped window arrives; each slot without a frame (those, and the delay's
+    first 0.2 s) comes as a no_frame message at the slot's sim time, and the clock waits for its ack as for a
+    frame (the companion counts the gap on sim time); delayed frames carry stamps 0.2 s behind their sequence's."""
     bridge = start_bridge({"clock": {"mode": "lockstep", "lockstep_timeout_s": 2.0},
                            "faults": {"camera": [{"kind": "dropped", "start_s": 2.0, "duration_s": 0.5},
                                                  {"kind": "delayed", "start_s": 3.0, "duration_s": 0.6,
                                                   "delay_s": 0.2}]}})
     m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{bridge.mavlink_port}", source_system=245,
                                    source_component=190)
-    got = []                                     # (seq, stamp s, wall s)
+    got, slots = [], []                          # frames (seq, stamp s); no_frame slots (seq, stamp s)
     try:
         assert m.wait_heartbeat(timeout=10) is not None
         with wire.open_session([bridge.zenoh_endpoint]) as session:
             status = session.declare_subscriber(wire.bridge_status_key("f450"), zenoh.handlers.FifoChannel(256))
+            gaps = session.declare_subscriber(wire.no_frame_key("f450"), zenoh.handlers.FifoChannel(64))
             frames, acks, token = lockstep_links(session)
             assert _command(m, 400, 1) == mav.MAV_RESULT_ACCEPTED          # faults count from arming
             while not got or got[-1][1] < 5.0:
-                s = frames.recv()
-                header, _ = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
-                if got and header.seq == got[-1][0]:
+                s = frames.try_recv()
+                if s is not None:
+                    header, _ = wire.decode_frame(s.payload.to_bytes(), s.attachment.to_bytes())
+                    if got and header.seq == got[-1][0]:
+                        continue
+                    got.append((header.seq, header.stamp_ns / 1e9))
+                    seq, stamp_ns = header.seq, header.stamp_ns
+                elif (g := gaps.try_recv()) is not None:
+                    seq, stamp_ns = wire.decode_no_frame(g.payload.to_bytes())
+                    slots.append((seq, stamp_ns / 1e9))
+                else:
+                    time.sleep(0.001)
                     continue
-                got.append((header.seq, header.stamp_ns / 1e9, time.monotonic()))
                 while m.recv_msg() is not None:
                     pass
-                acks.put(wire.encode_ack(header.seq, header.stamp_ns))
+                acks.put(wire.encode_ack(seq, stamp_ns))
             token.undeclare()
             armed = [d for d in (wire.decode_status(x.payload.to_bytes()) for x in iter(status.try_recv, None))
                      if d.get("text") == "armed"]
     finally:
         m.close()
     assert bridge.stop() == 0
+    assert "lockstep: timeout" not in bridge.output(), "each slot was acked as a frame"
     t_arm = armed[0]["stamp_ns"] / 1e9
-    seq, stamp, wall = (np.array(c) for c in zip(*got))
+    seq, stamp = (np.array(c) for c in zip(*got))
     assert np.all(np.diff(stamp) > 0) and np.all(np.diff(seq) > 0)
     nominal = seq / 15.0                         # frame k is published at the first tick at or after k / 15 s
     dropped = (stamp > t_arm + 2.01) & (stamp < t_arm + 2.49)
     assert not dropped.any(), stamp[dropped]
-    k = np.searchsorted(stamp, t_arm + 2.49)
-    assert wall[k] - wall[k - 1] > 0.35, "the gap is paced in wall time"
+    slot_seq, slot_stamp = (np.array(c) for c in zip(*slots))
+    assert sorted([*seq, *slot_seq]) == list(range(int(seq[0]), int(seq[-1]) + 1)), "every slot: a frame or not"
+    assert np.allclose(slot_stamp, slot_seq / 15.0, atol=0.005), slots
+    in_drop = (slot_stamp > t_arm + 1.99) & (slot_stamp < t_arm + 2.51)
+    held = (slot_stamp > t_arm + 2.99) & (slot_stamp < t_arm + 3.21)      # the delay's first 0.2 s: none out yet
+    assert in_drop.sum() in (7, 8) and held.sum() in (3, 4) and np.all(in_drop | held), (t_arm, slots)
     late = (nominal > t_arm + 3.25) & (nominal < t_arm + 3.55)
     assert late.any() and np.allclose(nominal[late] - stamp[late], 0.2, atol=0.01), (nominal - stamp)[late]
     after = nominal > t_arm + 3.7

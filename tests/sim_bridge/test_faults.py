@@ -136,47 +136,89 @@ def test_overlapping_camera_faults_and_a_zero_latency_are_refused_by_name(tmp_pa
         read({"link": [{"kind": "latency", "start_s": 1.0, "latency_s": 0.0}]})
 
 
-def test_under_uplink_latency_a_lockstep_frame_waits_for_its_setpoint_and_holds_it_from_the_frame():
+SETPOINT = [1.5, -0.25, 0.0, 0.1]          # vx, vy, vz m/s, yaw rate rad/s
+
+
+class LockstepVehicle:
+    """One bridge vehicle (no Zenoh) under 0.2 s of uplink latency from arming, frame 7 out and acked with
+    SETPOINT, and a MAVLink peer on real UDP."""
+
+    def __init__(self):
+        import socket
+
+        from pymavlink.dialects.v20 import common as mavlink
+
+        from companion import wire
+        from sim_bridge.mission import parse_bridge_mission
+        from sim_bridge.sim_vehicle import AckInbox, SimVehicle
+
+        mission = parse_bridge_mission("m.toml", {"faults": {"link": [
+            {"kind": "latency", "direction": "up", "start_s": 0.0, "duration_s": 10.0, "latency_s": 0.2}]}})
+        self.v = v = SimVehicle(mission, mission.vehicles[0], 0, None, lambda s: None)
+        self.peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.mav = mavlink.MAVLink(None, 245, 190)
+        assert v.autopilot.arm()[0]
+        v.step()                                     # armed: the fault's clock runs
+        v.acks = AckInbox()
+        v.expect_ack(7)
+        v.acks.put(wire.encode_ack(7, 0, SETPOINT))
+        v.take_acks(7)
+
+    def setpoint(self, target_system: int = 1):
+        from pymavlink.dialects.v20 import common as mavlink
+
+        return self.mav.set_position_target_local_ned_encode(0, target_system, 1, mavlink.MAV_FRAME_BODY_NED, 1479,
+                                                             0, 0, 0, *SETPOINT[:3], 0, 0, 0, 0, SETPOINT[3])
+
+    def send(self, *msgs) -> None:
+        self.peer.sendto(b"".join(m.pack(self.mav) for m in msgs), ("127.0.0.1", self.v.endpoint.local_port))
+
+    def ack_done_within(self, seconds: float) -> bool:
+        import time
+
+        deadline = time.monotonic() + seconds
+        while not self.v.ack_done() and time.monotonic() < deadline:
+            self.v.endpoint.poll()
+        return self.v.ack_done()
+
+    def close(self) -> None:
+        self.peer.close()
+        self.v.close()
+
+
+@pytest.fixture
+def lockstep_vehicle():
+    lv = LockstepVehicle()
+    yield lv
+    lv.close()
+
+
+def test_under_uplink_latency_a_lockstep_frame_waits_for_its_setpoint_and_holds_it_from_the_frame(
+        lockstep_vehicle):
     """The frame's ack alone does not step the bridge on: its setpoint must have come off the socket, so the
     fault holds it from the frame's sim time (a datagram read a few ticks later would land later, and the flight
     would depend on the machine's timing); it lands at the first frame 0.2 s of sim time on, as in process."""
-    import socket
-    import time
+    lv = lockstep_vehicle
+    v = lv.v
+    assert not v.ack_done(), "the ack alone"
+    lv.send(lv.setpoint())
+    assert lv.ack_done_within(5.0) and v.autopilot.last_setpoint_body() is None, "come in, and held"
+    t_frame = v.vehicle.time_s
+    while v.vehicle.time_s < t_frame + 0.2 - 1e-6:
+        v.endpoint.poll()
+        assert v.autopilot.last_setpoint_body() is None, v.vehicle.time_s - t_frame
+        v.step()
+    v.endpoint.poll()
+    assert v.autopilot.last_setpoint_body() == pytest.approx(SETPOINT)
 
+
+def test_under_link_faults_a_frame_waits_for_a_setpoint_the_vehicle_takes_however_it_came(lockstep_vehicle):
+    """Not only MAVSDK's one message a datagram: a setpoint behind a heartbeat in one datagram (a pymavlink
+    client) counts; one for another system, which the vehicle ignores, does not."""
     from pymavlink.dialects.v20 import common as mavlink
 
-    from companion import wire
-    from sim_bridge.mission import parse_bridge_mission
-    from sim_bridge.sim_vehicle import AckInbox, SimVehicle
-
-    mission = parse_bridge_mission("m.toml", {"faults": {"link": [
-        {"kind": "latency", "direction": "up", "start_s": 0.0, "duration_s": 10.0, "latency_s": 0.2}]}})
-    v = SimVehicle(mission, mission.vehicles[0], 0, None, lambda s: None)
-    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        assert v.autopilot.arm()[0]
-        v.step()                                     # armed: the fault's clock runs
-        v.acks, setpoint = AckInbox(), [1.5, -0.25, 0.0, 0.1]
-        v._published = True                         # frame 7 went out (there is no Zenoh session here)
-        v.expect_ack(7)
-        v.acks.put(wire.encode_ack(7, 0, setpoint))
-        v.take_acks(7)
-        assert not v.ack_done(), "the ack alone"
-        mav = mavlink.MAVLink(None, 245, 190)
-        msg = mav.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_BODY_NED, 1479, 0, 0, 0,
-                                                       *setpoint[:3], 0, 0, 0, 0, setpoint[3])
-        peer.sendto(msg.pack(mav), ("127.0.0.1", v.endpoint.local_port))
-        deadline = time.monotonic() + 5.0
-        while not v.ack_done() and time.monotonic() < deadline:
-            v.endpoint.poll()
-        assert v.ack_done() and v.autopilot.last_setpoint_body() is None, "come in, and held"
-        t_frame = v.vehicle.time_s
-        while v.vehicle.time_s < t_frame + 0.2 - 1e-6:
-            v.endpoint.poll()
-            assert v.autopilot.last_setpoint_body() is None, v.vehicle.time_s - t_frame
-            v.step()
-        v.endpoint.poll()
-        assert v.autopilot.last_setpoint_body() == pytest.approx(setpoint)
-    finally:
-        peer.close()
-        v.close()
+    lv = lockstep_vehicle
+    lv.send(lv.setpoint(target_system=7))
+    assert not lv.ack_done_within(0.3), "not ours"
+    lv.send(lv.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0), lv.setpoint())
+    assert lv.ack_done_within(5.0)
