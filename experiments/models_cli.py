@@ -46,6 +46,7 @@ from experiments.campaign.config import weights_digest
 from experiments.pool import add_engine_arguments, check_engine
 from models import datasets, evaluate, train
 from models import weights as wt
+from models.files import write_text
 
 
 def _positive(text: str, least: int = 1) -> int:
@@ -333,7 +334,7 @@ def cmd_dependability(args) -> int:
     res["tracks"] = {"levels": list(cfg.levels), "seeds": list(seeds), "trials": cfg.trials}
     out = Path(args.eval_out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"dependability_{args.model}.json").write_text(json.dumps(res, indent=1) + "\n")
+    write_text(out / f"dependability_{args.model}.json", json.dumps(res, indent=1) + "\n")
     print(json.dumps(res, indent=1))
     return 0
 

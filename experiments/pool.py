@@ -20,6 +20,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
+from models.files import write_text
+
 ENGINES = ("local", "ray")
 RAY_REQUIREMENT = "ray>=2.40,<3"
 # A Ray started here sends no usage statistics, and its workers run at this process's priority, as a pool's do
@@ -34,9 +36,12 @@ def check_settings(path: str | Path, settings: dict) -> list[str]:
     path = Path(path)
     new = json.loads(json.dumps(settings))              # tuples become lists, as they are read back
     if not path.is_file():
-        path.write_text(json.dumps(new, indent=1, sort_keys=True) + "\n")
+        write_text(path, json.dumps(new, indent=1, sort_keys=True) + "\n")
         return []
-    old = json.loads(path.read_text())
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a settings file ({e}); delete the folder or choose another") from None
     if not isinstance(old, dict):
         raise ValueError(f"{path}: not a settings file (expected a JSON object)")
     keys = list(new) + [k for k in old if k not in new]

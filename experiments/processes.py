@@ -20,6 +20,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+# A child runs as `python -c CHILD -m <module> <args>`: it asks the kernel for SIGTERM when its launcher dies
+# (Linux's PR_SET_PDEATHSIG; elsewhere nothing), then runs the module as `python -m` would. A launcher killed with
+# SIGKILL (a campaign, `fly`, a CI job's timeout) then leaves no bridge waiting for acks forever, nor a companion.
+_CHILD = """import ctypes, os, runpy, signal, sys
+try:
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)
+except (AttributeError, OSError):
+    pass
+if os.getppid() != {launcher}:
+    sys.exit(128 + signal.SIGTERM)
+del sys.argv[:2]
+runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)"""
 RAY_WORKER_PORTS_END = 20000        # Ray's workers bind 10002-19999 unless told otherwise
 _probes = itertools.count()         # free_port's probes in this process, in turn
 
@@ -92,7 +104,7 @@ def pin(pid: int, cpus: set[int] | None) -> None:
 
 
 class Process:
-    """``python -m <args>``: stdout and stderr to ``log_path`` and/or echoed as ``<echo> <line>``.
+    """``python -m <args>`` (see _CHILD): stdout and stderr to ``log_path`` and/or echoed as ``<echo> <line>``.
 
     ``cwd`` None keeps the caller's working directory (relative paths in a user's mission stay valid); ``cpus``
     the CPUs the child (and the threads it starts) may run on, None: any."""
@@ -103,7 +115,7 @@ class Process:
         self.log_path = Path(log_path) if log_path is not None else None
         self._lines: list[str] = []
         self._pump: threading.Thread | None = None
-        cmd = [sys.executable, "-m", *self.args]
+        cmd = [sys.executable, "-c", _CHILD.format(launcher=os.getpid()), "-m", *self.args]
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         if echo is None and self.log_path is not None:
             with open(self.log_path, "w") as log:         # the child keeps its own descriptor

@@ -10,6 +10,7 @@ Layout under the data dir (default ./data, never committed):
 """
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ def load_chunks(folder: str | Path) -> dict[str, np.ndarray]:
             with np.load(f) as z:
                 for k in z.files:
                     parts.setdefault(k, []).append(z[k])
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:        # damaged, or cut short
             raise ValueError(f"{f}: unreadable data chunk ({e}); delete it and generate again") from None
     return {k: np.concatenate(v) for k, v in parts.items()}
 

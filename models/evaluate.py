@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from models import calibration as cal
+from models import files
 from models.catalog import AS_TRAINED, COMMANDS, MODEL_NAMES
 from models.navigation import NavigationModel, model_from_networks
 
@@ -132,7 +133,7 @@ def write_report(results: dict, out_dir: str | Path, gate_mae: dict | None = Non
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "ece.md", out / "ece.csv", out / "metrics.json"]
-    paths[0].write_text(markdown_table(results, gate_mae))
+    files.write_text(paths[0], markdown_table(results, gate_mae))
     write_csv(results, paths[1])
-    paths[2].write_text(json.dumps({"models": results, "gate_mae": gate_mae}, indent=1) + "\n")
+    files.write_text(paths[2], json.dumps({"models": results, "gate_mae": gate_mae}, indent=1) + "\n")
     return paths + write_figures(results, out, m0_examples, predictions)

@@ -15,6 +15,7 @@ epoch (the same draw the models make in flight); the deterministic policy is tra
 """
 from __future__ import annotations
 
+import pickle
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -93,8 +94,11 @@ class _Checkpoint:
     def load(self) -> dict | None:
         if not self.path.is_file():
             return None
-        ck = torch.load(self.path, map_location="cpu", weights_only=False)
-        if ck.get("meta") != self.meta:
+        try:
+            ck = torch.load(self.path, map_location="cpu", weights_only=False)
+        except (RuntimeError, OSError, EOFError, pickle.UnpicklingError) as e:      # cut short, not a checkpoint
+            raise ValueError(f"{self.path}: unreadable checkpoint ({e}); delete it to train from the start") from None
+        if not isinstance(ck, dict) or ck.get("meta") != self.meta:
             raise ValueError(f"{self.path}: checkpoint of a different run (config, seed or data); "
                              "delete it or pick another --ckpt-dir")
         return ck

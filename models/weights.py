@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from models import files
 from models import networks as nw
 from models.catalog import AS_TRAINED, CONFIGS
 
@@ -82,7 +83,7 @@ def save_weights(state: dict[str, torch.Tensor], path: str | Path, card: dict) -
                 tensors={k: list(v.shape) for k, v in state.items()},
                 written=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     card.setdefault("hardware", hardware())
-    card_path(path).write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    files.write_text(card_path(path), json.dumps(card, indent=2, sort_keys=True) + "\n")
     return card
 
 
@@ -217,10 +218,7 @@ def write_calibration(weights_dir: str | Path, scales: dict[str, list[float]], c
            "models": {n: {"variance_scale": [float(v) for v in s], "fitted_on": _fitted_on(n, cards)}
                       for n, s in scales.items()},
            "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "hardware": hardware()}
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    return path
+    return files.write_text(path, json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
 
 def load_calibration(weights_dir: str | Path, cards: dict) -> dict[str, tuple[float, ...]]:

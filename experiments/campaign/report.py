@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 
 from experiments.campaign.config import LEVELS, PILOTS, CampaignConfig
 from experiments.campaign.trial import risk_path, trajectory_path, trial_track
+from models.files import write_text
 from models.plots import model_color, save_png
 from sim_bridge.world import GATE_OUTER_M, PRESETS, Track
 
@@ -370,7 +371,7 @@ def write_results(rows: list[dict], out: Path, cfg: CampaignConfig, ece_path: st
     ece = find_ece(cfg, ece_path)
     figures = [gates_png(rows, out / "gates.png", cfg.flight.max_gates), *topview_paths(rows, out)]
     md = out / "results.md"
-    md.write_text(results_markdown(rows, ece, cfg, [p.name for p in figures], out))
+    write_text(md, results_markdown(rows, ece, cfg, [p.name for p in figures], out))
     return [out / "trials.csv", md, *figures]
 
 

@@ -17,8 +17,9 @@ from pathlib import Path
 from companion.config import folder_problem
 from experiments.campaign.config import CampaignConfig
 from experiments.campaign.report import fault_markdown, find_ece, write_results
-from experiments.campaign.trial import CSV_FIELDS, fly_campaign_trial, keep_files, navigation_model
+from experiments.campaign.trial import CSV_FIELDS, KEY_FIELDS, fly_campaign_trial, keep_files, navigation_model
 from experiments.pool import check_settings, map_unordered
+from models.files import write_text
 from models.navigation import set_threads
 
 
@@ -31,8 +32,32 @@ def _row_key(row: dict) -> tuple[str, int, int, int]:
     return row["model"], int(row["level"]), int(row["seed"]), int(row["trial"])
 
 
+# trials.csv's numeric columns: each a number (int ones whole), or empty where a trial may have none
+_INT_COLUMNS = ("gates_passed", "laps", "frames", "threads")
+_NUMBER_COLUMNS = ("time_s", "mean_speed_mps", "sim_time_s", "wall_s")
+_OPTIONAL_NUMBER_COLUMNS = ("lap_time_s", "holds", "slows", "interventions", "peak_risk", "detect_s")
+
+
+def _row_problem(row: dict) -> str:
+    """'' for a well-formed row, else which column is wrong."""
+    try:
+        _row_key(row)
+    except ValueError:
+        return f"a key column ({', '.join(KEY_FIELDS)}) is not a number"
+    for cols, parse, optional in ((_INT_COLUMNS, int, False), (_NUMBER_COLUMNS, float, False),
+                                  (_OPTIONAL_NUMBER_COLUMNS, float, True)):
+        for c in cols:
+            if not (optional and row[c] == ""):
+                try:
+                    parse(row[c])
+                except ValueError:
+                    return f"{c} {row[c]!r} is not {'a whole number' if parse is int else 'a number'}"
+    return ""
+
+
 def read_trials(path: Path) -> list[dict]:
-    """Complete rows of a trials.csv (a row cut short by an interruption is dropped)."""
+    """The rows of a trials.csv. The last row cut short by an interruption is dropped (it is flown again); any
+    other bad row, or a trial twice, is an error naming the line (the file was edited or damaged)."""
     if not path.is_file():
         return []
     with open(path, newline="") as f:
@@ -41,15 +66,21 @@ def read_trials(path: Path) -> list[dict]:
             return []
         if tuple(reader.fieldnames) != CSV_FIELDS:
             raise ValueError(f"{path}: columns {reader.fieldnames} are not a campaign's ({', '.join(CSV_FIELDS)})")
-        rows = []
+        rows, lines, cut = [], {}, None
         for row in reader:
+            if cut is not None:
+                raise ValueError(f"{path}, line {cut}: a row cut short before the last one; delete it or the folder")
             if None in row.values() or None in row:
+                cut = reader.line_num
                 continue
-            try:
-                _row_key(row)
-                int(row["gates_passed"])
-            except (TypeError, ValueError):
-                continue
+            problem = _row_problem(row)
+            if problem:
+                raise ValueError(f"{path}, line {reader.line_num}: {problem}; mend the row or delete it (that "
+                                 "trial is flown again)")
+            key = _row_key(row)
+            if key in lines:
+                raise ValueError(f"{path}, lines {lines[key]} and {reader.line_num}: trial {key} twice; delete one")
+            lines[key] = reader.line_num
             rows.append(row)
     return rows
 
@@ -168,10 +199,7 @@ def _run_fault_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:
             total[k] += res[k]
         total["workers"] = max(total["workers"], res["workers"])
         cases.append((name, read_trials(out / name / "trials.csv")))
-    md = out / "results.md"
-    tmp = md.with_suffix(".tmp")
-    tmp.write_text(fault_markdown(cases, cfg))
-    os.replace(tmp, md)
+    md = write_text(out / "results.md", fault_markdown(cases, cfg))
     total["paths"] = [md] + [out / name / "results.md" for name, _ in cfg.faults]
     return total
 

@@ -79,6 +79,30 @@ def test_tiny_campaign_writes_all_files_then_resumes(tmp_path, capsys):
     assert "other settings (threads)" in capsys.readouterr().err
 
 
+def test_a_damaged_trials_csv_is_refused_naming_the_line_and_a_cut_off_last_row_dropped(tmp_path):
+    from experiments.campaign.runner import read_trials
+    from experiments.campaign.trial import CSV_FIELDS
+
+    good = {f: "" for f in CSV_FIELDS}
+    good.update(model="M0", level="1", seed="900", trial="0", gates_passed="3", laps="0", time_s="12.5",
+                mean_speed_mps="1.6", sim_time_s="13.0", frames="180", wall_s="4.2", threads="1", mode="inprocess",
+                reason="miss")
+    path = tmp_path / "trials.csv"
+
+    def write(*rows, tail=""):
+        lines = [",".join(CSV_FIELDS)] + [",".join({**good, **r}[f] for f in CSV_FIELDS) for r in rows]
+        path.write_text("\n".join(lines) + "\n" + tail)
+        return path
+
+    assert len(read_trials(write({}, {"trial": "1"}, tail="M0,1,900,2,3,0,1"))) == 2        # cut off: dropped
+    with pytest.raises(ValueError, match=r"trials.csv, line 3: time_s 'abc' is not a number"):
+        read_trials(write({}, {"trial": "1", "time_s": "abc"}))
+    with pytest.raises(ValueError, match=r"lines 2 and 3: trial \('M0', 1, 900, 0\) twice"):
+        read_trials(write({}, {}))
+    with pytest.raises(ValueError, match=r"line 3: a row cut short before the last one"):
+        read_trials(write({}, tail="M0,1,900,2,3\n" + ",".join({**good, "trial": "1"}[f] for f in CSV_FIELDS)))
+
+
 def test_a_campaign_on_ray_flies_the_pools_rows_and_resumes(tmp_path, monkeypatch, capsys):
     ray = pytest.importorskip("ray")
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")

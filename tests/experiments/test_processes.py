@@ -106,3 +106,36 @@ def test_two_echoed_children_never_print_into_each_others_lines(tmp_path, capsys
     assert len(lines) == 40000
     assert all(line in ("[a] " + "a" * 20, "[b] " + "b" * 20) for line in lines), \
         next(line for line in lines if line not in ("[a] " + "a" * 20, "[b] " + "b" * 20))
+
+
+def test_children_end_with_their_launcher_even_when_it_is_killed(tmp_path):
+    """kill -9 of a campaign or of `sim-bridge fly` left its bridge (waiting for acks forever) and companion."""
+    import subprocess
+
+    (tmp_path / "child.py").write_text(CHILD)
+    launcher = subprocess.Popen([sys.executable, "-c", f"""import sys, time
+sys.path.insert(0, {str(processes.ROOT)!r})
+from experiments.processes import Process
+p = Process(["child"], {str(tmp_path / "child.log")!r}, cwd={str(tmp_path)!r})
+print(p.proc.pid, flush=True)
+time.sleep(60)
+"""], stdout=subprocess.PIPE, text=True)
+    child = int(launcher.stdout.readline())
+    deadline = time.monotonic() + 20
+    while "up" not in (tmp_path / "child.log").read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    launcher.kill()
+    launcher.wait()
+
+    def alive() -> bool:                    # a zombie nobody reaps (a container's init may not) has ended too
+        try:
+            return open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0] not in "ZX"
+        except (FileNotFoundError, ProcessLookupError):
+            return False
+
+    deadline = time.monotonic() + 10
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if alive():
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the child outlived its killed launcher")

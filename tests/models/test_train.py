@@ -409,3 +409,20 @@ def test_generate_and_train_help_name_the_defaults_they_use(capsys):
         assert "(default data)" in text and "(default 0)" in text
     assert (f"default: perception {recipe.PerceptionConfig().epochs}, control "
             f"{recipe.ControlConfig().epochs}") in help_of["train"]
+
+
+def test_a_damaged_checkpoint_or_data_chunk_is_named_with_what_to_do(tmp_path):
+    """Cut short (a full disk, a copy stopped): the file and the remedy, not torch's or zipfile's traceback."""
+    import torch
+
+    from models.datasets import load_chunks
+
+    ck = train._Checkpoint(tmp_path / "ck.pt", {"run": 1})
+    ck.save(weights=torch.zeros(1000))
+    np.savez(tmp_path / "chunk_00000.npz", images=np.zeros((100, 8), np.uint8))
+    for f in (ck.path, tmp_path / "chunk_00000.npz"):
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    with pytest.raises(ValueError, match=r"ck.pt: unreadable checkpoint .*delete it to train from the start"):
+        ck.load()
+    with pytest.raises(ValueError, match=r"chunk_00000.npz: unreadable data chunk .*delete it and generate again"):
+        load_chunks(tmp_path)
