@@ -18,7 +18,7 @@ training, calibration and evaluation of M0-M4, and the dependability framework's
   python -m models dependability fit|evaluate [--model M0] [--seeds 100 ...] [--levels 0 1 2] [--trials 2]
                             # the runtime framework's monitors and risk network (validation tracks only)
 Training and evaluation generate missing data first; checkpoints go to DATA_DIR/checkpoints and resume after an
-interruption (Ctrl-C: exit 130; the same command resumes). A DAgger round records the weights that fly it.
+interruption (Ctrl-C or SIGTERM: exit 130; the same command resumes). A DAgger round records the weights that fly it.
 The shipped weights (about 35 minutes on 2 CPU cores): train perception --count 30000 --flight-count 30000
 --epochs 16 (D_p: single gates at random poses, plus frames of the expert's flights labelled with the next gate's
 pose); generate dagger --round 1 --driver M4, --round 2 --driver M4, --round 3 .. 6 --driver M0 (the drivers:
@@ -43,7 +43,7 @@ import numpy as np
 from companion.config import folder_problem
 from experiments import datagen, selection
 from experiments.campaign.config import weights_digest
-from experiments.pool import add_engine_arguments, check_engine
+from experiments.pool import add_engine_arguments, check_engine, sigterm_as_interrupt
 from models import datasets, evaluate, train
 from models import weights as wt
 from models.files import write_text
@@ -401,8 +401,9 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--seed", type=_count, default=0, help="the seed of every random draw (default 0)")
     args = ap.parse_args(argv)
     try:
-        return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate,
-                "calibrate": cmd_calibrate, "dependability": cmd_dependability}[args.cmd](args)
+        with sigterm_as_interrupt():                        # `kill`, systemd, a scheduler: stopped as by Ctrl-C
+            return {"generate": cmd_generate, "train": cmd_train, "evaluate": cmd_evaluate,
+                    "calibrate": cmd_calibrate, "dependability": cmd_dependability}[args.cmd](args)
     except (ValueError, OSError, RuntimeError) as e:        # OSError: a path that is not a folder, unwritable...
         print(f"error: {e}", file=sys.stderr)
         return 2

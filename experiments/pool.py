@@ -165,6 +165,23 @@ def _start_ray_here(ray, workers: int) -> None:
             os.environ.pop(k, None)
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM taken like Ctrl-C inside (a job's resumable stop: workers stopped, what was written kept); only the
+    main thread can install a handler, elsewhere nothing changes."""
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
+    try:
+        yield
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old)
+
+
 @contextmanager
 def ray_session(workers: int, address: str | None = None):
     """Ray for the maps inside: the one this process has (left as it is), the cluster at ``address`` (joined,

@@ -18,7 +18,7 @@ from companion.config import folder_problem
 from experiments.campaign.config import CampaignConfig
 from experiments.campaign.report import fault_markdown, find_ece, write_results
 from experiments.campaign.trial import CSV_FIELDS, KEY_FIELDS, fly_campaign_trial, keep_files, navigation_model
-from experiments.pool import check_settings, map_unordered
+from experiments.pool import check_settings, map_unordered, sigterm_as_interrupt
 from models.files import write_text
 from models.navigation import set_threads
 
@@ -141,10 +141,6 @@ class FolderLock:
         self.path.unlink(missing_ok=True)
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def preflight(cfg: CampaignConfig, out: str | Path | None = None) -> None:
     """What is refused before any trial flies or any folder is made (one clear line each, not after hours of
     flying): what SITL cannot fly as the in-process loop does, weights that do not load, an ECE file that gives no
@@ -165,25 +161,16 @@ def run_campaign(cfg: CampaignConfig, out: str | Path, progress: bool = True) ->
     """Fly the trials not yet in out/trials.csv, then write results.md and the figures. Returns counts and paths.
 
     SIGTERM is taken like Ctrl-C: workers are stopped and the rows written so far stay for a resume."""
-    import signal
-    import threading
-
     preflight(cfg, out)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise OSError(f"results folder {out}: cannot create it ({e.strerror or e})") from None
-    main_thread = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
-    try:
-        with FolderLock(out):
-            if not cfg.faults:
-                return _run_campaign(cfg, out, progress)
-            return _run_fault_campaign(cfg, out, progress)
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, old)
+    with sigterm_as_interrupt(), FolderLock(out):
+        if not cfg.faults:
+            return _run_campaign(cfg, out, progress)
+        return _run_fault_campaign(cfg, out, progress)
 
 
 def _run_fault_campaign(cfg: CampaignConfig, out: Path, progress: bool) -> dict:

@@ -357,7 +357,7 @@ def test_bad_options_are_refused_by_name_before_any_work(tmp_path, capsys, argv,
     assert not (tmp_path / "data").exists()
 
 
-def test_train_checks_out_before_training_and_an_interrupt_says_how_to_resume(tmp_path, capsys, monkeypatch):
+def test_train_checks_out_before_training_and_an_interrupt_or_sigterm_says_how_to_resume(tmp_path, capsys, monkeypatch):
     from experiments import models_cli
     (tmp_path / "afile").write_text("")
     assert main(["train", "perception", "--out", str(tmp_path / "afile"), "--data-dir", str(tmp_path / "data")]) == 2
@@ -367,6 +367,14 @@ def test_train_checks_out_before_training_and_an_interrupt_says_how_to_resume(tm
     def cut_off(args):
         raise KeyboardInterrupt
     monkeypatch.setattr(models_cli, "cmd_generate", cut_off)
+    assert main(["generate", "control", "--data-dir", str(tmp_path / "data")]) == 130
+    assert "interrupted; run the same command again to resume" in capsys.readouterr().err
+
+    def terminated(args):                       # `kill`, systemd, a job scheduler: stopped as by Ctrl-C
+        import os
+        import signal
+        os.kill(os.getpid(), signal.SIGTERM)
+    monkeypatch.setattr(models_cli, "cmd_generate", terminated)
     assert main(["generate", "control", "--data-dir", str(tmp_path / "data")]) == 130
     assert "interrupted; run the same command again to resume" in capsys.readouterr().err
 
