@@ -240,6 +240,7 @@ class Daemon:
         self._referee_pending: list[dict] = []
         self._time: tuple[int, float] = (0, 0.0)     # the frame (seq, sim s) the log's entries go on now
         self._turn = threading.Lock()       # one frame-loop turn at a time: the loop's, or Zenoh's thread's
+        self._flying = False                # the frame loop runs (Zenoh's thread takes turns only then)
         self._failed: Exception | None = None   # raised on Zenoh's thread, re-raised by the loop
         self._slow_turns = False            # the last frame's turn took longer than _quick_turn_s
         self._quick_turn_s = math.inf if config.lockstep.enabled else config.frame_period_s / 2
@@ -412,6 +413,7 @@ class Daemon:
         lockstep none can queue, since the bridge's clock waits for each ack."""
         feed = self.bus.feed
         feed.on_frame, self.bus.on_no_frame = self._on_frame, self._on_no_frame
+        self._flying = True
         try:
             while True:
                 feed.wait(0.05)
@@ -420,8 +422,8 @@ class Daemon:
                         break
         finally:
             feed.on_frame = self.bus.on_no_frame = None
-            with self._turn:               # a frame on Zenoh's thread finishes first
-                pass
+            with self._turn:               # a frame on Zenoh's thread finishes first, and none starts after
+                self._flying = False
         if self.stop_requested:
             self.event("signal: stopping offboard (Hold)")
             self.end_reason = "signal"
@@ -432,7 +434,7 @@ class Daemon:
         if self._slow_turns or not self._turn.acquire(blocking=False):
             return
         try:
-            if self._failed is None:
+            if self._flying and self._failed is None:
                 self._next_turn(from_loop=False)
         except Exception as e:             # noqa: BLE001 - the loop raises it
             self._failed = e
@@ -448,7 +450,7 @@ class Daemon:
         with self._turn:
             sent = None
             try:
-                if self._failed is None and self.pilot is not None and not (self.stop_requested or self.end_reason):
+                if self._flying and self._failed is None and not (self.stop_requested or self.end_reason):
                     step = self.pilot.no_frame((stamp_ns - self._frame_ns) / 1e9)
                     if step is not None:
                         self._stamp_ns = stamp_ns
@@ -477,12 +479,11 @@ class Daemon:
         if frame is not None:
             header, image = frame
             self._frame(header, image, header.stamp_ns / 1e9)
-        else:
+        elif not self.config.lockstep.enabled:    # in lockstep a gap comes as slots on sim time: _on_no_frame
             age = self.bus.feed.seconds_since_frame()
             step = self.pilot.no_frame(age)
             if step is not None:
-                # stamped when it happens: the last frame's sim time plus the gap (wall s; in lockstep a gap
-                # comes as frame slots without a frame, _on_no_frame, and this only sees a bridge gone)
+                # stamped when it happens: the last frame's sim time plus the gap (wall s)
                 self._stamp_ns = self._frame_ns + int(age * 1e9)
                 self._apply(step)
         self._beat()

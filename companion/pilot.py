@@ -334,7 +334,8 @@ class MissionPilot:
 
     # -- no frame ----------------------------------------------------------------------------------
     def no_frame(self, age_s: float) -> Step | None:
-        """The camera has given no valid frame for ``age_s`` (wall s): hover, then its failsafe. None: nothing."""
+        """The camera has given no valid frame for ``age_s`` (wall s in real time, sim s in lockstep): hover, then
+        its failsafe. None: nothing."""
         if not self.offboard:
             return None
         r = self.rules

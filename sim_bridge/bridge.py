@@ -15,8 +15,8 @@ a vehicle before the first acks while none of its own is present (a plain MAVSDK
 clock leaves lockstep for real time and says so, since nobody would ever ack that vehicle's frames.
 The mission's [faults] (sim_bridge/faults.py: camera, wind, moved gates, MAVLink link) act on each vehicle by
 sim time from arming (sim_vehicle.py); each start and end is a "fault" event on the referee topic (so in the
-companion's .rrd too). While a vehicle's frames are dropped, its "ack" comes a frame period of wall time later,
-so the lockstep clock runs that gap at real time.
+companion's .rrd too). A frame slot without a frame (dropped, or delayed and not out yet) is a no_frame message
+in lockstep, acked as a frame: the companion counts the gap on sim time.
 Zenoh carries, per vehicle, the camera, the pose, the referee's events and the bridge's status: "ready" once
 the links are open, then the autopilot's events ("armed", "mode OFFBOARD", ...), which the console shows too.
 """

@@ -87,7 +87,7 @@ def test_a_lockstep_slot_without_a_frame_counts_on_sim_time_and_is_acked_with_wh
     d = daemon.Daemon(CompanionConfig(Path("m.toml")), model=Recorder(calls, "model"), out=calls.append)
     d.link, d.pilot, d.bus = Recorder(calls, "link"), Pilot(), Recorder(calls, "bus")
     d.bus.ack_slot = lambda seq, stamp_ns, setpoint: acks.append((seq, stamp_ns, setpoint))
-    d.offboard, d._phase, d._frame_ns = True, Phase.OFFBOARD, 10**9
+    d.offboard, d._phase, d._frame_ns, d._flying = True, Phase.OFFBOARD, 10**9, True
     d._last_sent = [1.0, 0.0, 0.0, 0.0]
     d._on_no_frame(12, 10**9 + 600_000_000)
     assert ages == [pytest.approx(0.6)] and acks == [(12, 1_600_000_000, [0.0, 0.0, 0.0, 0.0])], (ages, acks)
@@ -96,6 +96,36 @@ def test_a_lockstep_slot_without_a_frame_counts_on_sim_time_and_is_acked_with_wh
     d._on_no_frame(13, 10**9 + 666_000_000)
     assert acks[-1] == (13, 1_666_000_000, [0.0, 0.0, 0.0, 0.0]) and calls.count("link.send_setpoint") == 2, \
         "the setpoint in force again, as MAVSDK's stream resends it"
+
+
+def test_in_lockstep_the_camera_rules_run_on_slots_only_never_on_the_wall_clock():
+    """A slow bridge (a loaded machine, another vehicle's companion) leaves wall seconds between frames: a hover on
+    wall time fell outside any slot, by the machine's timing."""
+    calls: list[str] = []
+    cfg = CompanionConfig(Path("m.toml"), lockstep=LockstepConfig(enabled=True))
+    d = daemon.Daemon(cfg, model=Recorder(calls, "model"), out=calls.append)
+    d.link, d.pilot = Recorder(calls, "link"), Recorder(calls, "pilot")
+    d.bus = Recorder(calls, "bus", events=[])
+    d.bus.feed = Recorder(calls, "feed", seconds_since_frame=0.6)       # no frame waiting, 0.6 s of wall time
+    d.offboard, d._phase = True, Phase.OFFBOARD
+    assert d._next_turn(from_loop=True)
+    assert "pilot.no_frame" not in calls and "link.send_setpoint" not in calls, calls
+
+
+def test_the_demo_sends_its_setpoint_again_in_a_slot_without_a_frame():
+    """companion demo (lockstep): the square's setpoint goes out again in each slot of a gap, as MAVSDK's stream
+    does in real time, and the ack names it (acked bare, the gap ran past the autopilot's offboard-loss failsafe)."""
+    from companion.demo import FrameClock
+
+    acks, sent = [], []
+    bus = Recorder([], "bus")
+    bus.ack_slot = lambda seq, stamp_ns, setpoint: acks.append((seq, setpoint))
+    clock = FrameClock(bus, lockstep=True)
+    clock.resend = sent.append
+    bus.on_no_frame(3, 10**9)                                  # before offboard: nothing in force
+    clock.in_force = [1.0, 0.0, 0.0, 0.0]
+    bus.on_no_frame(4, 10**9 + 66_666_667)
+    assert acks == [(3, None), (4, [1.0, 0.0, 0.0, 0.0])] and sent == [[1.0, 0.0, 0.0, 0.0]], (acks, sent)
 
 
 @pytest.mark.parametrize("lockstep", [False, True])
@@ -110,7 +140,7 @@ def test_after_a_slow_turn_real_time_frames_wait_for_the_loop(lockstep):
     d.link = Recorder(calls, "link", telemetry=TelemetrySnapshot(connected=True))
     d.bus, d.flog = Recorder(calls, "bus"), Recorder(calls, "log")
     d.bus.pose = None
-    d.offboard, d._phase = True, Phase.OFFBOARD
+    d.offboard, d._phase, d._flying = True, Phase.OFFBOARD, True
     turns: list[bool] = []
     d._next_turn = lambda from_loop: turns.append(from_loop)
     header = wire.FrameHeader(seq=7, stamp_ns=10**9, width=64, height=64)
