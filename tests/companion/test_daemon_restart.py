@@ -1,8 +1,6 @@
 """A daemon restarted while the vehicle lands or returns (a failsafe or a mission end) must leave it be."""
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
 from companion import daemon
