@@ -109,9 +109,14 @@ def check_json(d) -> None:
     assert isinstance(d, dict)
 
 
+def check_no_frame(out) -> None:
+    assert all(in_range(v) for v in out) and len(out) == 2
+
+
 DECODERS = [(wire.decode_json, check_json), (wire.decode_ack, check_ack),
             (wire.decode_ack_message, check_ack_message), (wire.decode_status, check_status),
-            (wire.decode_referee, check_referee), (wire.decode_pose, check_pose), (wire.decode_track, check_track)]
+            (wire.decode_referee, check_referee), (wire.decode_pose, check_pose), (wire.decode_track, check_track),
+            (wire.decode_no_frame, check_no_frame)]
 
 
 def total(decode, check, payload) -> None:
@@ -195,6 +200,7 @@ def test_known_holes_are_wire_errors():
 def test_valid_messages_still_decode():
     assert wire.decode_ack(wire.encode_ack(7, 9, [1, 2, 3, 4])) == (7, [1.0, 2.0, 3.0, 4.0])
     assert wire.decode_ack(wire.encode_ack(2**63 - 1, 0)) == (2**63 - 1, None)
+    assert wire.decode_no_frame(wire.encode_no_frame(31, 2_068_000_000)) == (31, 2_068_000_000)
     assert wire.decode_status(wire.encode_status(5, "ready"))["kind"] == "ready"
     pose = {"stamp_ns": 1, "pos_ned": [0, 1, 2], "quat_wxyz": [1, 0, 0, 0], "vel_ned": [0.0, 0.0, 0.5]}
     assert wire.decode_pose(wire.encode_json(pose))["pos_ned"] == [0.0, 1.0, 2.0]
