@@ -132,6 +132,7 @@ class SimVehicle:
         self._early_step: tuple[int, tuple] | None = None
         self._early_trusted = True
         self.last_frame: tuple | None = None
+        self._slot_without_frame = False
         self.zenoh = zenoh
         if zenoh is None:
             return
@@ -271,6 +272,7 @@ class SimVehicle:
             self.last_frame = (payload, attachment)
         elif self.acks is not None:
             self._pub_no_frame.put(wire.encode_no_frame(seq, int(round(stamp * 1e9))))
+        self._slot_without_frame = got is None
         self._pub_pose.put(wire.encode_json({
             "stamp_ns": int(round(stamp * 1e9)), "pos_ned": [float(x) for x in state.pos_ned],
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
@@ -339,6 +341,9 @@ class SimVehicle:
     def ack_missing(self) -> str:
         """What this vehicle's frame still waits for, for the timeout's log line."""
         if not self._acked:
+            if self._slot_without_frame:
+                return (f"{self.tag}no ack of a slot without a frame (no_frame: a companion older than this bridge "
+                        "acks only frames)")
             return f"{self.tag}no ack"
         return (f"{self.tag}setpoint {self._want_setpoint} not arrived "
                 f"(last {self.endpoint.last_setpoint()})")
