@@ -280,7 +280,7 @@ def fake_bridge(samples) -> Bridge:
     v.ack_rejects = wire.Rejects("lockstep: ack", b.log)
     v.autopilot = SimpleNamespace(last_setpoint_body=lambda: [0.0, 0.0, 0.0, 0.0], mode=None, landed=True)
     v.endpoint = SimpleNamespace(setpoints_heard=0, link_faults=None)
-    v._done, v._early_step, v._early_trusted = False, None, True
+    v._done, v._early_step, v._early_trusted, v._slot_without_frame = False, None, True, False
     b.vehicles, b.ack_rejects, b._acks = [v], v.ack_rejects, v.acks
     b._acked_once, b._left = True, set()
     b.lockstep_timeouts = 0
