@@ -183,6 +183,10 @@ def results_markdown(rows: list[dict], ece: dict[str, float], cfg: CampaignConfi
                   f"the first miss or crash (or {f.time_limit_s:g} s of sim time); perturbation: start within "
                   f"{cfg.start_position_m:g} m and {cfg.start_yaw_deg:g} deg, image noise std "
                   f"{cfg.image_noise_std:g}; setpoint {cfg.setpoint}; torch threads {cfg.threads}.", ""]
+    seeds = {int(r["seed"]) for r in rows}
+    lines += [f"All {len(rows)} trials of this folder's trials.csv ({', '.join(_order(s))}; levels "
+              f"{', '.join(str(lv) for lv in levels)}; track seeds: {len(seeds)}): a command asking for other "
+              "seeds, models or levels adds its trials to them.", ""]
     lines += ["Gates passed: mean ± std (population) over the trials of a level, n trials in brackets. "
               "Mean speed: path length / trial time, over trials that flew. Lap time: mean over completed laps, "
               "over the trials with at least one (their count in brackets). ECE: regression ECE on D_c "

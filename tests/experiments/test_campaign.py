@@ -67,7 +67,8 @@ def test_tiny_campaign_writes_all_files_then_resumes(tmp_path, capsys):
     rows = rows_of(out / "trials.csv")
     keys = sorted((r["model"], r["trial"]) for r in rows)
     assert keys == [("M4", "0"), ("expert", "0"), ("expert", "1")]
-    assert "(2) |" in (out / "results.md").read_text()
+    md = (out / "results.md").read_text()
+    assert "(2) |" in md and "All 3 trials of this folder's trials.csv (M4, expert; levels 1; track seeds: 1)" in md
 
     # resuming with settings that change results is refused before flying
     other = tiny(tmp_path)
