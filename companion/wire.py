@@ -4,7 +4,8 @@ Key expressions (``<vehicle>`` is the mission's vehicle name, default ``f450``):
 
 - ``sim/<vehicle>/camera/front``: payload raw rgb8 bytes, row-major HxWx3; attachment UTF-8 JSON
   ``{"seq", "stamp_ns", "width", "height", "encoding"}`` (stamp_ns is sim time).
-- ``sim/<vehicle>/pose``: JSON ground truth ``{"stamp_ns", "pos_ned", "quat_wxyz", "vel_ned"}``; logs and scoring only.
+- ``sim/<vehicle>/pose``: JSON ground truth ``{"stamp_ns", "seq", "pos_ned", "quat_wxyz", "vel_ned"}`` at each
+  frame slot ``seq`` (whatever frame, if any, its camera delivered); logs and scoring only.
 - ``sim/<vehicle>/referee``: JSON events ``{"stamp_ns", "kind", ...}``; the last one has kind ``"summary"``.
 - ``sim/<vehicle>/status``: JSON bridge status ``{"stamp_ns", "kind", "text"}``: kind ``"ready"`` once the links are
   open (stamp 0), ``"vehicle"`` for the autopilot's events (text e.g. ``"armed"``, ``"mode OFFBOARD"``).
@@ -423,9 +424,10 @@ def decode_status(payload: bytes) -> dict:
 
 
 def decode_pose(payload: bytes) -> dict:
-    """A ground-truth pose: stamp_ns in [0, 2**63), pos_ned and vel_ned 3, quat_wxyz 4 finite numbers."""
+    """A ground-truth pose: stamp_ns and seq (None when absent) in [0, 2**63), pos_ned and vel_ned 3, quat_wxyz 4
+    finite numbers."""
     d = decode_json(payload)
-    return {"stamp_ns": _int(d, "stamp_ns", "pose"),
+    return {"stamp_ns": _int(d, "stamp_ns", "pose"), "seq": _int(d, "seq", "pose") if "seq" in d else None,
             "pos_ned": _floats(_field(d, "pos_ned", "pose"), 3, "pose", "pos_ned"),
             "quat_wxyz": _floats(_field(d, "quat_wxyz", "pose"), 4, "pose", "quat_wxyz"),
             "vel_ned": _floats(_field(d, "vel_ned", "pose"), 3, "pose", "vel_ned")}

@@ -6,7 +6,7 @@
   ("armed", "mode OFFBOARD", ...) stamped in sim time;
 - the referee's events (``wire.referee_key``), the last of a trial being its "summary";
 - the companion's status (``wire.companion_status_key``): its phases and its "mission_end" (reason, action);
-- with ``trajectory=True``, every pose and lockstep ack, keyed by frame stamp.
+- with ``trajectory=True``, every pose and lockstep ack, matched by frame slot (seq).
 
 Zenoh peers do not forward for each other, so the recorder listens on its own endpoint and the others connect
 to it: the bridge (``sim-bridge run --zenoh-connect`` or its mission's [zenoh] connect), whose session then
@@ -69,13 +69,13 @@ class FlightRecorder:
         stamp = int(d["stamp_ns"])
         yaw = yaw_of(d["quat_wxyz"])
         with self._lock:
-            self._poses[stamp] = {"pos_ned": [float(x) for x in d["pos_ned"]], "yaw": yaw}
+            self._poses[stamp] = {"pos_ned": [float(x) for x in d["pos_ned"]], "yaw": yaw, "seq": d["seq"]}
 
     def _on_ack(self, d: dict) -> None:
         if d.get("setpoint") is not None:
             setpoint = [float(x) for x in d["setpoint"]]
             with self._lock:
-                self._setpoints[int(d["stamp_ns"])] = setpoint
+                self._setpoints[int(d["seq"])] = setpoint
 
     # -- what the flight said ---------------------------------------------------------------------------
     @property
@@ -116,12 +116,13 @@ class FlightRecorder:
         return True
 
     def trajectory(self) -> np.ndarray:
-        """[K, 9] rows as ``inprocess.TRAJECTORY_COLUMNS``: the pose of every frame and the setpoint acked
-        for it (NaN when none was)."""
+        """[K, 9] rows as ``inprocess.TRAJECTORY_COLUMNS``: the pose of every frame slot and the setpoint acked
+        for that slot (NaN when none was), matched by seq: a delayed frame's ack carries its older stamp."""
         with self._lock:
             poses, setpoints = dict(self._poses), dict(self._setpoints)
-        rows = [(ns / 1e9, *poses[ns]["pos_ned"], poses[ns]["yaw"], *setpoints.get(ns, (math.nan,) * 4))
-                for ns in sorted(poses)]
+        nan = (math.nan,) * 4
+        rows = [(ns / 1e9, *p["pos_ned"], p["yaw"], *setpoints.get(p["seq"], nan))
+                for ns, p in sorted(poses.items())]
         return np.array(rows, dtype=float).reshape(-1, 9)
 
     def close(self) -> None:

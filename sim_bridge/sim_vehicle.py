@@ -274,7 +274,7 @@ class SimVehicle:
             self._pub_no_frame.put(wire.encode_no_frame(seq, int(round(stamp * 1e9))))
         self._slot_without_frame = got is None
         self._pub_pose.put(wire.encode_json({
-            "stamp_ns": int(round(stamp * 1e9)), "pos_ned": [float(x) for x in state.pos_ned],
+            "stamp_ns": int(round(stamp * 1e9)), "seq": seq, "pos_ned": [float(x) for x in state.pos_ned],
             "quat_wxyz": [float(x) for x in state.quat_wxyz], "vel_ned": [float(x) for x in state.vel_ned]}))
 
     def republish_frame(self) -> None:

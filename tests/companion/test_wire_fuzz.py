@@ -90,7 +90,7 @@ def check_referee(d) -> None:
 
 def check_pose(d) -> None:
     assert in_range(d["stamp_ns"]) and finite_list(d["pos_ned"], 3) and finite_list(d["vel_ned"], 3)
-    assert finite_list(d["quat_wxyz"], 4)
+    assert finite_list(d["quat_wxyz"], 4) and (d["seq"] is None or in_range(d["seq"]))
 
 
 def check_track(t) -> None:

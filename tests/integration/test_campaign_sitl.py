@@ -133,19 +133,20 @@ def test_sitl_refuses_what_it_cannot_fly_before_flying(tmp_path, capsys):
 
 @pytest.mark.timeout(240)
 def test_world_and_camera_faults_fly_alike_in_process_and_in_sitl(tmp_path, one_torch_thread):
-    """A fault case (a noise burst on the camera, dropped frames, a gust, a moved gate, MAVLink latency both ways)
-    flown in both modes: the same fault events at the same sim times, and the same flight within the agreement
+    """A fault case (a noise burst on the camera, dropped and delayed frames, a gust, a moved gate, MAVLink latency
+    both ways) flown in both modes: the same fault events at the same sim times, and the same flight within the agreement
     tolerance (in SITL a latency held each setpoint from whichever tick the bridge read it at, and the companion
     counted a gap in the frames on wall time: such flights varied run to run)."""
     from sim_bridge.faults import FaultPlan, GateMove, ImageFault, LinkFault, WindGust
 
-    plan = FaultPlan(camera=(ImageFault("noise_burst", 7.0, 1.0), ImageFault("dropped", 8.2, 0.7)), wind=(WindGust(7.5, 2.0, (0.0, 6.0, 0.0)),),
+    plan = FaultPlan(camera=(ImageFault("noise_burst", 7.0, 1.0), ImageFault("dropped", 8.2, 0.7),
+                             ImageFault("delayed", 9.2, 0.6, delay_s=0.2)), wind=(WindGust(7.5, 2.0, (0.0, 6.0, 0.0)),),
                      gates=(GateMove(2, 8.0, (0.0, 0.4, 0.0)),), link=(LinkFault("latency", "both", 7.2, 1.5, 0.2),))
     cfg = cp.load_campaign(campaign_file(tmp_path)).for_fault("mixed", plan, str(tmp_path / "out"))
     a, _ = cp.fly_trial_inprocess(cfg, MODEL, LEVEL, SEED, TRIAL)
     b = cp.fly_trial_sitl(cfg, MODEL, LEVEL, SEED, TRIAL, tmp_path / "sitl")
     seen = [[(e["fault"], e["state"], round(e["stamp_s"], 3)) for e in r.fault_events] for r in (a, b)]
-    assert len(seen[0]) == 9 and seen[0] == seen[1], seen
+    assert len(seen[0]) == 11 and seen[0] == seen[1], seen
     assert a.reason == b.reason and abs(a.gates_passed - b.gates_passed) <= 1, (a.reason, b.reason)
     assert abs(a.sim_time_s - b.sim_time_s) <= END_TOLERANCE_S, (a.sim_time_s, b.sim_time_s)
     common = np.intersect1d(np.round(a.trajectory[:, 0], 3), np.round(b.trajectory[:, 0], 3))
@@ -153,6 +154,8 @@ def test_world_and_camera_faults_fly_alike_in_process_and_in_sitl(tmp_path, one_
     rms = trajectory_difference(a.trajectory, b.trajectory)
     print(f"faults: gates {a.gates_passed}/{b.gates_passed}, reason {a.reason}/{b.reason}, RMS {rms:.4f} m")
     assert rms < TOLERANCE_M, rms
+    sp = [np.array([r[5:] for r in tr if round(r[0], 3) in set(common)]) for tr in (a.trajectory, b.trajectory)]
+    assert np.array_equal(np.isnan(sp[0]), np.isnan(sp[1])), "a setpoint at the same frame slots (delayed: by slot)"
     assert b.log == "ok"
 
 
