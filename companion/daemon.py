@@ -234,7 +234,6 @@ class Daemon:
         self._end_by: End | None = None
         self._stamp_ns = 0                  # sim time of what the companion reports now
         self._frame_ns = 0                  # the last frame's stamp
-        self._last_sent: list[float] | None = None      # the setpoint in force (MAVSDK's offboard stream)
         self._next_watchdog = 0.0
         self._watchdog_s = notify.watchdog_interval_s()
         self._referee_pending: list[dict] = []
@@ -455,8 +454,8 @@ class Daemon:
                     if step is not None:
                         self._stamp_ns = stamp_ns
                         sent = self._apply(step)
-                    elif self.offboard and self._last_sent is not None and self._send(self._last_sent):
-                        sent = self._last_sent          # MAVSDK resends it at 20 Hz of wall time: here once a slot
+                    elif self.offboard and (sp := self.link.setpoint_in_force) is not None and self._send(sp):
+                        sent = sp                       # MAVSDK resends it at 20 Hz of wall time: here once a slot
             except Exception as e:             # noqa: BLE001 - the loop raises it
                 self._failed = e
             self.bus.ack_slot(seq, stamp_ns, sent)
@@ -520,7 +519,6 @@ class Daemon:
             sent = step.setpoint
         elif step.command is Command.STOP_OFFBOARD:
             self._stop_offboard()
-        self._last_sent = (sent or self._last_sent) if self.offboard else None
         for text, level in step.events:
             self.event(text, level)
         if step.end is not None:

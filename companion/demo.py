@@ -38,9 +38,7 @@ class FrameClock:
         self.t: float | None = None
         self._wall0 = time.monotonic()
         self._last_frame = time.monotonic()
-        # the setpoint in force (None outside offboard) and how to send it again: see _no_frame
-        self.in_force: list[float] | None = None
-        self.resend: Callable[[list[float]], None] | None = None
+        self.link = None                # the VehicleLink, for _no_frame
         if lockstep:
             bus.on_no_frame = self._no_frame
 
@@ -48,10 +46,11 @@ class FrameClock:
         """Zenoh's thread, lockstep: a frame slot without a frame (a dropped-frames fault). The setpoint in force
         goes out again, as MAVSDK's stream sends it in that slot of real time (sim time runs faster here: without
         it the autopilot's offboard-loss failsafe saw a gap), then the slot is acked with it."""
-        sp, sent = self.in_force, None
-        if sp is not None and self.resend is not None:
+        sp = None if self.link is None else self.link.setpoint_in_force
+        sent = None
+        if sp is not None:
             try:
-                self.resend(sp)
+                self.link.send_setpoint(sp)
                 sent = sp
             except Exception:           # noqa: BLE001 - not sent; the frame loop meets a dead link itself
                 pass
@@ -66,7 +65,6 @@ class FrameClock:
             self.t = header.stamp_ns / 1e9
             self._last_frame = time.monotonic()
             setpoint = decide(self.t)
-            self.in_force = setpoint or self.in_force
             self.bus.ack(header, setpoint)
             if self.on_frame is not None:
                 self.on_frame(header, image, setpoint)
@@ -163,7 +161,7 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
     clock = FrameClock(bus, config.lockstep.enabled)
     try:
         with VehicleLink(config.link.url, on_event=say, telemetry_hz=config.link.telemetry_hz) as link:
-            clock.resend = link.send_setpoint
+            clock.link = link
             link.connect(config.link.connect_timeout_s)
             link.wait_healthy(config.link.health_timeout_s)
             flight_log = DemoLog(config, link, bus, console)
@@ -199,7 +197,6 @@ def run(config: CompanionConfig, speed: float = 2.0, side_s: float = 3.0, sides:
 
             while not state["done"]:
                 clock.step(fly_square)
-            clock.in_force = None
             link.stop_offboard()
             flight_log.phase = Phase.ENDED
             link.land()

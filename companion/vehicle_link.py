@@ -129,6 +129,7 @@ class VehicleLink:
         self.offboard: Offboard | None = None
         self.telemetry_plugin: Telemetry | None = None
         self.link_losses = 0
+        self.setpoint_in_force: list[float] | None = None     # what MAVSDK's offboard stream resends until stopped
 
     # -- connection -------------------------------------------------------------------------------------
     def connect(self, timeout_s: float = 30.0) -> None:
@@ -310,6 +311,7 @@ class VehicleLink:
             self._need().offboard.set_velocity_body(msg)
         except OffboardError as e:
             raise LinkError(f"setpoint refused: {e.result.name}") from None
+        self.setpoint_in_force = sp
         _yield_cpu()
 
     def start_offboard(self, setpoint=(0.0, 0.0, 0.0, 0.0), attempts: int = 5) -> None:
@@ -335,6 +337,7 @@ class VehicleLink:
             self._need().offboard.stop()
         except OffboardError as e:
             raise LinkError(f"offboard stop failed: {e.result.name}") from None
+        self.setpoint_in_force = None
 
     def _action(self, what: str, call) -> None:
         try:

@@ -84,11 +84,17 @@ def test_a_lockstep_slot_without_a_frame_counts_on_sim_time_and_is_acked_with_wh
             ages.append(age_s)
             return Step(Phase.OFFBOARD, Decision(np.zeros(4), "hold"), Command.SETPOINT, [0.0, 0.0, 0.0, 0.0])
 
+    class Link(Recorder):                  # keeps what is in force, as VehicleLink does
+        setpoint_in_force = [1.0, 0.0, 0.0, 0.0]
+
+        def send_setpoint(self, setpoint):
+            calls.append("link.send_setpoint")
+            self.setpoint_in_force = setpoint
+
     d = daemon.Daemon(CompanionConfig(Path("m.toml")), model=Recorder(calls, "model"), out=calls.append)
-    d.link, d.pilot, d.bus = Recorder(calls, "link"), Pilot(), Recorder(calls, "bus")
+    d.link, d.pilot, d.bus = Link(calls, "link"), Pilot(), Recorder(calls, "bus")
     d.bus.ack_slot = lambda seq, stamp_ns, setpoint: acks.append((seq, stamp_ns, setpoint))
     d.offboard, d._phase, d._frame_ns, d._flying = True, Phase.OFFBOARD, 10**9, True
-    d._last_sent = [1.0, 0.0, 0.0, 0.0]
     d._on_no_frame(12, 10**9 + 600_000_000)
     assert ages == [pytest.approx(0.6)] and acks == [(12, 1_600_000_000, [0.0, 0.0, 0.0, 0.0])], (ages, acks)
     assert calls.count("link.send_setpoint") == 1 and d._failed is None
@@ -120,10 +126,12 @@ def test_the_demo_sends_its_setpoint_again_in_a_slot_without_a_frame():
     acks, sent = [], []
     bus = Recorder([], "bus")
     bus.ack_slot = lambda seq, stamp_ns, setpoint: acks.append((seq, setpoint))
+    from types import SimpleNamespace
+
     clock = FrameClock(bus, lockstep=True)
-    clock.resend = sent.append
+    clock.link = SimpleNamespace(setpoint_in_force=None, send_setpoint=sent.append)
     bus.on_no_frame(3, 10**9)                                  # before offboard: nothing in force
-    clock.in_force = [1.0, 0.0, 0.0, 0.0]
+    clock.link.setpoint_in_force = [1.0, 0.0, 0.0, 0.0]
     bus.on_no_frame(4, 10**9 + 66_666_667)
     assert acks == [(3, None), (4, [1.0, 0.0, 0.0, 0.0])] and sent == [[1.0, 0.0, 0.0, 0.0]], (acks, sent)
 

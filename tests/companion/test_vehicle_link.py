@@ -41,6 +41,7 @@ def test_flight_restart_and_link_loss(bridge):
     for _ in range(30):                                   # 1.5 s forward at 1 m/s, body frame
         link.send_setpoint([1.0, 0.0, 0.0, 0.0])
         time.sleep(0.05)
+    assert link.setpoint_in_force == [1.0, 0.0, 0.0, 0.0], "what MAVSDK's stream resends"
     t = link.telemetry()
     forward = t.velocity_ned[0] * math.cos(yaw) + t.velocity_ned[1] * math.sin(yaw)
     assert forward > 0.5, f"body-forward speed {forward:.2f} m/s, telemetry {t}"
@@ -55,6 +56,7 @@ def test_flight_restart_and_link_loss(bridge):
     again.start_offboard()                                # resume from the air, no take-off
     assert wait_until(lambda: again.telemetry().flight_mode == "OFFBOARD", 5)
     again.stop_offboard()
+    assert again.setpoint_in_force is None
     assert wait_until(lambda: again.telemetry().flight_mode == "HOLD", 5)
     again.land()
     assert wait_until(lambda: again.telemetry().flight_mode == "LAND", 5)
